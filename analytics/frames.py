@@ -1,0 +1,66 @@
+"""Batching helpers: a run's long-format points as padded per-frame arrays."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PaddedFrames:
+    """Points of F frames padded to M = max points per frame.
+
+    ``xy`` (F, M, 2) float64 mm (zeros in the padding), ``mask`` (F, M) bool, ``counts`` (F,) int.
+    """
+
+    xy: np.ndarray
+    mask: np.ndarray
+    counts: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.xy.shape[0])
+
+    def subset(self, rows: np.ndarray) -> "PaddedFrames":
+        """The frames at positions ``rows`` (trimmed to their own longest frame)."""
+        counts = self.counts[rows]
+        m = int(counts.max()) if counts.size else 0
+        return PaddedFrames(self.xy[rows, :m], self.mask[rows, :m], counts)
+
+
+def pad_frames(frame_index: np.ndarray, xy: np.ndarray, n_frames: int) -> PaddedFrames:
+    """Scatter long-format points into padded per-frame arrays.
+
+    ``frame_index`` (N,) int in [0, n_frames) gives each point's frame position (not its frame
+    number); ``xy`` (N, 2) mm. Points keep their order within a frame.
+    """
+    idx = np.asarray(frame_index, dtype=np.int64)
+    pts = np.asarray(xy, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or idx.shape != (pts.shape[0],):
+        raise ValueError(f"expected frame_index (N,) and xy (N, 2), got {idx.shape} and {pts.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= n_frames):
+        raise ValueError(f"frame_index must lie in [0, {n_frames}), got [{idx.min()}, {idx.max()}]")
+    order = np.argsort(idx, kind="stable")
+    idx_s = idx[order]
+    counts = np.bincount(idx_s, minlength=n_frames)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(idx_s.size) - starts[idx_s]
+    m = int(counts.max()) if counts.size else 0
+    out = np.zeros((n_frames, m, 2))
+    mask = np.zeros((n_frames, m), dtype=bool)
+    out[idx_s, pos] = pts[order]
+    mask[idx_s, pos] = True
+    return PaddedFrames(out, mask, counts)
+
+
+def rotate(xy: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
+    """Rotate (F, M, 2) points by per-frame angles (F,): ``R(a) @ p`` with R(a) = [[c, -s], [s, c]]."""
+    c = np.cos(angle_rad)[:, None]
+    s = np.sin(angle_rad)[:, None]
+    x, y = xy[..., 0], xy[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def apply_pose(xy: np.ndarray, roll_rad: np.ndarray, t_mm: np.ndarray) -> np.ndarray:
+    """Laser-plane to bore frame, per frame: ``p_bore = R(roll) @ p + t``; xy (F, M, 2), t (F, 2)."""
+    return rotate(xy, roll_rad) + np.asarray(t_mm)[:, None, :]

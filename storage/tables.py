@@ -1,0 +1,112 @@
+"""Arrow schemas of the store's datasets and the conversion of a run's results into them."""
+from __future__ import annotations
+
+from datetime import datetime, timezone
+
+import numpy as np
+import pyarrow as pa
+
+KEYS = [("run_id", pa.string()), ("launcher_id", pa.string()), ("shot_count", pa.int64())]
+
+SCHEMAS: dict[str, pa.Schema] = {
+    "runs": pa.schema(KEYS + [
+        ("started_at", pa.timestamp("us", tz="UTC")), ("n_frames", pa.int64()),
+        ("profile_name", pa.string()), ("n_frames_total", pa.int64()), ("n_frames_skipped", pa.int64()),
+        ("n_frames_registered", pa.int64()), ("n_points", pa.int64()), ("trolley_id", pa.string()),
+        ("step_mm", pa.float64()), ("wheelbase_mm", pa.float64()), ("notes", pa.string()),
+        ("rms_median_um", pa.float64()), ("coverage_median", pa.float64()), ("bin_mm", pa.float64()),
+        ("config_hash", pa.string()), ("source_path", pa.string()), ("ingested_at", pa.timestamp("us", tz="UTC")),
+        ("warnings", pa.string()),
+    ]),
+    "poses": pa.schema(KEYS + [
+        ("frame", pa.int32()), ("z_mm", pa.float64()), ("range_mm", pa.float64()),
+        ("roll_rad", pa.float64()), ("tx_mm", pa.float64()), ("ty_mm", pa.float64()),
+        ("rms_um", pa.float64()), ("iterations", pa.int32()), ("converged", pa.bool_()),
+        ("coarse_roll_rad", pa.float64()), ("coarse_tx_mm", pa.float64()), ("coarse_ty_mm", pa.float64()),
+        ("coarse_ok", pa.bool_()), ("n_points", pa.int32()), ("coverage", pa.float64()), ("status", pa.string()),
+    ]),
+    "deviation": pa.schema(KEYS + [
+        ("frame", pa.int32()), ("z_mm", pa.float64()), ("bin", pa.int32()), ("s_mm", pa.float64()),
+        ("region", pa.string()), ("deviation_um", pa.float32()), ("n_points", pa.int32()),
+    ]),
+    "straightness": pa.schema(KEYS + [
+        ("frame", pa.int32()), ("z_mm", pa.float64()), ("spot_x_mm", pa.float64()), ("spot_y_mm", pa.float64()),
+        ("x_rp_mm", pa.float64()), ("y_rp_mm", pa.float64()), ("side_um", pa.float64()), ("arch_um", pa.float64()),
+    ]),
+    "region_summary": pa.schema(KEYS + [
+        ("region", pa.string()), ("mean_um", pa.float64()), ("p01_um", pa.float64()), ("p99_um", pa.float64()),
+        ("min_um", pa.float64()), ("max_um", pa.float64()), ("n_cells", pa.int64()),
+    ]),
+}
+DATASETS = tuple(SCHEMAS)
+
+
+def _keys(n: int, run_id: str, launcher_id: str, shots: int) -> dict:
+    return {"run_id": pa.array([run_id] * n, pa.string()),
+            "launcher_id": pa.array([launcher_id] * n, pa.string()),
+            "shot_count": pa.array(np.full(n, shots, dtype=np.int64))}
+
+
+def _table(name: str, cols: dict) -> pa.Table:
+    schema = SCHEMAS[name]
+    return pa.table({f.name: pa.array(cols[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
+
+
+def results_to_tables(results, source_path: str, ingested_at: datetime | None = None) -> dict[str, pa.Table]:
+    """The store's tables for one run (``pipelines.processing.RunResults``)."""
+    run, reg, grid, st, summ = results.run, results.registration, results.grid, results.straightness, results.summary
+    meta = run.meta
+    key = (meta.run_id, meta.launcher_id, meta.shot_count)
+    f = run.n_frames
+    skipped = run.skipped
+    n_all = f + len(skipped)
+    # poses: the registered frames, then the skipped ones (pose NaN, status says why)
+    sk_frames = np.array([s.frame for s in skipped], dtype=np.int64)
+    nan_sk = np.full(len(skipped), np.nan)
+    coverage = grid.coverage()
+    poses = _keys(n_all, *key)
+    poses.update({
+        "frame": np.concatenate([run.frame, sk_frames]).astype(np.int32),
+        "z_mm": np.concatenate([results.z_mm, nan_sk]),
+        "range_mm": np.concatenate([run.range_mm, nan_sk]),
+        "roll_rad": np.concatenate([reg.roll_rad, nan_sk]), "tx_mm": np.concatenate([reg.tx_mm, nan_sk]),
+        "ty_mm": np.concatenate([reg.ty_mm, nan_sk]), "rms_um": np.concatenate([reg.rms_um, nan_sk]),
+        "iterations": np.concatenate([reg.iterations, np.zeros(len(skipped), np.int64)]).astype(np.int32),
+        "converged": np.concatenate([reg.converged, np.zeros(len(skipped), bool)]),
+        "coarse_roll_rad": np.concatenate([reg.coarse_roll_rad, nan_sk]),
+        "coarse_tx_mm": np.concatenate([reg.coarse_tx_mm, nan_sk]),
+        "coarse_ty_mm": np.concatenate([reg.coarse_ty_mm, nan_sk]),
+        "coarse_ok": np.concatenate([reg.coarse_ok, np.zeros(len(skipped), bool)]),
+        "n_points": np.concatenate([run.points.counts, np.zeros(len(skipped), np.int64)]).astype(np.int32),
+        "coverage": np.concatenate([coverage, nan_sk]),
+        "status": list(reg.status.astype(str)) + [f"skipped: {s.reason}" for s in skipped],
+    })
+    regions = np.asarray(grid.bins.regions, dtype=object)
+    k = grid.frame_pos.size
+    dev = _keys(k, *key)
+    dev.update({"frame": run.frame[grid.frame_pos].astype(np.int32), "z_mm": results.z_mm[grid.frame_pos],
+                "bin": grid.bin.astype(np.int32), "s_mm": grid.s_mm, "region": regions[grid.region],
+                "deviation_um": grid.deviation_um.astype(np.float32), "n_points": grid.n_points.astype(np.int32)})
+    stt = _keys(f, *key)
+    stt.update({"frame": run.frame.astype(np.int32), "z_mm": st.z_mm, "spot_x_mm": run.spot_xy_mm[:, 0],
+                "spot_y_mm": run.spot_xy_mm[:, 1], "x_rp_mm": st.x_rp_mm, "y_rp_mm": st.y_rp_mm,
+                "side_um": st.side_um, "arch_um": st.arch_um})
+    r = len(summ.region)
+    rs = _keys(r, *key)
+    rs.update({"region": list(summ.region), "mean_um": summ.mean_um, "p01_um": summ.p01_um,
+               "p99_um": summ.p99_um, "min_um": summ.min_um, "max_um": summ.max_um, "n_cells": summ.n_cells})
+    now = ingested_at or datetime.now(timezone.utc)
+    runs = _keys(1, *key)
+    runs.update({
+        "started_at": [meta.started_at], "n_frames": [n_all], "profile_name": [run.profile.name],
+        "n_frames_total": [run.n_frames_total], "n_frames_skipped": [len(skipped)],
+        "n_frames_registered": [int(reg.registered.sum())], "n_points": [run.n_points_total],
+        "trolley_id": [meta.trolley.id], "step_mm": [meta.trolley.step_mm],
+        "wheelbase_mm": [meta.trolley.wheelbase_mm], "notes": [meta.notes],
+        "rms_median_um": [float(np.nanmedian(reg.rms_um)) if reg.registered.any() else None],
+        "coverage_median": [float(np.median(coverage))], "bin_mm": [grid.bins.bin_mm],
+        "config_hash": [results.config.hash()], "source_path": [source_path], "ingested_at": [now],
+        "warnings": ["; ".join(results.warnings)],
+    })
+    return {"runs": _table("runs", runs), "poses": _table("poses", poses), "deviation": _table("deviation", dev),
+            "straightness": _table("straightness", stt), "region_summary": _table("region_summary", rs)}

@@ -1,0 +1,86 @@
+"""Shared fixtures: profiles and simulated runs with known truth.
+
+The acceptance limits of the foundation issue live here, in one place.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analytics.profile import BoreProfile
+from sensors.profiles import rail_insulator_profile
+from sensors.runformat import default_profile_path, load_profile
+from sensors.simulator import LauncherModel, ScanConfig, default_foreign_body, save_run, simulate_run
+
+SHARED_PROFILE = Path(__file__).resolve().parents[1].parent / "shared" / "profiles" / "concave-R60-w50.json"
+
+# acceptance limits (issue 2)
+POSE_P99_UM = 10.0          # offset error + 40 mm x roll error, 99th percentile
+ROLL_P99_MRAD = 0.25
+GRID_P99_UM = 20.0          # bins >= 3 mm from segment junctions, away from foreign-body edges
+JUNCTION_MARGIN_MM = 3.0
+FOREIGN_BODY_TOL_UM = 25.0
+STRAIGHTNESS_RMS_UM = 10.0
+TRICP_FB_OFFSET_UM = 10.0   # TrICP offset error with a foreign body stays below
+ICP_FB_OFFSET_UM = 100.0    # plain ICP's exceeds
+
+# the issue's test conditions: 300-800 frames, ~2000 points, 8-10 um noise, 0.5-1 % outliers,
+# a 6-8 degree occluded sector, roll up to 4 degrees, offset up to 2 mm
+SCAN = ScanConfig(n_frames=300, points_per_frame=2000, point_noise_um=10.0, outlier_fraction=0.008,
+                  occlusion_deg=7.0, max_roll_deg=4.0, max_offset_mm=2.0)
+
+
+@pytest.fixture(scope="session")
+def profile() -> BoreProfile:
+    return load_profile(default_profile_path())
+
+
+@pytest.fixture(scope="session")
+def launcher(profile) -> LauncherModel:
+    # a short launcher, so that the 300-frame (1.8 m) test scans see its whole side and arch bow
+    return LauncherModel.build("L01", profile, seed=11, bore_length_mm=2000.0)
+
+
+@pytest.fixture(scope="session")
+def sim600(launcher):
+    """A run at 600 shots (worn rails, deposits, pits) under the issue's conditions."""
+    return simulate_run(launcher, 600, np.random.default_rng(600), SCAN)
+
+
+@pytest.fixture(scope="session")
+def sim_fb(launcher):
+    """A run at 300 shots with a 5 mm foreign body on the left insulator."""
+    return simulate_run(launcher, 300, np.random.default_rng(301), SCAN,
+                        foreign_body=default_foreign_body(launcher, SCAN))
+
+
+@pytest.fixture(scope="session")
+def convex_profile() -> BoreProfile:
+    return BoreProfile.from_dict(rail_insulator_profile("convex-R80-w44-fillet", width_mm=44, rail_radius_mm=80,
+                                                        apex_height_mm=36, convex=True, fillet_mm=1.5))
+
+
+def padded(sim):
+    from analytics.frames import pad_frames
+
+    p = sim.points
+    return pad_frames(p["frame"], np.stack([p["x_mm"], p["y_mm"]], axis=1).astype(float), len(sim.frames["frame"]))
+
+
+def pose_errors(reg, truth):
+    """(offset error um, roll error mrad, pose error um = offset + 40 mm x roll) per frame."""
+    off = 1000 * np.hypot(reg.tx_mm - truth.tx_mm, reg.ty_mm - truth.ty_mm)
+    roll = 1000 * np.abs(reg.roll_rad - truth.roll_rad)
+    return off, roll, off + 40.0 * roll
+
+
+@pytest.fixture()
+def small_run(tmp_path_factory, launcher):
+    """A small valid run directory on disk (60 frames), written fresh for each test."""
+    sim = simulate_run(launcher, 300, np.random.default_rng(7), ScanConfig(n_frames=60, points_per_frame=600))
+    d = tmp_path_factory.mktemp("runs") / "L01-000300-a"
+    save_run(sim, d)
+    return d

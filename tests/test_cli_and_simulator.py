@@ -1,0 +1,83 @@
+"""The CLI end to end, and the simulator's promises (deterministic, same bore across runs)."""
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+from sensors.runformat import read_run
+from sensors.simulator import ScanConfig, simulate_run
+
+
+def cli(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_help_is_there_for_every_command():
+    r = cli("--help")
+    assert r.exit_code == 0
+    for cmd in ("simulate", "ingest", "query", "attitude", "demo"):
+        assert cmd in r.stdout
+        assert cli(cmd, "--help").exit_code == 0
+
+
+def test_simulate_ingest_query(tmp_path):
+    out = tmp_path / "runs"
+    r = cli("simulate", out, "--launcher", "L09", "--shots", "0,500", "--repeats", "2", "--frames", "40",
+            "--points", "500", "--seed", "3")
+    assert r.exit_code == 0, r.output
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["L09-000000-a", "L09-000000-b", "L09-000500-a", "L09-000500-b"]
+    for n in names:
+        assert (out / n / "DONE").exists() and (out / n / "truth" / "frames.parquet").exists()
+    r = cli("ingest", out, "--store", tmp_path / "store")
+    assert r.exit_code == 0, r.output
+    assert "4 ingested, 0 failed" in r.stdout
+    q = cli("query", "--store", tmp_path / "store", "--format", "json",
+            "SELECT metric, rate_um_per_shot, n_runs FROM wear_trends WHERE region = 'upper_rail' AND metric = 'mean_um'")
+    row = json.loads(q.stdout)[0]
+    assert row["n_runs"] == 4 and row["rate_um_per_shot"] > 0.01
+
+
+def test_bad_shots_option_is_a_clear_error(tmp_path):
+    r = cli("simulate", tmp_path, "--shots", "0,abc")
+    assert r.exit_code == 2 and "--shots" in r.stderr
+
+
+def test_attitude_command_prints_table_1():
+    r = cli("attitude", "--lift-mm", "0,3,5")
+    assert r.exit_code == 0
+    assert "8.0" in r.stdout and "22.2" in r.stdout
+
+
+def test_demo_runs_end_to_end(tmp_path):
+    r = cli("demo", "--out", tmp_path / "demo", "--frames", "30")
+    assert r.exit_code == 0, r.output
+    assert "Region summary" in r.stdout and "Wear trends" in r.stdout
+    assert (tmp_path / "demo" / "store" / "bore.duckdb").exists()
+
+
+def test_simulator_is_deterministic_and_keeps_the_launcher(launcher):
+    scan = ScanConfig(n_frames=20, points_per_frame=300)
+    a = simulate_run(launcher, 600, np.random.default_rng(1), scan)
+    b = simulate_run(launcher, 600, np.random.default_rng(1), scan)
+    c = simulate_run(launcher, 600, np.random.default_rng(2), scan)
+    assert np.array_equal(a.points["x_mm"], b.points["x_mm"])
+    assert not np.array_equal(a.truth.roll_rad, c.truth.roll_rad)
+    # wear grows with shots, at the same places
+    s = np.linspace(0, launcher.profile.perimeter_mm, 500)
+    d300 = launcher.deviation_mm(s, 500.0, 300)
+    d600 = launcher.deviation_mm(s, 500.0, 600)
+    assert d600.max() > d300.max() > 0
+    assert np.argmax(d600) == np.argmax(d300)
+
+
+def test_simulated_run_follows_the_contract(small_run):
+    meta = json.loads((small_run / "run.json").read_text())
+    assert meta["format"] == "bore-run/1" and meta["shot_count"] == 300
+    fr = pq.read_schema(small_run / "frames.parquet")
+    assert str(fr.field("frame").type) == "int32"
+    run = read_run(small_run)
+    assert run.n_frames == 60 and not run.skipped
+    assert 0.5 < run.points.counts.mean() / 600 <= 1.0  # occlusion removed a sector

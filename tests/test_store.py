@@ -1,0 +1,136 @@
+"""The store: contract views, re-ingest replaces, atomic writes, recovery, query formats."""
+import json
+import os
+import shutil
+
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from analytics.errors import StoreError
+from pipelines.cli import app
+from pipelines.ingest import ingest_run
+from storage.store import Store
+
+CONTRACT = {
+    "runs": ["run_id", "launcher_id", "shot_count", "started_at", "n_frames", "profile_name"],
+    "poses": ["run_id", "frame", "z_mm", "roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations"],
+    "deviation": ["run_id", "launcher_id", "shot_count", "frame", "z_mm", "s_mm", "region", "deviation_um"],
+    "straightness": ["run_id", "frame", "z_mm", "side_um", "arch_um"],
+    "region_summary": ["run_id", "launcher_id", "shot_count", "region", "mean_um", "p01_um", "p99_um",
+                       "min_um", "max_um"],
+    "wear_trends": ["launcher_id", "region", "metric", "rate_um_per_shot", "n_runs"],
+    "alerts": ["launcher_id", "run_id", "region", "metric", "level", "value", "threshold", "message"],
+}
+
+
+def counts(store):
+    return {v: store.query(f"SELECT count(*) AS n FROM {v}").column("n")[0].as_py()
+            for v in ("runs", "poses", "deviation", "straightness", "region_summary")}
+
+
+@pytest.mark.parametrize("empty", [True, False])
+def test_contract_views_exist_with_their_columns(tmp_path, small_run, empty):
+    store = Store(tmp_path / "s")
+    if not empty:
+        ingest_run(small_run, store)
+    for view, cols in CONTRACT.items():
+        got = store.query(f"SELECT * FROM {view} LIMIT 0").column_names
+        assert set(cols) <= set(got), (view, set(cols) - set(got))
+
+
+def test_reingest_replaces_and_never_duplicates(tmp_path, small_run):
+    store = Store(tmp_path / "s")
+    ingest_run(small_run, store)
+    first = counts(store)
+    assert first["runs"] == 1 and first["poses"] == 60 and first["deviation"] > 60 * 100
+    ingest_run(small_run, store)
+    assert counts(store) == first
+    # the run's shot count corrected upstream: it moves partition, still once
+    meta = json.loads((small_run / "run.json").read_text())
+    meta["shot_count"] = 301
+    (small_run / "run.json").write_text(json.dumps(meta))
+    ingest_run(small_run, store)
+    assert counts(store) == first
+    assert store.query("SELECT shot_count FROM runs").column(0).to_pylist() == [301]
+    assert len(store.run_paths(meta["run_id"])) == 1
+
+
+def test_partitioned_by_launcher_and_shot_count(tmp_path, small_run):
+    store = Store(tmp_path / "s")
+    rep = ingest_run(small_run, store)
+    rel = rep.store_path.relative_to(store.root)
+    assert rel.parts[:3] == ("runs", "launcher_id=L01", "shot_count=300")
+    cfg = json.loads((rep.store_path / "config.json").read_text())
+    assert cfg["config"]["registration"]["overlap"] == 0.75
+    assert cfg["config"]["deviation"]["bin_mm"] == 1.0
+    assert cfg["config_hash"] and "numpy" in cfg["versions"]
+    assert (store.root / "bore.duckdb").exists()
+
+
+def test_failed_write_leaves_the_store_as_it_was(tmp_path, small_run, monkeypatch):
+    store = Store(tmp_path / "s")
+    ingest_run(small_run, store)
+    before = counts(store)
+    files_before = sorted(p.name for p in store.run_paths("L01-000300-a")[0].iterdir())
+    calls = {"n": 0}
+    real = pq.write_table
+
+    def failing(table, where, **kw):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise OSError(28, "No space left on device")
+        return real(table, where, **kw)
+    monkeypatch.setattr(pq, "write_table", failing)
+    with pytest.raises(OSError):
+        ingest_run(small_run, store)
+    monkeypatch.setattr(pq, "write_table", real)
+    assert counts(store) == before
+    assert sorted(p.name for p in store.run_paths("L01-000300-a")[0].iterdir()) == files_before
+    assert not any((store.root / ".staging").iterdir())
+
+
+def test_interrupted_swap_is_undone_on_open(tmp_path, small_run):
+    store = Store(tmp_path / "s")
+    rep = ingest_run(small_run, store)
+    before = counts(store)
+    # crash after the old version was moved aside and before the new one was renamed in
+    entry = store.root / ".trash" / "crashed"
+    entry.mkdir()
+    (entry / "origin.json").write_text(json.dumps({"run_id": rep.run_id, "path": str(rep.store_path)}))
+    os.replace(rep.store_path, entry / "data")
+    (store.root / ".staging" / "half-written").mkdir()
+    assert Store(store.root).run_paths(rep.run_id) == [rep.store_path]
+    assert counts(Store(store.root)) == before
+    assert not any((store.root / ".trash").iterdir())
+    assert not any((store.root / ".staging").iterdir())
+
+
+def test_query_formats_and_errors(tmp_path, small_run):
+    store = tmp_path / "s"
+    ingest_run(small_run, Store(store))
+    run = CliRunner().invoke
+    r = run(app, ["query", "--store", str(store), "--format", "csv",
+                  "SELECT region, n_cells FROM region_summary ORDER BY region"])
+    lines = r.stdout.strip().splitlines()
+    assert lines[0] == "region,n_cells" and len(lines) == 5
+    r = run(app, ["query", "--store", str(store), "--format", "json", "SELECT * FROM runs"])
+    assert json.loads(r.stdout)[0]["run_id"] == "L01-000300-a"
+    r = run(app, ["query", "--store", str(store), "SELECT * FROM runs"])
+    assert "L01-000300-a" in r.stdout
+    r = run(app, ["query", "--store", str(store), "SELECT * FROM no_such_view"])
+    assert r.exit_code == 2 and "no_such_view" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_store_env_default(tmp_path, small_run, monkeypatch):
+    monkeypatch.setenv("BORE_STORE", str(tmp_path / "env-store"))
+    r = CliRunner().invoke(app, ["ingest", str(small_run)])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "env-store" / "runs").is_dir()
+
+
+def test_store_on_a_file_is_refused(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(StoreError, match="not a folder"):
+        Store(f)
