@@ -241,7 +241,7 @@ def _window(xy_bore: np.ndarray, mask: np.ndarray, model: _RailModel, band_mm: f
     return mask & (np.abs(xi) <= model.window_mm) & (np.abs(rho) <= band_mm)
 
 
-def _coarse_pass(frames: PaddedFrames, models, profile: BoreProfile, roll0, t0, band_mm):
+def _coarse_pass(frames: PaddedFrames, models, roll0, t0, band_mm):
     f = frames.n_frames
     cur = apply_pose(frames.xy, roll0, t0)
     windows = [_window(cur, frames.mask, m, band_mm).astype(float) for m in models]
@@ -282,8 +282,8 @@ def coarse_register(frames: PaddedFrames, profile: BoreProfile,
     models = _rail_models(profile, config)
     f = frames.n_frames
     roll, t = np.zeros(f), np.zeros((f, 2))
-    roll1, t1, ok1, status = _coarse_pass(frames, models, profile, roll, t, config.coarse_band_mm)
-    roll2, t2, ok2, status2 = _coarse_pass(frames, models, profile, roll1, t1, config.refine_band_mm)
+    roll1, t1, ok1, status = _coarse_pass(frames, models, roll, t, config.coarse_band_mm)
+    roll2, t2, ok2, status2 = _coarse_pass(frames, models, roll1, t1, config.refine_band_mm)
     use2 = ok1 & ok2
     roll = np.where(use2, roll2, np.where(ok1, roll1, 0.0))
     t = np.where(use2[:, None], t2, np.where(ok1[:, None], t1, 0.0))

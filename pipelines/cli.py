@@ -256,7 +256,7 @@ def demo(
     shot_list = [0, 300, 600]
     typer.echo(f"1/3 simulating {len(shot_list)} inspections of launcher L01 ({frames} frames each) into {runs_dir}")
     paths = []
-    for i, sh in enumerate(shot_list):
+    for sh in shot_list:
         fb = default_foreign_body(model, scan) if sh == shot_list[-1] else None
         sim = simulate_run(model, sh, np.random.default_rng([seed, sh]), scan, foreign_body=fb)
         paths.append(save_run(sim, runs_dir / run_id_for("L01", sh)))
@@ -277,6 +277,38 @@ def demo(
     print_table(st.query("SELECT run_id, round(max(abs(side_um)), 1) AS max_side_um, round(max(abs(arch_um)), 1) AS max_arch_um "
                          "FROM straightness GROUP BY run_id ORDER BY run_id"))
     typer.echo(f"Query it yourself:  .venv/bin/bore query --store {st.root} \"SELECT * FROM runs\"")
+
+
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that measure the service's figures and print a table.")
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("accuracy")
+def bench_accuracy(
+    seeds: int = typer.Option(3, min=1, help="Simulated launchers (seeds 0..N-1)."),
+    shots: str = typer.Option("0,600", help="Shot counts, comma-separated."),
+    frames: int = typer.Option(800, min=20, help="Frames per run."),
+):
+    """Registration, deviation and straightness accuracy against the simulator's truth, under the
+    foundation issue's conditions (2,000 points, 10 um noise, 0.8 % outliers, 7 deg occlusion,
+    4 deg roll, 2 mm offset, a 5 mm foreign body), with the limits the tests assert."""
+    from dataclasses import asdict
+
+    import pyarrow as pa
+
+    from pipelines.bench import LIMITS, accuracy_row
+
+    rows = []
+    for seed in range(seeds):
+        for sh in _ints(shots, "--shots"):
+            rows.append(asdict(accuracy_row(seed, sh, frames)))
+            typer.echo(f"  seed {seed}, {sh} shots: done", err=True)
+    cols = {k: [r[k] for r in rows] for k in rows[0]}
+    table = pa.table(cols)
+    print_table(table)
+    worst = {k: (min if LIMITS[k].startswith(">") else max)(cols[k]) for k in LIMITS}
+    print_table(pa.table({"figure": list(LIMITS), "worst": [round(worst[k], 3) for k in LIMITS],
+                          "limit": list(LIMITS.values())}))
 
 
 def main() -> None:

@@ -4,7 +4,6 @@ The acceptance limits of the foundation issue live here, in one place.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np

@@ -81,3 +81,30 @@ def test_simulated_run_follows_the_contract(small_run):
     run = read_run(small_run)
     assert run.n_frames == 60 and not run.skipped
     assert 0.5 < run.points.counts.mean() / 600 <= 1.0  # occlusion removed a sector
+
+
+def test_profile_path_in_run_json_and_config_file(tmp_path, small_run, profile):
+    """run.json may name a profile elsewhere; --config settings are applied and stored with the run."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(small_run, run)
+    shared = tmp_path / "profiles" / "design.json"
+    shared.parent.mkdir()
+    (run / "profile.json").rename(shared)
+    meta = json.loads((run / "run.json").read_text())
+    meta["profile"] = str(shared)
+    (run / "run.json").write_text(json.dumps(meta))
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"registration": {"method": "icp"}, "deviation": {"bin_mm": 2.0}}))
+    r = cli("ingest", run, "--store", tmp_path / "s", "--config", cfg)
+    assert r.exit_code == 0, r.output
+    stored = next((tmp_path / "s").glob("runs/*/*/*/config.json"))
+    doc = json.loads(stored.read_text())
+    assert doc["config"]["registration"]["method"] == "icp" and doc["config"]["deviation"]["bin_mm"] == 2.0
+    q = cli("query", "--store", tmp_path / "s", "--format", "csv", "SELECT DISTINCT s_mm FROM deviation ORDER BY s_mm LIMIT 2")
+    assert q.stdout.split() == ["s_mm", "1.0", "3.0"]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"registration": {"overlap": 5}}))
+    r = cli("ingest", run, "--store", tmp_path / "s", "--config", bad)
+    assert r.exit_code == 2 and "registration.overlap" in r.stderr

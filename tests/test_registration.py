@@ -7,7 +7,7 @@ from analytics.errors import DegenerateFitError
 from analytics.registration import RegistrationConfig, coarse_register, fine_register, register_frame, register_frames
 from sensors.simulator import LauncherModel, ScanConfig, simulate_run
 
-from .conftest import (ICP_FB_OFFSET_UM, POSE_P99_UM, ROLL_P99_MRAD, SCAN, TRICP_FB_OFFSET_UM, padded,
+from .conftest import (ICP_FB_OFFSET_UM, POSE_P99_UM, ROLL_P99_MRAD, TRICP_FB_OFFSET_UM, padded,
                        pose_errors)
 
 

@@ -1,7 +1,6 @@
 """The store: contract views, re-ingest replaces, atomic writes, recovery, query formats."""
 import json
 import os
-import shutil
 
 import pyarrow.parquet as pq
 import pytest
