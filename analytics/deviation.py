@@ -29,10 +29,13 @@ class DeviationConfig:
     bin_mm: float = 1.0
     min_points_per_bin: int = 3
     chunk_frames: int = 256
+    engine: str = "numba"
 
     def __post_init__(self):
         if not self.bin_mm > 0:
             raise ConfigError(f"expected a positive bin width in mm, got {self.bin_mm}", field="deviation.bin_mm")
+        if self.engine not in ("numba", "numpy"):
+            raise ConfigError(f"expected 'numba' or 'numpy', got {self.engine!r}", field="deviation.engine")
         if self.min_points_per_bin < 1:
             raise ConfigError(f"expected at least 1, got {self.min_points_per_bin}",
                               field="deviation.min_points_per_bin")
@@ -125,10 +128,20 @@ def deviation_grid(frames: PaddedFrames, registration: RegistrationResult, profi
     """Median signed deviation per frame and contour bin of the registered points of every frame.
 
     ``frames`` (F frames, laser-plane mm) and ``registration`` (F poses). Frames without a pose are
-    left out. Processed in chunks of ``config.chunk_frames``."""
+    left out. ``config.engine`` picks the compiled kernel (parallel over frames) or the NumPy
+    reference (processed in chunks of ``config.chunk_frames``)."""
     if registration.n_frames != frames.n_frames:
         raise ValueError(f"registration has {registration.n_frames} frames, the points {frames.n_frames}")
     bins = ContourBins.for_profile(profile, config.bin_mm)
+    if config.engine == "numba":
+        from ._regkernels import grid_batch
+
+        med, cnt = grid_batch(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
+                              np.asarray(registration.roll_rad, float), np.ascontiguousarray(registration.t_mm),
+                              profile._table, profile.perimeter_mm, float(config.bin_mm), bins.n_bins)
+        fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
+        return DeviationGrid(fpos.astype(np.int64), b.astype(np.int64), med[fpos, b], cnt[fpos, b], bins,
+                             frames.n_frames)
     parts = []
     ok_rows = np.flatnonzero(registration.registered)
     for start in range(0, ok_rows.size, config.chunk_frames):

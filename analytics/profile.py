@@ -129,6 +129,8 @@ class BoreProfile:
         self.junctions_s_mm = np.array([s.s0_mm for s in self.segments])
         self._vertex_normals = self._pseudo_normals()
         self._table = self._segment_table()
+        #: per-profile memo of derived data (rail models, bounds) used by the registration
+        self.cache: dict = {}
         self.rails: dict[str, RailGeometry] = {r: self._rail(r) for r in RAIL_REGIONS}
         self.area_mm2 = self._area()
         self.centroid = self._centroid()
@@ -307,6 +309,8 @@ class BoreProfile:
             else:
                 row[0] = 1.0
                 row[3:9] = (*sg.centre, sg.radius_mm, sg.theta0_rad, np.sign(sg.sweep_rad), abs(sg.sweep_rad))
+                mid = sg.theta0_rad + 0.5 * sg.sweep_rad
+                row[17:20] = (np.cos(mid), np.sin(mid), np.cos(0.5 * abs(sg.sweep_rad)))
             row[9:13] = (*sg.start, *sg.end)
             row[13:15] = self._vertex_normals[i]
             row[15:17] = self._vertex_normals[(i + 1) % n]

@@ -11,20 +11,27 @@ A pose maps the laser-plane frame to the bore frame, ``p_bore = R(roll) @ p_plan
   ``eta = a xi^2 + b xi + c`` (eq. 19-20); its vertex ``(-b/2a, c - b^2/4a)`` is compared with the
   vertex of the same fit to the design arc, and the mean over the two rails is the offset (eq. 21).
   Two passes: the second re-centres the windows with the first pass's pose and narrows the band.
-* **Fine** (:func:`fine_register`): trimmed ICP (TrICP, eq. 22-28). Each iteration pairs every point
-  with its closest design-contour point, keeps the ``overlap`` fraction with the smallest residuals
-  (default 0.75: pairs beyond the third quartile are trimmed), evaluates the trimmed RMS
-  ``J = sqrt(sum_kept d_i^2 / N_kept)`` (eq. 25), stops when ``J_prev - J < tol_um`` (default 0.1 um, the
-  method's threshold), and otherwise applies the least-squares rigid motion of the kept pairs
-  (closed form in 2-D, eq. 26-28). ``method="icp"`` keeps every pair (plain ICP, for comparison).
+* **Fine** (:func:`fine_register`): trimmed ICP. Each iteration pairs every point with its closest
+  design-contour point (analytic, on lines and arcs), keeps the ``overlap`` fraction with the smallest
+  distances (default 0.75: pairs beyond the third quartile are trimmed, found by selection, not a
+  sort), evaluates the trimmed RMS ``J = sqrt(sum_kept d_i^2 / N_kept)`` (eq. 25), stops when
+  ``J_prev - J < tol_um`` (default 0.1 um, the method's threshold), and otherwise moves the frame:
 
-  The method's stopping rule alone (decrease of J below 0.1 um) stops point-to-point TrICP while the
-  pose is still several um away: the trimmed RMS is dominated by the point noise, so a step that
-  still moves the profile by 2-5 um changes J by less than 0.1 um (measured on simulated runs at
-  600 shots: pose error p99 11.6 um with the rule alone, 5.8 um with the step rule added). A frame
-  therefore stops when J decreased by less than ``tol_um`` **and** the last rigid step moved no point
-  of the design contour by more than ``step_tol_um`` (default 0.1 um); ``step_tol_um=inf`` gives the
-  method's rule exactly.
+  - ``method="p2l"`` (the default): one Gauss-Newton step on the point-to-line residuals
+    ``r_i = (R p_i + t - q_i) . n_i`` of the kept pairs (n_i the design normal);
+  - ``method="tricp"``: the method's point-to-point TrICP, the closed-form least-squares rigid motion
+    of the kept pairs (eq. 26-28);
+  - ``method="icp"``: plain point-to-point ICP, nothing trimmed (for comparison).
+
+  Stopping. Point-to-point ICP converges linearly: with 8-10 um point noise the decrease of J falls
+  below 0.1 um while the pose is still several um away (measured at 600 shots: pose error p99
+  11.6 um with the method's rule alone, 5.8 um when a frame also has to have stopped moving). So for
+  ``tricp`` and ``icp`` the default ``step_rule="auto"`` adds a second condition: the last step moved
+  no point of the design contour by more than ``step_tol_um`` (0.1 um). Gauss-Newton converges in
+  2-3 steps, and there the method's rule alone is both faster and more accurate: on a worn bore the
+  trimmed objective has a shallow slope towards the wear (the trimmed set shifts as the frame moves),
+  and iterating on creeps the pose along it (833-frame runs at 600 shots: p99 7.6 um with the method's
+  rule, 14.4 um with the step rule). ``step_rule="on"``/``"off"`` force either.
 
 Everything is batched over frames: padded (F, M, 2) arrays, no loop over points; frames are
 processed in chunks of ``chunk_frames`` so memory is bounded by a chunk, not by the run.
@@ -41,38 +48,65 @@ from .profile import RAIL_REGIONS, BoreProfile, RailGeometry
 from .tolerances import (MAX_CONDITION, MIN_CENTRE_SEPARATION_MM, MIN_FIT_POINTS,
                          MIN_PARABOLA_CURVATURE_PER_MM)
 
+#: Below this many frames the kernels run on the calling thread (waking the thread pool costs more).
+PARALLEL_MIN_FRAMES = 8
 STATUS_OK = "ok"
 STATUS_NOT_CONVERGED = "not_converged"
 
 
+METHODS = ("p2l", "tricp", "icp")
+COARSE_METHODS = {"none": 0, "ls-circle": 1, "ransac-circle": 2, "ransac-circle+ls-parabola": 3,
+                  "ransac-circle+ransac-parabola": 4, "ls": 5}
+
+
 @dataclass(frozen=True)
 class RegistrationConfig:
-    """Registration settings; defaults are the method's.
+    """Registration settings; defaults are the method's, except the fine-stage solver.
 
-    ``method``: ``"tricp"`` (trimmed ICP) or ``"icp"`` (no trimming). ``coarse``: ``"ls"`` (LS circle +
-    LS parabola) or ``"none"`` (start the fine stage from the identity pose).
+    ``method`` (fine stage, all trimmed at ``overlap`` except ``icp``):
+
+    * ``"p2l"`` (default): trimmed point-to-line ICP, Gauss-Newton on the residuals along the design
+      normal, ``r_i = (R p_i + t - q_i) . n_i``. Same trimming and stopping rule as TrICP; it converges
+      in 2-4 iterations instead of 20-30, at equal or better accuracy (``bore bench registration``).
+    * ``"tricp"``: the method's trimmed point-to-point ICP (eq. 22-28).
+    * ``"icp"``: plain point-to-point ICP, nothing trimmed (for comparison).
+
+    ``coarse``: ``"ls"`` (LS circle roll + LS parabola offset, the method's choice), ``"none"`` (start
+    from the identity pose), or the other rows of the method's Table 2: ``"ls-circle"`` (roll and
+    offset from LS circles), ``"ransac-circle"``, ``"ransac-circle+ls-parabola"``,
+    ``"ransac-circle+ransac-parabola"`` (compiled engine only; RANSAC draws from the ``rng`` passed to
+    :func:`register_frames`).
     """
 
-    method: str = "tricp"
+    method: str = "p2l"
     coarse: str = "ls"
     arc_window_mm: float = 20.0
     coarse_band_mm: float = 5.0
     refine_band_mm: float = 1.0
     overlap: float = 0.75
     tol_um: float = 0.1
+    step_rule: str = "auto"
     step_tol_um: float = 0.1
     max_iterations: int = 100
-    chunk_frames: int = 256
+    chunk_frames: int = 1024
     engine: str = "numba"
+    ransac_iterations: int = 100
+    ransac_threshold_mm: float = 0.05
 
     def __post_init__(self):
-        if self.method not in ("tricp", "icp"):
-            raise ConfigError(f"expected 'tricp' or 'icp', got {self.method!r}", field="registration.method")
-        if self.coarse not in ("ls", "none"):
-            raise ConfigError(f"expected 'ls' or 'none', got {self.coarse!r}", field="registration.coarse")
+        if self.method not in METHODS:
+            raise ConfigError(f"expected one of {', '.join(METHODS)}, got {self.method!r}", field="registration.method")
+        if self.coarse not in COARSE_METHODS:
+            raise ConfigError(f"expected one of {', '.join(COARSE_METHODS)}, got {self.coarse!r}",
+                              field="registration.coarse")
+        if self.step_rule not in ("auto", "on", "off"):
+            raise ConfigError(f"expected 'auto', 'on' or 'off', got {self.step_rule!r}", field="registration.step_rule")
+        if self.engine == "numpy" and self.coarse not in ("ls", "none"):
+            raise ConfigError("the numpy reference implements coarse 'ls' and 'none' only", field="registration.coarse")
         if not 0.1 <= self.overlap <= 1.0:
             raise ConfigError(f"expected 0.1 <= overlap <= 1, got {self.overlap}", field="registration.overlap")
-        for name in ("arc_window_mm", "coarse_band_mm", "refine_band_mm", "tol_um", "step_tol_um"):
+        for name in ("arc_window_mm", "coarse_band_mm", "refine_band_mm", "tol_um", "step_tol_um",
+                     "ransac_threshold_mm"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"expected a positive value, got {getattr(self, name)}",
                                   field=f"registration.{name}")
@@ -81,8 +115,16 @@ class RegistrationConfig:
         if self.max_iterations < 1 or self.chunk_frames < 1:
             raise ConfigError("expected max_iterations >= 1 and chunk_frames >= 1", field="registration")
 
+    @property
+    def effective_step_tol_um(self) -> float:
+        """The step rule's threshold in force (inf when the rule is off)."""
+        on = self.step_rule == "on" or (self.step_rule == "auto" and self.method != "p2l")
+        return self.step_tol_um if on else float("inf")
+
     def as_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        d["step_rule_effective"] = "on" if np.isfinite(self.effective_step_tol_um) else "off"
+        return d
 
 
 @dataclass(frozen=True)
@@ -209,6 +251,14 @@ class _RailModel:
 
 
 def _rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[_RailModel, ...]:
+    """The rails' windows and design vertices (cached on the profile per window setting)."""
+    key = ("rail_models", cfg.arc_window_mm)
+    if key not in profile.cache:
+        profile.cache[key] = _build_rail_models(profile, cfg)
+    return profile.cache[key]
+
+
+def _build_rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[_RailModel, ...]:
     models = []
     for name in RAIL_REGIONS:
         rail = profile.rails[name]
@@ -275,11 +325,40 @@ def _coarse_pass(frames: PaddedFrames, models, roll0, t0, band_mm):
     return roll, t, ok, status
 
 
+def _rail_table(models) -> np.ndarray:
+    """The rails as the compiled kernels' table (layout in :mod:`analytics._regkernels`)."""
+    rows = []
+    for m in models:
+        r = m.rail
+        rows.append([*r.centre, r.radius_mm, *r.apex, *r.tangent, *r.normal, m.window_mm, *m.design_vertex])
+    return np.array(rows, dtype=float)
+
+
 def coarse_register(frames: PaddedFrames, profile: BoreProfile,
-                    config: RegistrationConfig = RegistrationConfig()) -> CoarseResult:
-    """Coarse pose of every frame from LS circle (roll, eq. 16-18) and LS parabola (offset, eq. 19-21)
-    fits of the two rails. Frames whose fits are degenerate keep the identity pose, ``ok`` False."""
+                    config: RegistrationConfig = RegistrationConfig(),
+                    rng: np.random.Generator | None = None) -> CoarseResult:
+    """Coarse pose of every frame from circle (roll, eq. 16-18) and parabola (offset, eq. 19-21) fits
+    of the two rails (``config.coarse`` picks LS or RANSAC fits). Frames whose fits are degenerate keep
+    the identity pose, ``ok`` False. ``rng`` seeds RANSAC (default: a fixed seed, so runs repeat)."""
     models = _rail_models(profile, config)
+    if config.engine == "numba":
+        from ._regkernels import coarse_batch, coarse_batch_serial
+
+        seed = int(rng.integers(1, 2**31 - 2)) if rng is not None else 12345
+        if ("rail_table", config.arc_window_mm) not in profile.cache:
+            profile.cache[("rail_table", config.arc_window_mm)] = _rail_table(models)
+        kernel = coarse_batch if frames.n_frames >= PARALLEL_MIN_FRAMES else coarse_batch_serial
+        roll, t, ok = kernel(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
+                                   profile.cache[("rail_table", config.arc_window_mm)], COARSE_METHODS[config.coarse], float(config.coarse_band_mm),
+                                   float(config.refine_band_mm), seed, int(config.ransac_iterations),
+                                   float(config.ransac_threshold_mm))
+        status = np.where(ok, "ok", "coarse fits degenerate").astype(object)
+        return CoarseResult(roll, t[:, 0], t[:, 1], ok, status)
+    return coarse_register_reference(frames, models, config)
+
+
+def coarse_register_reference(frames: PaddedFrames, models, config: RegistrationConfig) -> CoarseResult:
+    """NumPy reference of the LS coarse registration (two passes)."""
     f = frames.n_frames
     roll, t = np.zeros(f), np.zeros((f, 2))
     roll1, t1, ok1, status = _coarse_pass(frames, models, roll, t, config.coarse_band_mm)
@@ -311,9 +390,26 @@ def _rigid_2d(p: np.ndarray, q: np.ndarray, w: np.ndarray):
     return theta, t
 
 
+def _gauss_newton_p2l(p: np.ndarray, q: np.ndarray, n: np.ndarray, w: np.ndarray):
+    """One Gauss-Newton step of point-to-line ICP per frame.
+
+    Minimises sum w ((R(theta) p + t - q) . n)^2 linearised at theta = 0, t = 0: the residual
+    r = (p - q) . n has the Jacobian [p_x n_y - p_y n_x, n_x, n_y] in (theta, t_x, t_y).
+    p, q, n (F, M, 2), w (F, M). Returns theta (F,), t (F, 2)."""
+    jac = np.stack([p[..., 0] * n[..., 1] - p[..., 1] * n[..., 0], n[..., 0], n[..., 1]], axis=-1)
+    r = np.sum((p - q) * n, axis=-1)
+    jw = jac * w[..., None]
+    h = np.einsum("fmi,fmj->fij", jw, jac)
+    g = np.einsum("fmi,fm->fi", jw, r)
+    step = np.linalg.solve(h, -g[..., None])[..., 0]
+    return step[:, 0], step[:, 1:]
+
+
 def _r_max(profile: BoreProfile) -> float:
-    """Bound on |p| over the design contour, for the step size of a rigid motion."""
-    return float(np.abs(profile.sample(1.0)[0]).max() * np.sqrt(2))
+    """Bound on |p| over the design contour, for the step size of a rigid motion (cached)."""
+    if "r_max" not in profile.cache:
+        profile.cache["r_max"] = float(np.abs(profile.sample(1.0)[0]).max() * np.sqrt(2))
+    return profile.cache["r_max"]
 
 
 def fine_register(frames: PaddedFrames, profile: BoreProfile, roll0: np.ndarray, t0: np.ndarray,
@@ -325,13 +421,15 @@ def fine_register(frames: PaddedFrames, profile: BoreProfile, roll0: np.ndarray,
     """
     if config.engine == "numpy":
         return fine_register_reference(frames, profile, roll0, t0, config)
-    from ._kernels import tricp_frames
+    from ._regkernels import FINE_P2L, FINE_P2P, fine_batch, fine_batch_serial
 
-    overlap = config.overlap if config.method == "tricp" else 1.0
-    roll, t, rms, iters, conv = tricp_frames(
+    overlap = 1.0 if config.method == "icp" else config.overlap
+    mode = FINE_P2L if config.method == "p2l" else FINE_P2P
+    kernel = fine_batch if frames.n_frames >= PARALLEL_MIN_FRAMES else fine_batch_serial
+    roll, t, rms, iters, conv = kernel(
         np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64), np.asarray(roll0, float),
-        np.ascontiguousarray(t0, dtype=float).reshape(-1, 2), profile._table, float(overlap),
-        float(config.tol_um), float(config.step_tol_um), int(config.max_iterations), _r_max(profile))
+        np.ascontiguousarray(t0, dtype=float).reshape(-1, 2), profile._table, mode, float(overlap),
+        float(config.tol_um), float(config.effective_step_tol_um), int(config.max_iterations), _r_max(profile))
     return roll, t, rms, iters, conv
 
 
@@ -347,7 +445,7 @@ def fine_register_reference(frames: PaddedFrames, profile: BoreProfile, roll0: n
     j_prev = np.full(f, np.inf)
     last_step_um = np.full(f, np.inf)
     r_max = _r_max(profile)
-    overlap = config.overlap if config.method == "tricp" else 1.0
+    overlap = 1.0 if config.method == "icp" else config.overlap
     active = np.flatnonzero(frames.counts >= 3)
     for _ in range(config.max_iterations + 1):
         if active.size == 0:
@@ -355,7 +453,9 @@ def fine_register_reference(frames: PaddedFrames, profile: BoreProfile, roll0: n
         sub = frames.subset(active)
         cur = apply_pose(sub.xy, roll[active], t[active])
         q = np.zeros_like(cur)
-        q[sub.mask] = profile.closest(cur[sub.mask]).point
+        nrm = np.zeros_like(cur)
+        cl = profile.closest(cur[sub.mask])
+        q[sub.mask], nrm[sub.mask] = cl.point, cl.normal
         d2 = np.where(sub.mask, np.sum((cur - q) ** 2, axis=-1), np.inf)
         k = np.maximum(np.floor(overlap * sub.counts).astype(np.int64), 3)
         k = np.minimum(k, sub.counts)
@@ -366,7 +466,7 @@ def fine_register_reference(frames: PaddedFrames, profile: BoreProfile, roll0: n
             keep = sub.mask
         kw = keep.astype(float)
         j = np.sqrt(np.where(keep, d2, 0.0).sum(1) / kw.sum(1)) * 1000.0
-        done = ((j_prev[active] - j) < config.tol_um) & (last_step_um[active] <= config.step_tol_um)
+        done = ((j_prev[active] - j) < config.tol_um) & (last_step_um[active] <= config.effective_step_tol_um)
         rms[active] = j
         converged[active[done]] = True
         if iters[active].max(initial=0) >= config.max_iterations:
@@ -374,7 +474,10 @@ def fine_register_reference(frames: PaddedFrames, profile: BoreProfile, roll0: n
         go = ~done
         if not go.any():
             break
-        theta, dt = _rigid_2d(cur[go], q[go], kw[go])
+        if config.method == "p2l":
+            theta, dt = _gauss_newton_p2l(cur[go], q[go], nrm[go], kw[go])
+        else:
+            theta, dt = _rigid_2d(cur[go], q[go], kw[go])
         ids = active[go]
         c, s = np.cos(theta), np.sin(theta)
         tx, ty = t[ids, 0], t[ids, 1]
@@ -388,8 +491,11 @@ def fine_register_reference(frames: PaddedFrames, profile: BoreProfile, roll0: n
 
 
 def register_frames(frames: PaddedFrames, profile: BoreProfile,
-                    config: RegistrationConfig = RegistrationConfig()) -> RegistrationResult:
-    """Coarse then fine registration of every frame, in chunks of ``config.chunk_frames``."""
+                    config: RegistrationConfig = RegistrationConfig(),
+                    rng: np.random.Generator | None = None) -> RegistrationResult:
+    """Coarse then fine registration of every frame, in chunks of ``config.chunk_frames``.
+
+    ``rng`` is used only by the RANSAC coarse variants."""
     f = frames.n_frames
     out = {k: np.full(f, np.nan) for k in ("roll", "tx", "ty", "rms", "croll", "ctx", "cty")}
     iters = np.zeros(f, dtype=np.int64)
@@ -399,8 +505,8 @@ def register_frames(frames: PaddedFrames, profile: BoreProfile,
     for start in range(0, f, config.chunk_frames):
         rows = np.arange(start, min(f, start + config.chunk_frames))
         sub = frames.subset(rows)
-        if config.coarse == "ls":
-            co = coarse_register(sub, profile, config)
+        if config.coarse != "none":
+            co = coarse_register(sub, profile, config, rng)
             roll0, t0 = co.roll_rad, np.stack([co.tx_mm, co.ty_mm], axis=1)
             coarse_ok[rows] = co.ok
         else:
@@ -435,3 +541,54 @@ def register_frame(xy: np.ndarray, profile: BoreProfile,
     if not res.registered[0]:
         raise DegenerateFitError(f"frame cannot be registered: {res.status[0]}")
     return res
+
+
+@dataclass(frozen=True)
+class FramePose:
+    """The registration of one frame, as :func:`register_stream` yields it."""
+
+    key: object
+    roll_rad: float
+    tx_mm: float
+    ty_mm: float
+    rms_um: float
+    iterations: int
+    converged: bool
+    status: str
+
+
+def register_stream(frames, profile: BoreProfile, config: RegistrationConfig = RegistrationConfig(),
+                    chunk_frames: int = 32):
+    """Live registration: register frames as they arrive.
+
+    ``frames`` is any iterable of ``(key, xy)`` with ``xy`` (M, 2) laser-plane mm (the key is passed
+    through: a frame number, a timestamp). Frames are batched ``chunk_frames`` at a time (the last,
+    partial chunk when the iterable ends), so memory is bounded by a chunk, not by the run, and one
+    :class:`FramePose` is yielded per frame, in order, as soon as its chunk is registered. A
+    trolley capturing at 6 frames/s and ``chunk_frames=1`` gets each pose back within one kernel call.
+    """
+    if chunk_frames < 1:
+        raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}")
+    keys: list = []
+    pts: list[np.ndarray] = []
+
+    def flush():
+        counts = np.array([p.shape[0] for p in pts])
+        idx = np.repeat(np.arange(len(pts)), counts)
+        res = register_points(idx, np.concatenate(pts) if pts else np.zeros((0, 2)), len(pts), profile, config)
+        for i, key in enumerate(keys):
+            yield FramePose(key, float(res.roll_rad[i]), float(res.tx_mm[i]), float(res.ty_mm[i]),
+                            float(res.rms_um[i]), int(res.iterations[i]), bool(res.converged[i]), str(res.status[i]))
+        keys.clear()
+        pts.clear()
+
+    for key, xy in frames:
+        p = np.asarray(xy, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 2:
+            raise ValueError(f"frame {key!r}: xy must have shape (M, 2), got {p.shape}")
+        keys.append(key)
+        pts.append(p[np.isfinite(p).all(axis=1)])
+        if len(keys) >= chunk_frames:
+            yield from flush()
+    if keys:
+        yield from flush()

@@ -311,6 +311,58 @@ def bench_accuracy(
                           "limit": list(LIMITS.values())}))
 
 
+def _rows_table(rows: list[dict]):
+    import pyarrow as pa
+
+    return pa.table({k: [r.get(k) for r in rows] for k in rows[0]})
+
+
+@bench_app.command("registration")
+def bench_registration(
+    run_dir: Optional[Path] = typer.Argument(None, help="A bore-run/1 run to register (default: simulate one)."),
+    frames: int = typer.Option(833, min=10, help="Frames of the simulated run."),
+    points: int = typer.Option(2000, min=100, help="Points per frame of the simulated run."),
+    shots: int = typer.Option(300, min=0, help="Shot count of the simulated run (its wear)."),
+    seed: int = typer.Option(0, help="Seed of the simulated run."),
+    repeats: int = typer.Option(3, min=1, help="Timed repeats (the best is reported)."),
+    open3d: bool = typer.Option(True, "--open3d/--no-open3d", help="Run the Open3D ICP peer (about 20 s)."),
+):
+    """The method's comparison (its Table 2): each coarse method followed by TrICP, then plain ICP,
+    the point-to-line variant (the default) and Open3D's ICP on the same frames; pose errors against
+    the simulated truth. Then live registration throughput."""
+    from pipelines.bench import bench_run, live_table, registration_table
+
+    br = bench_run(run_dir, frames, points, shots, seed)
+    typer.echo(f"run: {br.label}; {br.frames.n_frames} frames, {int(br.frames.counts.sum())} points")
+    rows = registration_table(br, repeats=repeats, with_open3d=open3d)
+    print_table(_rows_table(rows))
+    live = live_table(br)
+    typer.echo("Live registration (frames pushed one at a time, registered per chunk):")
+    print_table(_rows_table(live))
+    default = next(r for r in rows if r["fine"] == "p2l")
+    peer = next((r for r in rows if r["fine"].startswith("open3d")), None)
+    summary = [{"figure": "default registration total_s (LS coarse + p2l)", "value": default["total_s"], "target": "<= 0.25"},
+               {"figure": "default pose_p99_um", "value": default["pose_p99_um"], "target": "<= 10"},
+               {"figure": "live frames_per_s (chunk 1)", "value": live[0]["frames_per_s"], "target": ">= 600"}]
+    if peer:
+        summary.insert(1, {"figure": "speed-up over the Open3D peer (fine stage, x)",
+                           "value": peer["fine_s"] / default["fine_s"], "target": ">= 50"})
+    print_table(_rows_table(summary))
+
+
+@bench_app.command("ingest")
+def bench_ingest(
+    sizes: str = typer.Option("833,5000", help="Run sizes in frames, comma-separated."),
+    points: int = typer.Option(2000, min=100, help="Points per frame."),
+):
+    """Whole-run ingest (read, register, grid, straightness, write) of simulated runs, each in a fresh
+    `bore ingest` process: wall time (start-up included) and peak memory."""
+    from pipelines.bench import ingest_table
+
+    rows = ingest_table(_ints(sizes, "--sizes"), points)
+    print_table(_rows_table(rows))
+
+
 def main() -> None:
     """Entry point: BoreErrors and unexpected errors end as one line on stderr, never a traceback
     (set BORE_DEBUG=1 to see it)."""

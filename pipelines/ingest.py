@@ -57,7 +57,9 @@ def ingest_run(path: str | Path, store: Store, config: PipelineConfig = Pipeline
     store is only touched once everything has been computed."""
     t0 = time.perf_counter()
     run = read_run(path, min_points_per_frame=config.min_points_per_frame)
+    t_read = time.perf_counter() - t0
     results = process_run(run, config)
+    results.timings_s["read_s"] = t_read
     where = store_results(store, results, Path(path).absolute())
     import numpy as np
 

@@ -33,8 +33,9 @@ class PipelineConfig:
 
     @classmethod
     def from_dict(cls, doc: dict) -> "PipelineConfig":
+        reg = {k: v for k, v in doc.get("registration", {}).items() if k != "step_rule_effective"}
         try:
-            return cls(RegistrationConfig(**doc.get("registration", {})),
+            return cls(RegistrationConfig(**reg),
                        DeviationConfig(**doc.get("deviation", {})),
                        int(doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME)))
         except TypeError as exc:

@@ -92,12 +92,14 @@ def test_plain_icp_is_pulled_by_outliers_but_tricp_is_not(sim600, profile):
 
 
 def test_method_stopping_rule_alone_is_available(sim600, profile):
-    """step_tol_um=inf is the method's rule (decrease of J below 0.1 um) on its own: fewer iterations."""
+    """step_rule="off" is the method's rule (decrease of J below 0.1 um) on its own: fewer iterations."""
     frames = padded(sim600).subset(np.arange(0, 300, 10))
-    strict = register_frames(frames, profile)
-    method = register_frames(frames, profile, RegistrationConfig(step_tol_um=float("inf")))
+    strict = register_frames(frames, profile, RegistrationConfig(method="tricp"))
+    method = register_frames(frames, profile, RegistrationConfig(method="tricp", step_rule="off"))
     assert method.iterations.mean() < strict.iterations.mean()
     assert method.converged.all()
+    assert RegistrationConfig().effective_step_tol_um == float("inf")       # p2l: the method's rule
+    assert RegistrationConfig(method="tricp").effective_step_tol_um == 0.1  # point-to-point: step rule on
 
 
 def test_degenerate_frame_fails_with_a_reason(profile):
