@@ -29,12 +29,14 @@ LS_CIRCLE_LS_PARABOLA = 5
 FINE_P2P = 0
 FINE_P2L = 1
 
+#: fast-math flags that keep inf/NaN semantics (the stopping rule compares with inf)
+FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 MIN_FIT_POINTS = 8
 MIN_CURVATURE = 1e-5  # 1/mm, tolerances.MIN_PARABOLA_CURVATURE_PER_MM
 MIN_CENTRE_SEPARATION = 1.0  # mm, tolerances.MIN_CENTRE_SEPARATION_MM
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always", fastmath=FASTMATH)
 def _closest_fast(px, py, table):
     """Closest contour point without trigonometry: (qx, qy, nx, ny, d2).
 
@@ -407,7 +409,7 @@ def coarse_batch_serial(xy, counts, rails, mode, band1, band2, seed, iters, thr)
     return roll, t, ok
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, fastmath=FASTMATH)
 def _fine_frame(px, py, n, table, a, tx, ty, mode, overlap, tol_um, step_tol_um, max_iter, r_max):
     cx = np.empty(n)
     cy = np.empty(n)

@@ -34,22 +34,32 @@ def pad_frames(frame_index: np.ndarray, xy: np.ndarray, n_frames: int) -> Padded
     ``frame_index`` (N,) int in [0, n_frames) gives each point's frame position (not its frame
     number); ``xy`` (N, 2) mm. Points keep their order within a frame.
     """
-    idx = np.asarray(frame_index, dtype=np.int64)
     pts = np.asarray(xy, dtype=float)
-    if pts.ndim != 2 or pts.shape[1] != 2 or idx.shape != (pts.shape[0],):
-        raise ValueError(f"expected frame_index (N,) and xy (N, 2), got {idx.shape} and {pts.shape}")
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"expected xy (N, 2), got {pts.shape}")
+    return pad_frames_xy(frame_index, pts[:, 0], pts[:, 1], n_frames)
+
+
+def pad_frames_xy(frame_index: np.ndarray, x: np.ndarray, y: np.ndarray, n_frames: int) -> PaddedFrames:
+    """:func:`pad_frames` from separate coordinate columns (N,) of any float type; points already
+    grouped by frame (the usual order of a run's points) are scattered without a sort."""
+    idx = np.asarray(frame_index)
+    if idx.ndim != 1 or np.shape(x) != idx.shape or np.shape(y) != idx.shape:
+        raise ValueError(f"expected frame_index, x and y of shape (N,), got {idx.shape}, {np.shape(x)}, {np.shape(y)}")
     if idx.size and (idx.min() < 0 or idx.max() >= n_frames):
         raise ValueError(f"frame_index must lie in [0, {n_frames}), got [{idx.min()}, {idx.max()}]")
-    order = np.argsort(idx, kind="stable")
-    idx_s = idx[order]
-    counts = np.bincount(idx_s, minlength=n_frames)
+    if idx.size > 1 and not (idx[1:] >= idx[:-1]).all():
+        order = np.argsort(idx, kind="stable")
+        idx, x, y = idx[order], np.asarray(x)[order], np.asarray(y)[order]
+    counts = np.bincount(idx, minlength=n_frames)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    pos = np.arange(idx_s.size) - starts[idx_s]
+    pos = np.arange(idx.size) - starts[idx]
     m = int(counts.max()) if counts.size else 0
     out = np.zeros((n_frames, m, 2))
     mask = np.zeros((n_frames, m), dtype=bool)
-    out[idx_s, pos] = pts[order]
-    mask[idx_s, pos] = True
+    out[idx, pos, 0] = x
+    out[idx, pos, 1] = y
+    mask[idx, pos] = True
     return PaddedFrames(out, mask, counts)
 
 

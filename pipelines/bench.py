@@ -236,7 +236,6 @@ def ingest_table(sizes=(833, 5000), points: int = 2000, workdir=None):
     """Wall time and peak memory of ``bore ingest`` (a fresh process each, start-up included) of
     simulated runs of each size."""
     import json
-    import os
     import shutil
     import subprocess
     import sys
@@ -261,14 +260,18 @@ def ingest_table(sizes=(833, 5000), points: int = 2000, workdir=None):
                    "--store", str(store)]
             # one untimed ingest so the numba cache is warm, as it is after installation
             subprocess.run(cmd, check=True, capture_output=True)
-            t0 = time.perf_counter()
-            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-            _, status, usage = os.wait4(proc.pid, 0)
-            wall = time.perf_counter() - t0
-            if status != 0:
-                raise RuntimeError(f"bore ingest failed: {proc.stderr.read().decode()}")
+            # Linux carries a process's peak RSS across fork+exec, so a child forked from this (large)
+            # process would report this process's peak: start it from a small launcher instead, which
+            # reports its child's peak RSS and wall time.
+            launcher_code = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
+                             "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL); "
+                             "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
+            out = subprocess.run([sys.executable, "-c", launcher_code, *cmd], capture_output=True, text=True, check=True)
+            wall, maxrss_kb, code = out.stdout.split()
+            if code != "0":
+                raise RuntimeError(f"bore ingest of {run_dir} failed with exit code {code}")
             cfg = json.loads(next(store.glob("runs/*/*/*/config.json")).read_text())
-            rows.append({"frames": n, "points": n_points, "wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024,
+            rows.append({"frames": n, "points": n_points, "wall_s": float(wall), "peak_rss_mb": int(maxrss_kb) / 1024,
                          **{k: v for k, v in cfg["timings_s"].items()}})
     finally:
         if workdir is None:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from analytics.errors import BoreError, ProfileError, RunFormatError
-from analytics.frames import PaddedFrames, pad_frames
+from analytics.frames import PaddedFrames, pad_frames_xy
 from analytics.profile import BoreProfile
 
 RUN_FORMAT = "bore-run/1"
@@ -213,7 +213,11 @@ def _read_table(path: Path, required: dict, optional: dict) -> dict[str, np.ndar
             raise RunFormatError(f"{col.null_count} null values; every row needs a frame number",
                                  file=file, field=name)
         arr = col.to_numpy(zero_copy_only=False)
-        cols[name] = arr.astype(np.int64) if kind == "int" else np.asarray(arr, dtype=np.float64)
+        if kind == "int":
+            cols[name] = arr if arr.dtype in (np.int32, np.int64) else arr.astype(np.int64)
+        else:  # float32 points stay float32 until they are padded (memory of 5,000-frame runs)
+            cols[name] = arr if arr.dtype in (np.float32, np.float64) else arr.astype(np.float64)
+    del table
     return cols
 
 
@@ -267,17 +271,20 @@ def read_run(path: str | os.PathLike, min_points_per_frame: int = MIN_POINTS_PER
 
     pfile = run_dir / "points.parquet"
     pt = _read_table(pfile, POINTS_COLUMNS, {})
-    pframe = pt["frame"]
-    pos = np.searchsorted(frame, pframe)
-    pos_c = np.minimum(pos, frame.size - 1)
-    unknown = frame[pos_c] != pframe
+    pframe = pt.pop("frame")
+    if frame[-1] == frame.size - 1:  # frames are 0..N-1, as the contract says: the number is the position
+        pos = pframe
+        unknown = (pframe < 0) | (pframe >= frame.size)
+    else:
+        pos = np.minimum(np.searchsorted(frame, pframe), frame.size - 1)
+        unknown = frame[pos] != pframe
     if unknown.any():
         bad = np.unique(pframe[unknown])
         raise RunFormatError(f"points of {bad.size} frame(s) that frames.parquet lacks: {_examples(bad)}",
                              file=str(pfile), field="frame")
-    xy = np.stack([pt["x_mm"], pt["y_mm"]], axis=1)
-    finite = np.isfinite(xy).all(axis=1)
-    per_frame = np.bincount(pos_c[finite], minlength=frame.size)
+    x, y = pt.pop("x_mm"), pt.pop("y_mm")
+    finite = np.isfinite(x) & np.isfinite(y)
+    per_frame = np.bincount(pos[finite], minlength=frame.size)
 
     skipped = []
     bad_range = ~np.isfinite(range_mm)
@@ -294,11 +301,16 @@ def read_run(path: str | os.PathLike, min_points_per_frame: int = MIN_POINTS_PER
     if not keep.any():
         raise RunFormatError(f"no usable frame: all {frame.size} frames were skipped "
                              f"(first: frame {skipped[0].frame}, {skipped[0].reason})", file=str(pfile))
-    new_pos = np.cumsum(keep) - 1
-    sel = finite & keep[pos_c]
-    points = pad_frames(new_pos[pos_c[sel]], xy[sel], int(keep.sum()))
+    sel = finite & keep[pos]
+    n_sel = int(sel.sum())
+    if n_sel == sel.size and keep.all():
+        points = pad_frames_xy(pos, x, y, frame.size)
+    else:
+        new_pos = (np.cumsum(keep) - 1)[pos[sel]]
+        points = pad_frames_xy(new_pos, x[sel], y[sel], int(keep.sum()))
+    del pframe, pos, x, y, finite, sel
     return Run(run_dir, meta, profile, frame[keep], range_mm[keep], spot[keep], t_s[keep], points,
-               tuple(skipped), int(frame.size), int(sel.sum()))
+               tuple(skipped), int(frame.size), n_sel)
 
 
 # ---------------------------------------------------------------------------- writing
