@@ -33,7 +33,7 @@ class AccuracyRow:
     fb_max_um: float
     side_rms_um: float
     arch_rms_um: float
-    tricp_fb_offset_max_um: float
+    tricp_fb_offset_max_um: float  # worst of TrICP and the default (trimmed point-to-line) on foreign-body frames
     icp_fb_offset_min_um: float
     mean_iterations: float
     register_s: float
@@ -73,11 +73,14 @@ def accuracy_row(seed: int, shots: int, n_frames: int, scan: ScanConfig | None =
     hit = np.flatnonzero(np.abs(tr.z_mm - fb.z_mm) <= 0.5 * fb.length_z_mm - 1.0)
     icp = register_frames(frames.subset(hit), profile, RegistrationConfig(method="icp"))
     off_icp = 1000 * np.hypot(icp.tx_mm - tr.tx_mm[hit], icp.ty_mm - tr.ty_mm[hit])
+    tricp = register_frames(frames.subset(hit), profile, RegistrationConfig(method="tricp"))
+    off_tricp = 1000 * np.hypot(tricp.tx_mm - tr.tx_mm[hit], tricp.ty_mm - tr.ty_mm[hit])
     return AccuracyRow(
         seed, shots, scan.n_frames, float(np.percentile(off + 40 * roll, 99)), float(np.percentile(roll, 99)),
         float(np.percentile(np.abs(dense - truth)[use], 99)), float(dense[inside].min()), float(dense[inside].max()),
         float(np.sqrt(np.mean((st.side_um - tr.side_um) ** 2))), float(np.sqrt(np.mean((st.arch_um - tr.arch_um) ** 2))),
-        float(off[hit].max()), float(off_icp.min()), float(reg.iterations.mean()), t1 - t0, t2 - t1)
+        float(max(off[hit].max(), off_tricp.max())), float(off_icp.min()), float(reg.iterations.mean()),
+        t1 - t0, t2 - t1)
 
 
 LIMITS = {"pose_p99_um": "<= 10", "roll_p99_mrad": "<= 0.25", "grid_p99_um": "<= 20",
