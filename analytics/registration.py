@@ -49,7 +49,7 @@ from .tolerances import (MAX_CONDITION, MIN_CENTRE_SEPARATION_MM, MIN_FIT_POINTS
                          MIN_PARABOLA_CURVATURE_PER_MM)
 
 #: Below this many frames the kernels run on the calling thread (waking the thread pool costs more).
-PARALLEL_MIN_FRAMES = 8
+PARALLEL_MIN_FRAMES = 64
 STATUS_OK = "ok"
 STATUS_NOT_CONVERGED = "not_converged"
 
