@@ -16,7 +16,12 @@ REF_TOL_UM = 0.1  # kernels vs references
 
 @pytest.fixture(scope="module")
 def frames(sim600):
-    return padded(sim600).subset(np.arange(0, 300, 7))
+    """100 frames: above PARALLEL_MIN_FRAMES, so the parallel kernels run."""
+    from analytics.registration import PARALLEL_MIN_FRAMES
+
+    sel = np.arange(0, 300, 3)
+    assert sel.size >= PARALLEL_MIN_FRAMES
+    return padded(sim600).subset(sel)
 
 
 def test_coarse_kernel_matches_reference(frames, profile):
@@ -53,7 +58,7 @@ def test_grid_kernel_matches_reference(frames, profile):
 @pytest.mark.parametrize("coarse", [c for c in COARSE_METHODS if c != "none"])
 def test_table2_coarse_variants_start_close(frames, sim600, profile, coarse):
     co = coarse_register(frames, profile, RegistrationConfig(coarse=coarse), np.random.default_rng(3))
-    truth = sim600.truth.subset(np.arange(0, 300, 7))
+    truth = sim600.truth.subset(np.arange(0, 300, 3))
     roll_err = 1000 * np.abs(co.roll_rad - truth.roll_rad)
     off_err = 1000 * np.hypot(co.tx_mm - truth.tx_mm, co.ty_mm - truth.ty_mm)
     assert co.ok.all()
