@@ -52,13 +52,20 @@ def store_results(store: Store, results: RunResults, source: Path) -> Path:
     return store.write_run(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, tables, files)
 
 
-def ingest_run(path: str | Path, store: Store, config: PipelineConfig = PipelineConfig()) -> IngestReport:
+def ingest_run(path: str | Path, store: Store, config: PipelineConfig = PipelineConfig(),
+               refresh: bool = True, limits=None) -> IngestReport:
     """Read, validate, process and store one run. Raises BoreError subclasses on bad input; the
-    store is only touched once everything has been computed."""
+    store is only touched once everything has been computed. With ``refresh`` the launcher's fleet
+    datasets (trends, alerts, findings, wear-rate map; pipelines/fleet.py) are recomputed after;
+    callers ingesting a batch pass False and call ``refresh_launcher`` once per launcher."""
     t0 = time.perf_counter()
     run = read_run(path, min_points_per_frame=config.min_points_per_frame)
     results = process_run(run, config)
     where = store_results(store, results, Path(path).absolute())
+    if refresh:
+        from .fleet import refresh_launcher
+
+        refresh_launcher(store, run.meta.launcher_id, limits)
     import numpy as np
 
     rms = float(np.nanmedian(results.registration.rms_um)) if results.registration.registered.any() else float("nan")

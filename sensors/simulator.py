@@ -80,6 +80,10 @@ class LauncherModel:
     bow_side_mm: float = 0.35
     bow_arch_mm: float = -0.25
     bow_growth_per_kshot: float = 0.05  # relative growth of the bow per 1000 shots
+    #: Shot counts at which the bore was maintained (rails re-profiled, deposits and pits removed):
+    #: the surface deviation restarts from the design profile there and wears again from zero; pits
+    #: born before the maintenance are gone. The centre line (bow) is not affected.
+    maintenance_shots: tuple[int, ...] = ()
 
     @classmethod
     def build(cls, launcher_id: str, profile: BoreProfile, seed: int = 0, n_pits: int = 6,
@@ -133,6 +137,9 @@ class LauncherModel:
         """
         s, z = np.broadcast_arrays(np.mod(np.asarray(s_mm, float), self.profile.perimeter_mm),
                                    np.asarray(z_mm, float))
+        reset = max((m for m in self.maintenance_shots if m <= shots), default=0)
+        pit_shots = shots
+        shots = shots - reset
         dev = np.zeros(s.shape)
         rail, u = self._rail_coordinate(s)
         on_rail = rail >= 0
@@ -148,7 +155,9 @@ class LauncherModel:
             dev -= np.where(on_rail, 0.0, 1e-3 * self.deposit_um_per_shot * shots * bump * along)
         per = self.profile.perimeter_mm
         for pit in self.pits + tuple(extra_pits):
-            depth = pit.depth_at(shots)
+            if reset and pit.born_shot < reset:
+                continue
+            depth = pit.depth_at(pit_shots)
             if depth <= 0:
                 continue
             ds = np.mod(s - pit.s_mm + 0.5 * per, per) - 0.5 * per

@@ -33,26 +33,12 @@ import pyarrow.parquet as pq
 from analytics.errors import StoreError
 from sensors.runformat import atomic_write_bytes, path_component
 
+from .fleet import FLEET_SCHEMAS, fleet_view_sql, replace_launcher_rows
 from .tables import DATASETS, SCHEMAS
 
-VIEW_SQL = {
-    "wear_trends": """
-        SELECT launcher_id, region, metric,
-               regr_slope(value, shot_count) AS rate_um_per_shot,
-               regr_intercept(value, shot_count) AS intercept_um,
-               count(DISTINCT run_id) AS n_runs,
-               min(shot_count) AS first_shot_count, max(shot_count) AS last_shot_count
-        FROM (UNPIVOT region_summary ON mean_um, p01_um, p99_um, min_um, max_um
-              INTO NAME metric VALUE value)
-        GROUP BY launcher_id, region, metric
-    """,
-    "alerts": """
-        SELECT NULL::VARCHAR AS launcher_id, NULL::VARCHAR AS run_id, NULL::VARCHAR AS region,
-               NULL::VARCHAR AS metric, NULL::VARCHAR AS level, NULL::DOUBLE AS value,
-               NULL::DOUBLE AS threshold, NULL::VARCHAR AS message
-        WHERE false
-    """,
-}
+#: Views computed in SQL over the per-run datasets. ``wear_trends`` and ``alerts`` are fleet
+#: datasets (storage/fleet.py), filled by pipelines/fleet.py after each ingest.
+VIEW_SQL: dict[str, str] = {}
 
 
 def default_store() -> Path:
@@ -72,7 +58,8 @@ class Store:
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"cannot create the store: {exc.strerror}", file=str(self.root)) from None
-        for name, schema in SCHEMAS.items():
+        all_schemas = {**SCHEMAS, **{f"fleet_{k}": v for k, v in FLEET_SCHEMAS.items()}}
+        for name, schema in all_schemas.items():
             path = self.root / "_schema" / f"{name}.parquet"
             if not path.exists() or pq.read_schema(path) != schema:
                 buf = pa.BufferOutputStream()
@@ -168,9 +155,18 @@ class Store:
                 src = f"read_parquet('{self.root}/_schema/{name}.parquet')"
             cols = ", ".join(f'"{f.name}"' for f in SCHEMAS[name])
             out.append(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM {src}")
+        out.extend(fleet_view_sql(self.root))
         for name, sql in VIEW_SQL.items():
             out.append(f"CREATE OR REPLACE VIEW {name} AS {sql}")
         return out
+
+    def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
+        """Replace ``launcher_id``'s rows (or all rows) of fleet datasets, atomically per file, and
+        rewrite ``bore.duckdb``."""
+        with self.lock():
+            for name, table in tables.items():
+                replace_launcher_rows(self.root, name, launcher_id, table)
+            self._write_database()
 
     def connect(self):
         """An in-memory DuckDB connection with the store's views."""

@@ -1,0 +1,244 @@
+"""Fleet-level results of one launcher, recomputed from the store after an ingest: wear trends and
+forecasts, the common z grid with its wear-rate map, change findings between consecutive
+inspections, and alerts against the limits. Load, call the pure core (analytics/), store.
+
+Limits are read from, in order: the ``limits`` path given, ``STORE/limits.toml``, or the packaged
+example ``pipelines/limits.example.toml`` (example values; the alerts name the file they used).
+
+**Maintenance.** When the mean deviation of a rail drops by more than ``reset_drop_um`` between two
+consecutive inspections, the bore was maintained (re-profiled) in between: trends, forecasts and the
+wear-rate map use the inspections from that one on (``since_maintenance_shot_count``); alerts and
+findings use the whole history, so an alert raised before maintenance clears at the first
+inspection after it that is within limits.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from analytics.deviation import ContourBins
+from analytics.errors import ConfigError
+from analytics.limits import LEVELS, Alert, Levels, Limits, alert_episodes, inter_inspection_rates, message
+from analytics.profile import RAIL_REGIONS
+from analytics.wear import TrendConfig, fit_trend
+from analytics.zgrid import ChangeConfig, ZGrid, detect_changes, rate_map, resample_z
+from storage.fleet import FLEET_SCHEMAS
+
+EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
+SUMMARY_METRICS = ("mean_um", "p01_um", "p99_um", "min_um", "max_um")
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    trend: TrendConfig = field(default_factory=TrendConfig)
+    change: ChangeConfig = field(default_factory=ChangeConfig)
+    reset_drop_um: float = 30.0
+    rate_map_min_runs: int = 3
+
+
+def load_limits(store_root: Path, path: Path | None = None) -> Limits:
+    """The limits in force: ``path``, else ``STORE/limits.toml``, else the packaged example."""
+    for p in ([Path(path)] if path else []) + [Path(store_root) / "limits.toml", EXAMPLE_LIMITS]:
+        if p.exists() or p == Path(path or ""):
+            try:
+                text = p.read_text()
+            except OSError as exc:
+                raise ConfigError(f"cannot read the limits: {exc.strerror}", file=str(p)) from None
+            return Limits.from_toml(text, str(p))
+    raise ConfigError("no limits file found", file=str(EXAMPLE_LIMITS))
+
+
+def _observations(store, launcher_id: str):
+    """Per run and (region, metric): the values, in inspection order."""
+    q = store.query
+    lid = launcher_id.replace("'", "''")
+    runs = q(f"SELECT run_id, shot_count, started_at, step_mm FROM runs WHERE launcher_id = '{lid}' "
+             "ORDER BY shot_count, started_at, run_id").to_pylist()
+    rs = q(f"SELECT run_id, region, {', '.join(SUMMARY_METRICS)} FROM region_summary "
+           f"WHERE launcher_id = '{lid}'").to_pylist()
+    st = q("SELECT s.run_id, max(abs(side_um)) AS max_abs_side_um, max(abs(arch_um)) AS max_abs_arch_um "
+           f"FROM straightness s WHERE launcher_id = '{lid}' GROUP BY s.run_id").to_pylist()
+    order = {r["run_id"]: i for i, r in enumerate(runs)}
+    obs: dict[tuple[str, str], np.ndarray] = {}
+    n = len(runs)
+    for row in rs:
+        for m in SUMMARY_METRICS:
+            obs.setdefault((row["region"], m), np.full(n, np.nan))[order[row["run_id"]]] = row[m]
+    for row in st:
+        for m in ("max_abs_side_um", "max_abs_arch_um"):
+            v = row[m]
+            obs.setdefault(("bore", m), np.full(n, np.nan))[order[row["run_id"]]] = np.nan if v is None else v
+    return runs, obs
+
+
+def maintenance_index(shots: np.ndarray, obs: dict, drop_um: float) -> int:
+    """Index of the first run after the latest detected maintenance (0 if none)."""
+    start = 0
+    for rail in RAIL_REGIONS:
+        v = obs.get((rail, "mean_um"))
+        if v is None:
+            continue
+        for i in range(1, shots.size):
+            prev = np.nanmean(v[:i][shots[:i] == shots[i - 1]])
+            if shots[i] > shots[i - 1] and v[i] < prev - drop_um:
+                start = max(start, i)
+    return start
+
+
+def _trend_rows(launcher_id, shots, obs, start, limits: Limits, cfg: TrendConfig):
+    rows = []
+    for (region, metric), v in sorted(obs.items()):
+        tr = fit_trend(shots[start:], v[start:], cfg)
+        lv = limits.levels_for(region, metric)
+        fc = tr.forecast(lv.limit) if lv is not None else None
+        latest = v[np.isfinite(v)][-1] if np.isfinite(v).any() else np.nan
+        status = tr.status if fc is None else (fc.status if tr.significant else tr.status)
+        rows.append({
+            "launcher_id": launcher_id, "region": region, "metric": metric,
+            "rate_um_per_shot": tr.rate_um_per_shot, "n_runs": tr.n_runs,
+            "rate_low_um_per_shot": tr.rate_low_um_per_shot, "rate_high_um_per_shot": tr.rate_high_um_per_shot,
+            "confidence": tr.confidence, "intercept_um": tr.intercept_um, "residual_sd_um": tr.residual_sd_um,
+            "p_value": tr.p_value, "significant": tr.significant,
+            "first_shot_count": None if np.isnan(tr.first_shot_count) else int(tr.first_shot_count),
+            "last_shot_count": None if np.isnan(tr.last_shot_count) else int(tr.last_shot_count),
+            "latest_value_um": float(latest), "limit_level": "limit" if lv is not None else None,
+            "threshold_um": lv.limit if lv is not None else None,
+            "forecast_shot_count": fc.shots if fc else None, "forecast_low_shot_count": fc.shots_low if fc else None,
+            "forecast_high_shot_count": fc.shots_high if fc else None, "status": status,
+            "since_maintenance_shot_count": int(shots[start]) if shots.size else None,
+        })
+    return rows
+
+
+def _alerts(launcher_id, runs, shots, obs, limits: Limits, fleet_rates: dict) -> list[Alert]:
+    ids = [r["run_id"] for r in runs]
+    out = []
+    for (region, metric), v in sorted(obs.items()):
+        lv = limits.levels_for(region, metric)
+        if lv is None:
+            continue
+        ok = np.isfinite(v)
+        thr = np.tile(lv.as_array(), (int(ok.sum()), 1))
+        out += alert_episodes(launcher_id, region, metric, "level", np.array(ids)[ok], shots[ok], v[ok],
+                              thr, lv.level(v[ok]))
+    rl = limits.rate
+    for metric in rl.metrics:
+        for (region, m), v in sorted(obs.items()):
+            if m != metric or limits.levels_for(region, metric) is None:
+                continue
+            ok = np.isfinite(v)
+            idx, rates = inter_inspection_rates(shots[ok], v[ok], rl.min_shots)
+            rid = np.array(ids)[ok][idx]
+            sh = shots[ok][idx]
+            for ref_name, levels in (("own", rl.own), ("fleet", rl.fleet)):
+                if levels is None or rates.size == 0:
+                    continue
+                if ref_name == "own":
+                    ref = np.array([np.median(np.abs(rates[:j])) if j >= 2 else np.nan for j in range(rates.size)])
+                else:
+                    ref = np.full(rates.size, fleet_rates.get((region, metric), np.nan))
+                ref = np.maximum(ref, rl.min_rate_um_per_shot)
+                thr = ref[:, None] * levels.as_array()[None, :]
+                lvl = np.where(np.isfinite(thr[:, 0]) & (rates >= rl.min_rate_um_per_shot),
+                               (rates[:, None] >= thr).sum(1), 0)
+                out += alert_episodes(launcher_id, region, f"{metric}_rate_vs_{ref_name}", "rate", rid, sh,
+                                      rates, np.nan_to_num(thr, nan=np.inf), lvl)
+    return out
+
+
+def _run_grid(store, run_id: str, step_mm: float):
+    """A stored run's deviation on the common z grid, and its contour bins."""
+    from sensors.runformat import load_profile
+
+    path = store.run_paths(run_id)[0]
+    dev = pq.read_table(path / "deviation.parquet", columns=["frame", "z_mm", "bin", "deviation_um"]).to_pydict()
+    bin_mm = pq.read_table(path / "runs.parquet", columns=["bin_mm"]).column(0)[0].as_py()
+    bins = ContourBins.for_profile(load_profile(path / "profile.json"), bin_mm)
+    frame = np.asarray(dev["frame"])
+    frames, pos = np.unique(frame, return_inverse=True)
+    z = np.full(frames.size, np.nan)
+    z[pos] = np.asarray(dev["z_mm"])
+    dense = np.full((frames.size, bins.n_bins), np.nan)
+    dense[pos, np.asarray(dev["bin"])] = np.asarray(dev["deviation_um"], float)
+    return resample_z(z, dense, step_mm, bin_mm, bins.centres_mm), bins
+
+
+def refresh_launcher(store, launcher_id: str, limits: Limits | None = None,
+                     config: FleetConfig = FleetConfig()) -> dict:
+    """Recompute and store the fleet datasets of ``launcher_id``. Returns counts for the caller."""
+    limits = limits or load_limits(store.root)
+    runs, obs = _observations(store, launcher_id)
+    shots = np.array([r["shot_count"] for r in runs], float)
+    start = maintenance_index(shots, obs, config.reset_drop_um)
+    trends = _trend_rows(launcher_id, shots, obs, start, limits, config.trend)
+    # the fleet's rate per region and metric: median over the other launchers' trends
+    others = store.query("SELECT region, metric, median(rate_um_per_shot) AS r FROM wear_trends "
+                         f"WHERE launcher_id <> '{launcher_id.replace(chr(39), chr(39) * 2)}' "
+                         "AND rate_um_per_shot IS NOT NULL GROUP BY region, metric").to_pylist()
+    fleet_rates = {(o["region"], o["metric"]): o["r"] for o in others}
+    alerts = _alerts(launcher_id, runs, shots, obs, limits, fleet_rates)
+    alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
+    alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
+    # common z grid, wear-rate map and findings
+    grids: list[ZGrid] = []
+    finding_rows, map_rows = [], {}
+    if runs:
+        step = float(np.nanmedian([r["step_mm"] or np.nan for r in runs])) if any(r["step_mm"] for r in runs) else 6.0
+        bins = None
+        for r in runs:
+            g, bins = _run_grid(store, r["run_id"], step)
+            grids.append(g)
+        regions = np.asarray(bins.regions, dtype=object)
+        for i in range(1, len(runs)):
+            for f in detect_changes(grids[i - 1], grids[i], bins.region, config.change):
+                d = asdict(f)
+                d["region"] = str(regions[d.pop("region_index")])
+                finding_rows.append(dict(d, launcher_id=launcher_id, run_id=runs[i]["run_id"],
+                                         previous_run_id=runs[i - 1]["run_id"], shot_count=runs[i]["shot_count"],
+                                         previous_shot_count=runs[i - 1]["shot_count"],
+                                         threshold_um=config.change.threshold_um))
+        sub = grids[start:]
+        if len(sub) >= 1:
+            rm = rate_map(sub, shots[start:], config.rate_map_min_runs)
+            kk, bb = np.nonzero(rm.n_runs > 0)
+            latest = grids[-1]
+            k0 = int(round(rm.z_mm[0] / step))
+            lat = latest.window(k0, k0 + rm.z_mm.size)
+            map_rows = {"launcher_id": [launcher_id] * kk.size, "z_mm": rm.z_mm[kk], "s_mm": rm.s_mm[bb],
+                        "region": regions[bins.region[bb]].tolist(), "rate_um_per_shot": rm.rate_um_per_shot[kk, bb],
+                        "n_runs": rm.n_runs[kk, bb].astype(np.int64), "latest_um": lat[kk, bb]}
+
+    def table(name, rows):
+        schema = FLEET_SCHEMAS[name]
+        if isinstance(rows, dict):
+            if not rows:
+                return schema.empty_table()
+            return pa.table({f.name: pa.array(rows[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
+        return pa.Table.from_pylist([{f.name: r.get(f.name) for f in schema} for r in rows], schema=schema)
+
+    store.write_fleet({"wear_trends": table("wear_trends", trends), "alerts": table("alerts", alert_rows),
+                       "findings": table("findings", finding_rows),
+                       "wear_rate_map": table("wear_rate_map", map_rows)}, launcher_id)
+    return {"trends": len(trends), "alerts": len(alert_rows),
+            "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows)}
+
+
+def alert_records(store, launcher_id: str | None = None, open_only: bool = False) -> list[dict]:
+    """The stored alerts as plain dicts (one per alert, open first) — the function a catalog
+    (storage/catalog.py) can call to mirror them."""
+    where = []
+    if launcher_id:
+        where.append(f"launcher_id = '{launcher_id.replace(chr(39), chr(39) * 2)}'")
+    if open_only:
+        where.append("status = 'open'")
+    sql = "SELECT * FROM alerts" + (" WHERE " + " AND ".join(where) if where else "")
+    sql += (" ORDER BY status <> 'open', CASE level WHEN 'limit' THEN 0 WHEN 'warning' THEN 1 ELSE 2 END, "
+            "launcher_id, region, metric")
+    return store.query(sql).to_pylist()
+
+
+__all__ = ["FleetConfig", "Levels", "load_limits", "refresh_launcher", "alert_records", "EXAMPLE_LIMITS"]
