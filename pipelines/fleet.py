@@ -242,3 +242,47 @@ def alert_records(store, launcher_id: str | None = None, open_only: bool = False
 
 
 __all__ = ["FleetConfig", "Levels", "load_limits", "refresh_launcher", "alert_records", "EXAMPLE_LIMITS"]
+
+
+def repeatability(store, launcher_id: str, shot_count: int | None = None) -> list[dict]:
+    """ICC(2,1) between repeated inspections at the same shot count (``analytics.repeatability``),
+    for straightness (side_um, arch_um; targets = z nodes of the common grid) and deviation
+    (targets = (z, s) cells). One row per shot count with at least two runs and quantity."""
+    from analytics.errors import DegenerateFitError
+    from analytics.repeatability import icc
+
+    lid = launcher_id.replace("'", "''")
+    runs = store.query(f"SELECT run_id, shot_count, step_mm FROM runs WHERE launcher_id = '{lid}' "
+                       "ORDER BY shot_count, started_at, run_id").to_pylist()
+    by_shot: dict[int, list[dict]] = {}
+    for r in runs:
+        by_shot.setdefault(r["shot_count"], []).append(r)
+    out = []
+    for sh, group in sorted(by_shot.items()):
+        if len(group) < 2 or (shot_count is not None and sh != shot_count):
+            continue
+        step = float(np.nanmedian([r["step_mm"] or 6.0 for r in group]))
+        st_grids, dev_grids = [], []
+        for r in group:
+            path = store.run_paths(r["run_id"])[0]
+            t = pq.read_table(path / "straightness.parquet", columns=["z_mm", "side_um", "arch_um"]).to_pydict()
+            st_grids.append(resample_z(np.asarray(t["z_mm"], float),
+                                       np.stack([np.asarray(t["side_um"], float), np.asarray(t["arch_um"], float)], 1),
+                                       step, 1.0, np.array([0.0, 1.0])))
+            dev_grids.append(_run_grid(store, r["run_id"], step)[0])
+        k0 = max(g.k0 for g in st_grids)
+        k1 = min(g.k0 + g.deviation_um.shape[0] for g in st_grids)
+        st = np.stack([g.window(k0, k1) for g in st_grids], axis=-1)  # (K, 2, R)
+        d0 = max(g.k0 for g in dev_grids)
+        d1 = min(g.k0 + g.deviation_um.shape[0] for g in dev_grids)
+        dv = np.stack([g.window(d0, d1).ravel() for g in dev_grids], axis=-1)
+        for q, vals in (("side_um", st[:, 0, :]), ("arch_um", st[:, 1, :]), ("deviation_um", dv)):
+            try:
+                res = icc(vals)
+            except DegenerateFitError as exc:
+                out.append({"shot_count": sh, "quantity": q, "n_runs": len(group), "n_targets": 0, "icc": None,
+                            "ci_low": None, "ci_high": None, "icc_type": str(exc)})
+                continue
+            out.append({"shot_count": sh, "quantity": q, "n_runs": res.n_raters, "n_targets": res.n_targets,
+                        "icc": res.icc, "ci_low": res.ci_low, "ci_high": res.ci_high, "icc_type": res.icc_type})
+    return out
