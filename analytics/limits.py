@@ -197,7 +197,7 @@ def message(a: Alert, unit: str = "um") -> str:
     """One sentence a maintenance planner understands."""
     where = "the bore's straightness" if a.region == "bore" else a.region.replace("_", " ")
     what = {"p99_um": "wear depth (99th percentile)", "mean_um": "mean wear", "max_um": "deepest wear",
-            "min_um": "deposit (lowest point)", "p01_um": "deposit (1st percentile)",
+            "min_um": "deposit or foreign body (lowest point)", "p01_um": "deposit (1st percentile)",
             "max_abs_side_um": "side (horizontal) bow", "max_abs_arch_um": "arch (vertical) bow"}.get(a.metric, a.metric)
     if a.kind == "rate":
         base, _, ref = a.metric.partition("_rate_vs_")

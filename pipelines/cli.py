@@ -96,9 +96,12 @@ def ingest(
     config: Optional[Path] = typer.Option(None, help="JSON file of settings overriding the defaults "
                                                      "(keys: registration, deviation, min_points_per_frame)."),
     debug: bool = typer.Option(False, help="Show the traceback of unexpected errors."),
+    limits: Optional[Path] = typer.Option(None, help="Limits file (TOML) for the alerts; default STORE/limits.toml, "
+                                                     "else the packaged example limits."),
 ):
     """Ingest runs: validate, register every profile, grid the deviation, compute straightness and
-    region summaries, and write them to the store (re-ingesting a run replaces it)."""
+    region summaries, and write them to the store (re-ingesting a run replaces it). Then the
+    trends, forecasts, findings, wear-rate map and alerts of each launcher touched are recomputed."""
     import json
 
     from analytics.errors import BoreError
@@ -114,12 +117,14 @@ def ingest(
         except BoreError as exc:
             _fail(f"{config}: {exc}")
     st = _store(store)
+    lim = _limits(st, limits)
     dirs = expand_run_dirs(run_dirs)
     failed = 0
+    touched: list[str] = []
     for i, d in enumerate(dirs, 1):
         prefix = f"[{i}/{len(dirs)}]"
         try:
-            rep = ingest_run(d, st, cfg)
+            rep = ingest_run(d, st, cfg, refresh=False)
         except BoreError as exc:
             failed += 1
             typer.echo(f"{prefix} FAILED {d}: {exc}", err=True)
@@ -137,6 +142,9 @@ def ingest(
                    f"{rep.n_frames} frames{skipped}, median rms_um {rep.rms_median_um:.2f}, {rep.seconds:.1f} s")
         for w in rep.warnings:
             typer.echo(f"{prefix}   warning: {w}")
+        if rep.launcher_id not in touched:
+            touched.append(rep.launcher_id)
+    _refresh(st, touched, lim)
     typer.echo(f"{len(dirs) - failed} ingested, {failed} failed; store {st.root}")
     if failed:
         raise typer.Exit(1)
@@ -214,12 +222,17 @@ def attitude(
     lift_mm: str = typer.Option("0,3,5", help="Front-wheel lifts (mm), comma-separated."),
     wheelbase_mm: float = typer.Option(150.0, help="Trolley wheelbase (mm)."),
     y_r_mm: float = typer.Option(40.0, help="Height of the measured point above the pitch axis (mm)."),
+    sensor_um: float = typer.Option(10.0, help="Ring-laser profile measurement error (um, 1 sigma)."),
+    registration_um: float = typer.Option(7.5, help="Registration (pose) error (um; 7.5 is the measured p99 on simulated runs)."),
+    spot_um: float = typer.Option(3.0, help="Dot-laser spot centre error (um)."),
 ):
-    """Attitude deviation caused by a wheel lift (eq. 14-15; the method's Table 1)."""
+    """Attitude deviation caused by a wheel lift (eq. 14-15; the method's Table 1) and the test accuracy
+    it leaves (eq. 29: root-sum-square of the sensor, registration, spot and attitude errors), so you can
+    see what a rough bore (a wheel riding over a bump of LIFT mm) costs."""
     import numpy as np
     import pyarrow as pa
 
-    from analytics.attitude import attitude_deviation_um, pitch_rad
+    from analytics.attitude import attitude_deviation_um, pitch_rad, test_accuracy_um
 
     try:
         lifts = np.array([float(v) for v in lift_mm.split(",")])
@@ -227,7 +240,16 @@ def attitude(
         pitch = pitch_rad(lifts, wheelbase_mm)
     except ValueError as exc:
         _fail(f"--lift-mm: {exc}")
-    print_table(pa.table({"lift_mm": lifts, "pitch_rad": pitch, "deviation_um": np.round(dev, 2)}))
+    try:
+        total = test_accuracy_um(sensor_um, registration_um, spot_um, dev)
+        smooth = test_accuracy_um(sensor_um, registration_um, spot_um)
+    except ValueError as exc:
+        _fail(f"--sensor-um/--registration-um/--spot-um: {exc}")
+    print_table(pa.table({"lift_mm": lifts, "pitch_rad": pitch, "deviation_um": np.round(dev, 2),
+                          "test_accuracy_um": np.round(total, 2),
+                          "cost_of_roughness_um": np.round(total - smooth, 2)}))
+    typer.echo(f"test accuracy (eq. 29) = sqrt(sensor^2 + registration^2 + spot^2 + attitude^2); "
+               f"on a smooth bore {float(smooth):.2f} um")
 
 
 @app.command()
@@ -277,6 +299,88 @@ def demo(
     print_table(st.query("SELECT run_id, round(max(abs(side_um)), 1) AS max_side_um, round(max(abs(arch_um)), 1) AS max_arch_um "
                          "FROM straightness GROUP BY run_id ORDER BY run_id"))
     typer.echo(f"Query it yourself:  .venv/bin/bore query --store {st.root} \"SELECT * FROM runs\"")
+    # the planner's view (issue 5): open alerts, then the report
+    typer.echo("Open alerts (limits: the packaged EXAMPLE values):")
+    print_table(st.query("SELECT level, region, metric, round(value, 1) AS value, threshold, message FROM alerts "
+                         "WHERE status = 'open' ORDER BY CASE level WHEN 'limit' THEN 0 WHEN 'warning' THEN 1 ELSE 2 END"))
+    from pipelines.report import write_report
+
+    report_path = write_report(st, "L01", out / "report-L01.html")
+    typer.echo(f"Report for the maintenance planner: {report_path.absolute()}")
+
+
+def _limits(st, path: Optional[Path]):
+    from analytics.errors import BoreError
+    from pipelines.fleet import load_limits
+
+    try:
+        return load_limits(st.root, path)
+    except BoreError as exc:
+        _fail(str(exc))
+
+
+def _refresh(st, launchers: list[str], lim) -> None:
+    """Recompute the fleet datasets of ``launchers`` and say what is open."""
+    from pipelines.fleet import refresh_launcher
+
+    for lid in launchers:
+        n = refresh_launcher(st, lid, lim)
+        typer.echo(f"launcher {lid}: {n['trends']} trends, {n['findings']} finding(s), "
+                   f"{n['open_alerts']} open alert(s) of {n['alerts']} (limits: {lim.source})")
+
+
+@app.command()
+def refresh(
+    launcher: Optional[List[str]] = typer.Option(None, help="Launcher id (repeatable); default: every launcher."),
+    store: Optional[Path] = typer.Option(None, help=STORE_HELP),
+    limits: Optional[Path] = typer.Option(None, help="Limits file (TOML); default STORE/limits.toml, else the example."),
+):
+    """Recompute trends, forecasts, findings, the wear-rate map and alerts (after changing the limits)."""
+    st = _store(store)
+    lim = _limits(st, limits)
+    ids = launcher or st.query("SELECT DISTINCT launcher_id FROM runs ORDER BY 1").column(0).to_pylist()
+    _refresh(st, ids, lim)
+
+
+@app.command()
+def repeatability(
+    launcher: str = typer.Option(..., help="Launcher id."),
+    shot_count: Optional[int] = typer.Option(None, help="Only this shot count (default: every shot count with repeats)."),
+    store: Optional[Path] = typer.Option(None, help=STORE_HELP),
+):
+    """Intraclass correlation ICC(2,1) with its 95 % interval between repeated inspections at the same
+    shot count, for straightness (side_um, arch_um) and the deviation grid (deviation_um)."""
+    import pyarrow as pa
+
+    from pipelines.fleet import repeatability as rep
+
+    st = _store(store)
+    rows = rep(st, launcher, shot_count)
+    if not rows:
+        _fail(f"launcher {launcher}: no shot count has two or more inspections to compare", code=1)
+    cols = ["shot_count", "quantity", "n_runs", "n_targets", "icc", "ci_low", "ci_high"]
+    table = pa.table({c: [r[c] if not isinstance(r[c], float) else round(r[c], 4) for r in rows] for c in cols})
+    print_table(table)
+    typer.echo(f"ICC: {rows[0]['icc_type']}, 95 % interval (pingouin.intraclass_corr)")
+
+
+@app.command()
+def report(
+    launcher: str = typer.Option(..., help="Launcher id."),
+    out: Optional[Path] = typer.Option(None, help="HTML file to write (default: report-LAUNCHER.html)."),
+    store: Optional[Path] = typer.Option(None, help=STORE_HELP),
+):
+    """Write one self-contained HTML report for a maintenance planner: open alerts first, findings since
+    the last inspection, runs, the latest deviation map, straightness, trends with limits and forecasts."""
+    from analytics.errors import BoreError
+    from pipelines.report import write_report
+
+    st = _store(store)
+    try:
+        path = write_report(st, launcher, out or Path(f"report-{launcher}.html"))
+    except BoreError as exc:
+        _fail(str(exc))
+    typer.echo(f"report written: {path.absolute()}")
 
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that measure the service's figures and print a table.")
