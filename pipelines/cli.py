@@ -202,7 +202,7 @@ def _fmt(v) -> str:
 @app.command()
 def query(
     sql: str = typer.Argument(..., help="DuckDB SQL over the views: runs, poses, deviation, straightness, "
-                                        "region_summary, wear_trends, alerts."),
+                                        "region_summary, wear_trends, alerts, findings, wear_rate_map."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format."),
 ):

@@ -159,6 +159,12 @@ def _trend_plot(series, trend, levels, title) -> str:
         hi_plot = hi_ if np.isfinite(hi_) else xmax
         ax.errorbar([fc], [trend["threshold_um"]], xerr=[[fc - lo_], [hi_plot - fc]], fmt="s", color="k",
                     capsize=4, label=f"limit forecast {fc:,.0f} shots")
+    # keep the axis on the inspections and the levels (a foreign body's band would flatten the plot)
+    ref = np.concatenate([y[np.isfinite(y)], levels.as_array() if levels is not None else []])
+    if ref.size:
+        lo_y, hi_y = float(ref.min()), float(ref.max())
+        pad = 0.1 * (hi_y - lo_y) + 5.0
+        ax.set_ylim(lo_y - pad, hi_y + pad)
     ax.set_xlabel("shot_count")
     ax.set_ylabel("um")
     ax.set_title(title, fontsize=10)
