@@ -146,3 +146,36 @@ def test_limits_file_errors_name_the_field():
         Limits.from_toml("[regions.upper_rail\n", "x.toml")
     ex = Limits.from_toml(open(__import__("pipelines.fleet", fromlist=["x"]).EXAMPLE_LIMITS).read())
     assert ex.levels_for("upper_rail", "p99_um").limit == 500.0
+
+
+def test_rate_and_straightness_alerts_on_a_known_history():
+    """A p99 that grows at 0.1 um/shot, then jumps to 0.5 um/shot (5x its own history), then a
+    maintenance; and a side bow that crosses the straightness warning level."""
+    from pipelines.fleet import _alerts
+
+    limits = Limits.from_toml("""
+[regions.upper_rail]
+p99_um = { watch = 1000.0, warning = 2000.0, limit = 3000.0 }
+[straightness]
+max_abs_side_um = { watch = 500.0, warning = 750.0, limit = 1000.0 }
+[rate]
+metrics = ["p99_um"]
+min_shots = 50
+own = { watch = 2.0, warning = 3.0, limit = 5.0 }
+fleet = { watch = 2.0, warning = 3.0, limit = 5.0 }
+""")
+    shots = np.array([0, 200, 400, 600, 800, 1000], float)
+    p99 = np.array([0, 20, 40, 60, 160, 5])            # 0.1 um/shot, then 0.5 um/shot, then maintained
+    side = np.array([300, 400, 520, 800, 790, 400.0])
+    runs = [{"run_id": f"R{int(s)}"} for s in shots]
+    obs = {("upper_rail", "p99_um"): p99.astype(float), ("bore", "max_abs_side_um"): side}
+    alerts = {(a.metric, a.raised_run_id): a for a in _alerts("X", runs, shots, obs, limits, {("upper_rail", "p99_um"): 0.04})}
+    own = alerts[("p99_um_rate_vs_own", "R800")]
+    assert own.level == "limit" and own.value == pytest.approx(0.5) and own.threshold == pytest.approx(0.5)
+    assert own.status == "cleared" and own.cleared_run_id == "R1000"
+    fleet = alerts[("p99_um_rate_vs_fleet", "R200")]  # 0.1 um/shot is 2.5x the fleet's 0.04: watch
+    assert fleet.level == "limit" and fleet.max_level == "limit"  # then 0.5 um/shot: 12.5x
+    st = alerts[("max_abs_side_um", "R400")]
+    assert st.level == "warning" and st.max_level == "warning" and st.threshold == 750.0
+    assert st.status == "cleared" and st.cleared_run_id == "R1000"
+    assert ("p99_um", "R0") not in alerts  # the level limits are never reached
