@@ -68,14 +68,12 @@ def test_p99_rate_of_the_rails_matches_the_truth(campaign):
         truths.append(truth_rate)
         assert t["n_runs"] == 9 and t["significant"]
         assert t["rate_low_um_per_shot"] <= t["rate_um_per_shot"] <= t["rate_high_um_per_shot"]
-    # the upper rail and the two rails' mean within 5 %. Registration against the design profile cannot
-    # see the bore's vertical offset when both rails wear (the flat insulators fix x only), so the
-    # difference of the two rails' wear is shared out between them: the lower rail (slower) reads about
-    # 5.4 % low in this campaign, the upper about 1.5 % high (see notes). Each rail within 7 %.
-    assert abs(rates[0] / truths[0] - 1) < RATE_TOL
-    assert abs(np.mean(rates) / np.mean(truths) - 1) < RATE_TOL
+    # each rail within 5 %. Registration cannot see the bore's vertical offset directly when both rails
+    # wear (the flat insulators fix x only); the default point-to-line fine stage, stopped by the
+    # method's rule, reads both rails within about 2 % here (TrICP with the step rule: +1.5 % / -5.4 %).
     for r, t in zip(rates, truths):
-        assert abs(r / t - 1) < 0.07
+        assert abs(r / t - 1) < RATE_TOL
+    assert abs(np.mean(rates) / np.mean(truths) - 1) < RATE_TOL
 
 
 @pytest.mark.parametrize("rail", RAIL_REGIONS)
