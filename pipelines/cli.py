@@ -43,6 +43,17 @@ def _store(path: Optional[Path]):
         _fail(str(exc))
 
 
+def _catalog(store_root: Path):
+    """The run catalog ($BORE_CATALOG_URL, else SQLite in the store)."""
+    from analytics.errors import BoreError
+    from storage.catalog import Catalog
+
+    try:
+        return Catalog(store_root=store_root)
+    except BoreError as exc:
+        _fail(str(exc))
+
+
 def _ints(text: str, option: str) -> list[int]:
     try:
         values = [int(v) for v in text.split(",") if v.strip()]
@@ -114,12 +125,13 @@ def ingest(
         except BoreError as exc:
             _fail(f"{config}: {exc}")
     st = _store(store)
+    cat = _catalog(st.root)
     dirs = expand_run_dirs(run_dirs)
     failed = 0
     for i, d in enumerate(dirs, 1):
         prefix = f"[{i}/{len(dirs)}]"
         try:
-            rep = ingest_run(d, st, cfg)
+            rep = ingest_run(d, st, cfg, catalog=cat, front_end="cli")
         except BoreError as exc:
             failed += 1
             typer.echo(f"{prefix} FAILED {d}: {exc}", err=True)
@@ -235,9 +247,12 @@ def demo(
     out: Path = typer.Option(Path("demo-output"), help="Folder for the simulated runs and the store."),
     frames: int = typer.Option(833, min=10, help="Frames per run."),
     seed: int = typer.Option(0, help="Seed of the simulated launcher and noise."),
+    dagster: bool = typer.Option(True, "--dagster/--no-dagster",
+                                 help="Ingest through the Dagster job in-process (default), or directly like 'bore ingest'."),
 ):
     """The main job end to end on the embedded default: simulate a launcher's inspections at
-    0, 300 and 600 shots (a foreign body in the last), ingest them, and print the summaries."""
+    0, 300 and 600 shots (a foreign body in the last) into an inbox, ingest them (through the Dagster
+    inbox sensor and job, in-process, by default), and print the summaries and where to look."""
     import shutil
 
     import numpy as np
@@ -249,6 +264,7 @@ def demo(
 
     runs_dir = out / "runs"
     store_dir = out / "store"
+    home = out / "dagster_home"
     shutil.rmtree(runs_dir, ignore_errors=True)
     prof = load_profile(default_profile_path())
     model = LauncherModel.build("L01", prof, seed=seed)
@@ -261,10 +277,19 @@ def demo(
         sim = simulate_run(model, sh, np.random.default_rng([seed, sh]), scan, foreign_body=fb)
         paths.append(save_run(sim, runs_dir / run_id_for("L01", sh)))
     st = Store(store_dir)
-    typer.echo(f"2/3 ingesting into {st.root}")
-    for p in paths:
-        rep = ingest_run(p, st)
-        typer.echo(f"    {rep.run_id}: {rep.n_frames} frames, median rms_um {rep.rms_median_um:.2f}, {rep.seconds:.1f} s")
+    if dagster:
+        from pipelines.dagster_demo import run_inbox_in_process
+
+        typer.echo(f"2/3 Dagster, in-process: inbox sensor -> ingest_run_job per run -> fleet_job "
+                   f"(instance {home.absolute()}, store {st.root})")
+        for line in run_inbox_in_process(runs_dir, st.root, home):
+            typer.echo(f"    {line}")
+    else:
+        cat = _catalog(st.root)
+        typer.echo(f"2/3 ingesting into {st.root}")
+        for p in paths:
+            rep = ingest_run(p, st, catalog=cat, front_end="demo")
+            typer.echo(f"    {rep.run_id}: {rep.n_frames} frames, median rms_um {rep.rms_median_um:.2f}, {rep.seconds:.1f} s")
     typer.echo("3/3 summaries\n")
     typer.echo("Region summary per run (deviation, um; + is wear, - is deposit or foreign body):")
     print_table(st.query("SELECT run_id, shot_count, region, round(mean_um, 1) AS mean_um, round(p01_um, 1) AS p01_um, "
@@ -276,7 +301,43 @@ def demo(
     typer.echo("Straightness (max |deviation| from the chord, um):")
     print_table(st.query("SELECT run_id, round(max(abs(side_um)), 1) AS max_side_um, round(max(abs(arch_um)), 1) AS max_arch_um "
                          "FROM straightness GROUP BY run_id ORDER BY run_id"))
-    typer.echo(f"Query it yourself:  .venv/bin/bore query --store {st.root} \"SELECT * FROM runs\"")
+    typer.echo("Run catalog:")
+    rows = _catalog(st.root).runs()
+    import pyarrow as pa
+
+    print_table(pa.table({c: [r[c] for r in rows] for c in ("run_id", "status", "reason", "front_end", "duration_s")}))
+    typer.echo("Where to look:")
+    typer.echo(f"  .venv/bin/bore query --store {st.root} \"SELECT * FROM runs\"")
+    typer.echo(f"  .venv/bin/bore runs --store {st.root}")
+    if dagster:
+        typer.echo(f"  DAGSTER_HOME={home.absolute()} BORE_STORE={st.root} BORE_INBOX={runs_dir.absolute()} "
+                   f".venv/bin/dagster dev -m pipelines.definitions -h 127.0.0.1   (lineage, checks, metadata)")
+
+
+@app.command()
+def runs(
+    store: Optional[Path] = typer.Option(None, help=STORE_HELP),
+    launcher: Optional[str] = typer.Option(None, help="Only this launcher."),
+    status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed."),
+    format: Fmt = typer.Option(Fmt.table, "--format", help="Output format."),
+):
+    """List the run catalog: every inspection run seen, its state (received, processing, ingested or
+    failed with the reason), config hash and timings. The catalog is $BORE_CATALOG_URL, else
+    catalog.sqlite in the store."""
+    import pyarrow as pa
+
+    from storage.catalog import STATUSES
+
+    if status and status not in STATUSES:
+        _fail(f"--status: expected one of {', '.join(STATUSES)}, got {status!r}")
+    from storage.store import default_store
+
+    root = (store or default_store()).absolute()
+    rows = _catalog(root).runs(launcher_id=launcher, status=status)
+    cols = ["run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "front_end", "attempts",
+            "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at"]
+    table = pa.table({c: pa.array([r[c] for r in rows]) if rows else pa.array([], pa.string()) for c in cols})
+    print_table(table, format)
 
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that measure the service's figures and print a table.")

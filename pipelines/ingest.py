@@ -52,18 +52,57 @@ def store_results(store: Store, results: RunResults, source: Path) -> Path:
     return store.write_run(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, tables, files)
 
 
-def ingest_run(path: str | Path, store: Store, config: PipelineConfig = PipelineConfig()) -> IngestReport:
-    """Read, validate, process and store one run. Raises BoreError subclasses on bad input; the
-    store is only touched once everything has been computed."""
-    t0 = time.perf_counter()
-    run = read_run(path, min_points_per_frame=config.min_points_per_frame)
-    results = process_run(run, config)
-    where = store_results(store, results, Path(path).absolute())
+def report_for(results: RunResults, where: Path, seconds: float) -> IngestReport:
     import numpy as np
 
-    rms = float(np.nanmedian(results.registration.rms_um)) if results.registration.registered.any() else float("nan")
+    run, reg = results.run, results.registration
+    rms = float(np.nanmedian(reg.rms_um)) if reg.registered.any() else float("nan")
     return IngestReport(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, run.n_frames,
-                        len(run.skipped), rms, where, results.warnings, time.perf_counter() - t0)
+                        len(run.skipped), rms, where, results.warnings, seconds)
+
+
+def record_ingested(catalog, rep: IngestReport, results: RunResults) -> None:
+    """The catalog row of a run that is now in the store."""
+    catalog.ingested(rep.run_id, launcher_id=rep.launcher_id, shot_count=rep.shot_count,
+                     campaign=results.run.meta.raw.get("campaign"), n_frames=rep.n_frames,
+                     n_frames_skipped=rep.n_skipped, rms_median_um=rep.rms_median_um, store_path=str(rep.store_path),
+                     timings_s=results.timings_s, config_hash=results.config.hash())
+
+
+def catalog_run_id(path: str | Path) -> str:
+    """The run's id for the catalog: ``run_id`` of its run.json, else the folder name."""
+    try:
+        doc = json.loads((Path(path) / "run.json").read_text())
+        if isinstance(doc, dict) and isinstance(doc.get("run_id"), str) and doc["run_id"]:
+            return doc["run_id"]
+    except (OSError, ValueError):
+        pass
+    return Path(path).name
+
+
+def ingest_run(path: str | Path, store: Store, config: PipelineConfig = PipelineConfig(),
+               catalog=None, front_end: str = "cli") -> IngestReport:
+    """Read, validate, process and store one run. Raises BoreError subclasses on bad input; the
+    store is only touched once everything has been computed. With a ``catalog``
+    (``storage.catalog.Catalog``) the attempt is recorded: processing, then ingested or failed with
+    the reason."""
+    t0 = time.perf_counter()
+    if catalog is not None:
+        run_id = catalog_run_id(path)
+        catalog.started(run_id, str(Path(path).absolute()), config.hash(), front_end)
+    try:
+        run = read_run(path, min_points_per_frame=config.min_points_per_frame)
+        results = process_run(run, config)
+        where = store_results(store, results, Path(path).absolute())
+    except BaseException as exc:
+        if catalog is not None:
+            reason = str(exc) if isinstance(exc, Exception) else type(exc).__name__
+            catalog.failed(run_id, reason if reason else type(exc).__name__)
+        raise
+    rep = report_for(results, where, time.perf_counter() - t0)
+    if catalog is not None:
+        record_ingested(catalog, rep, results)
+    return rep
 
 
 def expand_run_dirs(paths: list[Path]) -> list[Path]:

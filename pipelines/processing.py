@@ -80,6 +80,17 @@ def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, t
         return Straightness(z, nan, nan, nan, nan), (f"straightness not computed: {exc}",)
 
 
+def finish_results(run: Run, config: PipelineConfig, reg: RegistrationResult, grid: DeviationGrid,
+                   st: Straightness, st_warnings: tuple[str, ...], summary: RegionSummary,
+                   timings_s: dict) -> RunResults:
+    """Collect the stages' outputs into ``RunResults`` (with the run's warnings)."""
+    warnings = tuple(st_warnings)
+    n_bad = int((~reg.converged).sum())
+    if n_bad:
+        warnings += (f"{n_bad} frame(s) did not converge or could not be registered",)
+    return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s))
+
+
 def process_run(run: Run, config: PipelineConfig = PipelineConfig()) -> RunResults:
     """Register, grid, straightness and summarise a validated run."""
     t0 = time.perf_counter()
@@ -90,8 +101,5 @@ def process_run(run: Run, config: PipelineConfig = PipelineConfig()) -> RunResul
     st, warnings = straightness_run(run, reg)
     summary = region_summary(grid)
     t3 = time.perf_counter()
-    n_bad = int((~reg.converged).sum())
-    if n_bad:
-        warnings += (f"{n_bad} frame(s) did not converge or could not be registered",)
-    return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings,
-                      {"register_s": t1 - t0, "grid_s": t2 - t1, "straightness_summary_s": t3 - t2})
+    return finish_results(run, config, reg, grid, st, warnings, summary,
+                          {"register_s": t1 - t0, "grid_s": t2 - t1, "straightness_summary_s": t3 - t2})

@@ -1,0 +1,44 @@
+"""Run the Dagster definitions in-process over an inbox (what ``bore demo`` does): one tick of the
+inbox sensor, the ingest job for each run it requests, then the fleet job. The instance is a real
+on-disk one (``home``), so ``DAGSTER_HOME=home dagster dev -m pipelines.definitions`` shows the runs,
+their lineage, checks and metadata afterwards."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+
+QUIET = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
+
+
+def run_inbox_in_process(inbox: Path, store_dir: Path, home: Path, catalog_url: str | None = None) -> Iterator[str]:
+    import time
+
+    import dagster as dg
+
+    from pipelines.definitions import RUNS, BoreResource, build_definitions, inbox_sensor
+
+    home = Path(home).absolute()
+    home.mkdir(parents=True, exist_ok=True)
+    if not (home / "dagster.yaml").exists():
+        (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    bore = BoreResource(store_dir=str(Path(store_dir).absolute()), inbox_dir=str(Path(inbox).absolute()),
+                        catalog_url=catalog_url)
+    defs = build_definitions(bore)
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        with dg.build_sensor_context(instance=instance, resources={"bore": bore}) as ctx:
+            tick = inbox_sensor(ctx)
+        requests = list(tick.run_requests or [])
+        instance.add_dynamic_partitions(RUNS.name, [r.partition_key for r in requests])
+        job = defs.resolve_job_def("ingest_run_job")
+        for rr in requests:
+            t0 = time.perf_counter()
+            res = job.execute_in_process(partition_key=rr.partition_key, instance=instance, raise_on_error=False,
+                                         run_config=QUIET, tags={"dagster/run_key": rr.run_key})
+            checks = res.get_asset_check_evaluations()
+            ok = sum(c.passed for c in checks)
+            state = "ingested" if res.success else "FAILED"
+            yield (f"{rr.partition_key}: {state}, checks {ok}/{len(checks)} passed, "
+                   f"{time.perf_counter() - t0:.1f} s (dagster run {res.run_id[:8]})")
+        res = defs.resolve_job_def("fleet_job").execute_in_process(instance=instance, raise_on_error=False, run_config=QUIET)
+        yield f"fleet_job (wear_trends, maintenance_alerts): {'ok' if res.success else 'FAILED'}"
