@@ -297,10 +297,10 @@ def maintenance_alerts(context: dg.AssetExecutionContext, bore: BoreResource) ->
 FLEET = [wear_trends, maintenance_alerts]
 
 ingest_job = dg.define_asset_job("ingest_run_job", selection=dg.AssetSelection.assets(*PER_RUN),
-                                 partitions_def=RUNS, executor_def=dg.in_process_executor,
+                                 executor_def=dg.in_process_executor,
                                  description="Ingest one inspection run (a partition of bore_runs).")
 reprocess_job = dg.define_asset_job("reprocess_launcher_job", selection=dg.AssetSelection.assets(*PER_RUN),
-                                    partitions_def=RUNS, executor_def=dg.in_process_executor,
+                                    executor_def=dg.in_process_executor,
                                     description="Re-process runs of a launcher's history (requested by "
                                                 "config_change_sensor when the effective config changes).")
 fleet_job = dg.define_asset_job("fleet_job", selection=dg.AssetSelection.assets(*FLEET),
