@@ -358,11 +358,23 @@ def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
         cursor=json.dumps({"seen": sorted(seen | set(ids))}))
 
 
-@dg.asset_sensor(asset_key=dg.AssetKey("stored_run"), job=fleet_job, minimum_interval_seconds=10,
-                 default_status=dg.DefaultSensorStatus.RUNNING)
-def fleet_sensor(context: dg.SensorEvaluationContext, asset_event: dg.EventLogEntry):
-    """After runs are stored, refresh wear trends and maintenance alerts (once per stored event seen)."""
-    yield dg.RunRequest(run_key=f"fleet:{asset_event.storage_id}")
+IN_PROGRESS = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
+               dg.DagsterRunStatus.STARTED]
+
+
+@dg.sensor(job=fleet_job, minimum_interval_seconds=10, default_status=dg.DefaultSensorStatus.RUNNING)
+def fleet_sensor(context: dg.SensorEvaluationContext):
+    """After runs are stored, refresh wear trends and maintenance alerts: once per new ``stored_run``
+    materialisation (cursor: the storage id of the latest one handled), waiting while ingest runs are
+    still queued or running so that a campaign's burst of runs gives one refresh, not one per run."""
+    recs = context.instance.fetch_materializations(dg.AssetKey("stored_run"), limit=1).records
+    latest = recs[0].storage_id if recs else 0
+    if latest <= int(context.cursor or 0):
+        return dg.SensorResult(skip_reason="no run stored since the last refresh", cursor=context.cursor)
+    busy = context.instance.get_runs_count(dg.RunsFilter(job_name=ingest_job.name, statuses=IN_PROGRESS))
+    if busy:
+        return dg.SensorResult(skip_reason=f"waiting for {busy} ingest run(s) to finish", cursor=context.cursor)
+    return dg.SensorResult(run_requests=[dg.RunRequest(run_key=f"fleet:{latest}")], cursor=str(latest))
 
 
 @dg.sensor(job=reprocess_job, minimum_interval_seconds=60, default_status=dg.DefaultSensorStatus.RUNNING)

@@ -95,6 +95,12 @@ def test_every_asset_materialises_and_equals_bore_ingest(env, launcher, tmp_path
         a = pq.read_table(Store(bore.store_dir).run_paths(path.name)[0] / f"{table}.parquet")
         b = pq.read_table(other.run_paths(path.name)[0] / f"{table}.parquet")
         assert a.equals(b), table
+    # the fleet sensor, by its cursor: one refresh per new stored run
+    with dg.build_sensor_context(instance=instance) as ctx:
+        f1 = d.fleet_sensor(ctx)
+    assert [r.run_key for r in f1.run_requests] == [f"fleet:{f1.cursor}"]
+    with dg.build_sensor_context(instance=instance, cursor=f1.cursor) as ctx:
+        assert not d.fleet_sensor(ctx).run_requests
     # the fleet assets over the stored run; a threshold raises a maintenance alert
     bore.catalog().set_threshold("max_um", 1.0, level="warning")
     fleet = dg.materialize(d.PER_RUN + d.FLEET, selection=d.FLEET, instance=instance, resources={"bore": bore})
