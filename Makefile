@@ -6,13 +6,19 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo-output
 
-.PHONY: demo test install system-deps clean
+.PHONY: demo test install system-deps clean dagster
 
 demo: install
 	$(BIN)/bore demo --out $(DEMO_DIR)
 
 test: install
 	$(BIN)/python -m pytest -q
+
+# The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox.
+dagster: install
+	mkdir -p dagster-local/inbox dagster-local/home
+	DAGSTER_HOME=$(CURDIR)/dagster-local/home BORE_STORE=$(CURDIR)/dagster-local/store \
+	BORE_INBOX=$(CURDIR)/dagster-local/inbox $(BIN)/dagster dev -m pipelines.definitions -h 127.0.0.1 -p 3000
 
 install: $(STAMP)
 
@@ -31,4 +37,4 @@ system-deps:
 	fi
 
 clean:
-	rm -rf $(VENV) $(DEMO_DIR) bore-store .pytest_cache
+	rm -rf $(VENV) $(DEMO_DIR) bore-store .pytest_cache dagster-local

@@ -338,24 +338,32 @@ def _record_received(cat, rid: str, path: Path, doc: dict) -> None:
 @dg.sensor(job=ingest_job, minimum_interval_seconds=5, default_status=dg.DefaultSensorStatus.RUNNING)
 def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
     """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
-    ingestion once (run_key ingest:<run_id>). The cursor is the set of run ids already requested, so a
-    run is never requested twice, and one that lands while a tick runs is picked up by the next tick."""
+    ingestion once (run_key ingest:<run_id>). The cursor is the set of run ids already handled, so a
+    run is never requested twice, and one that lands while a tick runs is picked up by the next tick
+    (nothing is skipped by time). A run the catalog shows ingested after its DONE was written is not
+    requested again (e.g. when the cursor starts empty over runs `bore ingest` or the demo took)."""
     seen = set(json.loads(context.cursor)["seen"]) if context.cursor else set()
-    new, cat = [], None
+    new, done_before, cat = [], [], None
     for rid, path, doc in complete_runs(Path(bore.inbox_dir)):
-        if rid in seen or rid in {n for n, _ in new}:
+        if rid in seen or rid in {n for n, _ in new} or rid in done_before:
             continue
         cat = cat or bore.catalog()
+        row = cat.run(rid)
+        if row and row["status"] == "ingested" and row["finished_at"] and \
+                row["finished_at"].timestamp() > (path / "DONE").stat().st_mtime:
+            done_before.append(rid)  # already ingested (by `bore ingest`, the demo, or a lost cursor)
+            continue
         _record_received(cat, rid, path, doc)
         new.append((rid, path))
+    cursor = json.dumps({"seen": sorted(seen | {r for r, _ in new} | set(done_before))})
     if not new:
-        return dg.SensorResult(skip_reason="no new complete runs in the inbox", cursor=context.cursor)
+        return dg.SensorResult(skip_reason="no new complete runs in the inbox", cursor=cursor)
     ids = [rid for rid, _ in new]
     return dg.SensorResult(
         run_requests=[dg.RunRequest(run_key=f"ingest:{rid}", partition_key=rid, tags={"bore/source": str(p)})
                       for rid, p in new],
         dynamic_partitions_requests=[RUNS.build_add_request(ids)],
-        cursor=json.dumps({"seen": sorted(seen | set(ids))}))
+        cursor=cursor)
 
 
 IN_PROGRESS = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,

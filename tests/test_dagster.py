@@ -228,6 +228,20 @@ def test_inbox_sensor_cursor(env, launcher):
     assert bore.run_path("L01-000000-z") == (inbox / "trolley-dump-17").absolute()
 
 
+def test_inbox_sensor_skips_runs_already_ingested(env, launcher):
+    bore, inbox, instance = env
+    a = write_run(launcher, inbox, 0)
+    ingest_run(a, Store(bore.store_dir), catalog=bore.catalog())
+    r = tick(bore, instance, None)  # a fresh cursor over a run `bore ingest` already took
+    assert requested(r) == [] and json.loads(r.cursor)["seen"] == [a.name]
+    import os
+    import time
+
+    later = time.time() + 5  # the trolley re-delivers the run (a new DONE): it is ingested again
+    os.utime(a / "DONE", (later, later))
+    assert requested(tick(bore, instance, None)) == [("ingest:L01-000000-a", "L01-000000-a")]
+
+
 def test_sweep_schedule_requests_only_pending(env, launcher):
     bore, inbox, instance = env
     write_run(launcher, inbox, 0)
@@ -260,3 +274,20 @@ def test_config_change_sensor_reprocesses_stale_runs(env, small_run, tmp_path):
 def test_catalog_default_is_in_the_store(env):
     bore, _, _ = env
     assert Catalog(store_root=bore.store_dir).url.endswith("store/catalog.sqlite")
+
+
+def test_demo_runs_through_dagster(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    monkeypatch.delenv("BORE_CATALOG_URL", raising=False)
+    r = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--frames", "30"])
+    assert r.exit_code == 0, r.output
+    assert r.stdout.count("ingested, checks 6/6 passed") == 3 and "fleet_job (wear_trends, maintenance_alerts): ok" in r.stdout
+    assert "Region summary" in r.stdout and "dagster dev -m pipelines.definitions" in r.stdout
+    with dg.DagsterInstance.from_config(str(tmp_path / "demo" / "dagster_home")) as inst:
+        assert inst.get_runs_count(dg.RunsFilter(job_name="ingest_run_job", statuses=[dg.DagsterRunStatus.SUCCESS])) == 3
+        assert sorted(inst.get_dynamic_partitions("bore_runs")) == ["L01-000000-a", "L01-000300-a", "L01-000600-a"]
+    rows = Catalog(store_root=tmp_path / "demo" / "store").runs()
+    assert [(x["status"], x["front_end"]) for x in rows] == [("ingested", "dagster")] * 3
