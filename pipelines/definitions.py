@@ -77,9 +77,15 @@ class BoreResource(dg.ConfigurableResource):
     def pipeline_config(self):
         from pipelines.processing import PipelineConfig
 
+        from analytics.errors import ConfigError
+
         if not self.config_path:
             return PipelineConfig()
-        return PipelineConfig.from_dict(json.loads(Path(self.config_path).read_text()))
+        try:
+            doc = json.loads(Path(self.config_path).read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"cannot read the settings: {exc}", file=self.config_path) from None
+        return PipelineConfig.from_dict(doc)
 
     def run_path(self, run_id: str, catalog=None) -> Path:
         """The run's folder: where the catalog saw it, else ``INBOX/run_id``."""

@@ -20,7 +20,8 @@ def cli(*args):
 def snapshot(store):
     out = {}
     for p in sorted(store.rglob("*")):
-        if p.is_file() and ".lock" not in p.name:
+        # the run catalog (catalog.sqlite in the store) records the failure; the data must not change
+        if p.is_file() and ".lock" not in p.name and not p.name.startswith("catalog.sqlite"):
             out[str(p.relative_to(store))] = hashlib.sha256(p.read_bytes()).hexdigest()
     return out
 
@@ -130,6 +131,12 @@ def test_untrustworthy_run_is_refused(case, tmp_path, small_run, store_with_one_
     assert snapshot(store_with_one_run) == before
     q = cli("query", "--store", store_with_one_run, "--format", "csv", "SELECT run_id FROM runs")
     assert q.stdout.split() == ["run_id", "kept-run"]
+    from storage.catalog import Catalog
+
+    rows = {r["run_id"]: r for r in Catalog(store_root=store_with_one_run).runs()}
+    assert rows["kept-run"]["status"] == "ingested"
+    [bad] = [r for k, r in rows.items() if k != "kept-run"]
+    assert bad["status"] == "failed" and bad["reason"] and all(w in bad["reason"] for w in words[1:]), bad
 
 
 def test_bad_frames_are_skipped_and_reported(tmp_path, small_run):
