@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import warnings
+
 import numpy as np
 
 from .errors import DegenerateFitError
@@ -45,7 +47,9 @@ def icc(values) -> ICCResult:
     saved = dict(pg.options)
     pg.options.pop("round.column.CI95", None)  # pingouin rounds the interval to 2 decimals by default
     try:
-        res = pg.intraclass_corr(data=df, targets="target", raters="rater", ratings="value")
+        with warnings.catch_warnings():  # pingouin's own use of a pandas keyword pandas deprecates
+            warnings.filterwarnings("ignore", message="The inplace keyword")
+            res = pg.intraclass_corr(data=df, targets="target", raters="rater", ratings="value")
     finally:
         pg.options.clear()
         pg.options.update(saved)

@@ -321,7 +321,7 @@ def demo(
     print_table(st.query("SELECT run_id, shot_count, region, round(mean_um, 1) AS mean_um, round(p01_um, 1) AS p01_um, "
                          "round(p99_um, 1) AS p99_um, round(min_um, 1) AS min_um, round(max_um, 1) AS max_um "
                          "FROM region_summary ORDER BY shot_count, region"))
-    typer.echo("Wear trends (least-squares rate over the runs):")
+    typer.echo("Wear trends (Theil-Sen rate over the runs; forecasts and intervals in the wear_trends view and the report):")
     print_table(st.query("SELECT launcher_id, region, metric, round(rate_um_per_shot, 4) AS rate_um_per_shot, n_runs "
                          "FROM wear_trends WHERE metric IN ('mean_um', 'p99_um', 'min_um') ORDER BY region, metric"))
     typer.echo("Straightness (max |deviation| from the chord, um):")
