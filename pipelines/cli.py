@@ -311,6 +311,166 @@ def bench_accuracy(
                           "limit": list(LIMITS.values())}))
 
 
+# ---------------------------------------------------------------------------- trolley side (issue 6)
+@app.command()
+def calibrate(
+    images: List[Path] = typer.Argument(..., help="Checkerboard images (PNG/TIFF...), the board at varied angles, at least 3."),
+    plane: List[Path] = typer.Option(..., "--plane", help="Image(s) of the board held in the laser plane (repeat the option for more)."),
+    out: Path = typer.Option(Path("calibration.json"), help="Calibration file to write (bore-calibration/1)."),
+    board: str = typer.Option("9x6", help="Inner corners of the checkerboard, COLSxROWS."),
+    square_mm: float = typer.Option(8.0, help="Checkerboard square size (mm)."),
+    plane_origin_mm: str = typer.Option("-32,-20", help="Laser-plane position (x_mm,y_mm) of the plane target's first inner corner."),
+):
+    """Calibrate the trolley camera: intrinsics and distortion from checkerboard views (Zhang), then
+    the laser-plane homography (eq. 2) from views of the board held in the laser plane. Prints the
+    reprojection error per view and writes the calibration file."""
+    import pyarrow as pa
+
+    from analytics.errors import BoreError
+    from pipelines.trolley import calibrate_files, parse_board
+
+    try:
+        origin = tuple(float(v) for v in plane_origin_mm.split(","))
+        if len(origin) != 2:
+            raise ValueError
+    except ValueError:
+        _fail(f"--plane-origin-mm: expected two numbers x_mm,y_mm, got {plane_origin_mm!r}")
+    try:
+        rep = calibrate_files(images, plane, parse_board(board, square_mm), origin)
+        rep.camera.save(out)
+    except BoreError as exc:
+        _fail(str(exc))
+    cam = rep.camera
+    used = [str(p) for p in images if not any(r.startswith(f"{p}:") for r in rep.rejected)]
+    print_table(pa.table({"view": used + [str(p) for p in plane if not any(r.startswith(f"{p}:") for r in rep.rejected)],
+                         "kind": ["checkerboard"] * len(used) + ["laser plane"] * len(rep.plane_view_rms_px),
+                         "rms_px": [round(v, 4) for v in rep.view_rms_px + rep.plane_view_rms_px]}))
+    for r in rep.rejected:
+        typer.echo(f"  not used: {r}")
+    k, d = cam.K, cam.dist
+    typer.echo(f"fx_px {k[0, 0]:.3f}  fy_px {k[1, 1]:.3f}  cx_px {k[0, 2]:.3f}  cy_px {k[1, 2]:.3f}  "
+               f"k1 {d[0]:.5f} k2 {d[1]:.5f} p1 {d[2]:.6f} p2 {d[3]:.6f}")
+    typer.echo(f"reprojection rms_px: intrinsics {cam.intrinsics_rms_px:.4f} ({cam.n_views} views), "
+               f"laser plane {cam.plane_rms_px:.4f}; plane scale {cam.mm_per_px():.4f} mm per px")
+    typer.echo(f"wrote {out}")
+
+
+@app.command("simulate-trolley")
+def simulate_trolley(
+    out: Path = typer.Argument(..., help="Folder to write into."),
+    launcher: str = typer.Option("L01", help="Launcher id."),
+    shots: int = typer.Option(600, min=0, help="Shot count of the simulated bore."),
+    frames: int = typer.Option(20, min=2, help="Frames (camera images) of the raw run."),
+    seed: int = typer.Option(0, help="Seed of the launcher and the noise."),
+    boards: bool = typer.Option(False, "--boards", help="Also render calibration images (checkerboards) into OUT/calibration-images."),
+):
+    """The virtual trolley: render a raw run (camera images of a simulated bore, bore-raw-run/1) and,
+    with --boards, checkerboard images to try 'bore calibrate' on."""
+    from pipelines.trolley import simulate_boards, simulate_trolley_run
+
+    path = simulate_trolley_run(out, launcher, shots, frames, seed)
+    typer.echo(f"wrote raw run {path} ({frames} frames, 1280 x 1024 px)")
+    if boards:
+        b = simulate_boards(out / "calibration-images", seed=seed)
+        typer.echo(f"wrote {len(b['boards'])} checkerboard images and {b['plane'][0]} into {out / 'calibration-images'}; try:\n"
+                   f"  bore calibrate {out / 'calibration-images'}/board-*.png --plane {b['plane'][0]} --out calibration.json")
+
+
+@app.command()
+def extract(
+    raw_run: Path = typer.Argument(..., help="Raw run folder (bore-raw-run/1: images/, calibration.json, frames.parquet)."),
+    out_run: Path = typer.Argument(..., help="bore-run/1 run folder to write (replaced if it exists)."),
+    workers: int = typer.Option(2, min=1, help="Threads decoding and extracting images."),
+):
+    """Extract the ring stripe and the dot-laser spot of every image of a raw run, in laser-plane mm,
+    and write a bore-run/1 run ('bore ingest' also accepts raw runs directly)."""
+    from analytics.errors import BoreError
+    from sensors.raw import extract_raw_run
+
+    t0 = __import__("time").perf_counter()
+    try:
+        def progress(k, n):
+            if k == n or k % max(1, n // 10) == 0:
+                typer.echo(f"extracted {k}/{n} frames", err=True)
+        path = extract_raw_run(raw_run, out_run, workers=workers, progress=progress)
+    except BoreError as exc:
+        _fail(str(exc))
+    typer.echo(f"wrote {path} in {__import__('time').perf_counter() - t0:.1f} s")
+
+
+@app.command()
+def acquire(
+    trolley: str = typer.Option(..., help="Trolley controller port: /dev/ttyUSB0, socket://host:port, or sim:// for the virtual trolley "
+                                          "(sim://?silent_after=N&corrupt_at=i,j&time_scale=X injects faults / speeds the clock)."),
+    rangefinder: str = typer.Option(..., help="Rangefinder port (as --trolley)."),
+    camera: str = typer.Option(..., help="Camera source: sim:// (the virtual trolley's camera) or a folder of images to replay."),
+    out: Path = typer.Option(..., help="Raw run folder to write (must be new or empty)."),
+    turntable: Optional[str] = typer.Option(None, help="Turntable port of the spatial positioning device (homed at the start)."),
+    frames: int = typer.Option(20, min=1, help="Frames to record (one per 6 mm step)."),
+    calibration: Optional[Path] = typer.Option(None, help="Calibration file (bore-calibration/1); default for sim://: the virtual camera's."),
+    profile: Optional[Path] = typer.Option(None, help="Design profile; default: the concave R60 example."),
+    launcher: str = typer.Option("L01", help="Launcher id."),
+    shots: int = typer.Option(600, min=0, help="Shot count of the launcher at this inspection."),
+    run_id: Optional[str] = typer.Option(None, help="Run id (default LAUNCHER-SHOTS-a)."),
+    settle_s: float = typer.Option(0.2, min=0, help="Wait after each step before capturing (s)."),
+    timeout_s: float = typer.Option(0.5, min=0.01, help="Device answer timeout per attempt (s)."),
+    retries: int = typer.Option(2, min=0, help="Further attempts after a timeout or a bad checksum."),
+    seed: int = typer.Option(0, help="Seed of the virtual trolley's bore and noise."),
+    force: bool = typer.Option(False, "--force", help="Replace OUT if it is not empty."),
+):
+    """Record a raw run step by step (move, settle, capture, range) with a progress bar and live
+    registration numbers; DONE is written only after the last frame, so an interrupted or failed
+    acquisition is never ingested."""
+    from analytics.errors import BoreError
+    from pipelines.trolley import Ports, preview, run_acquisition
+    from sensors.runformat import default_profile_path, load_profile
+    from sensors.simulator import run_id_for
+
+    prof = load_profile(profile or default_profile_path())
+    meta = {"format": "bore-raw-run/1", "run_id": run_id or run_id_for(launcher, shots), "launcher_id": launcher,
+            "shot_count": shots, "trolley": {"id": "T-VIRTUAL" if trolley.startswith("sim://") else "T1",
+                                              "wheelbase_mm": 150.0, "step_mm": 6.0, "reflector_to_laser_plane_mm": 85.0},
+            "range_offset_mm": 12.0, "notes": "bore acquire"}
+    state = {}
+
+    def on_frame(rec):
+        cam = state.get("camera")
+        if cam is None:
+            from sensors.camera import CameraModel
+
+            cam = state["camera"] = CameraModel.load(out / "calibration.json")
+        pv = preview(rec.image, cam, prof)
+        done = rec.frame + 1
+        bar = "#" * int(30 * done / frames) + "." * (30 - int(30 * done / frames))
+        reg = (f"rms_um {pv['rms_um']:6.2f} roll_mrad {pv['roll_mrad']:7.3f} tx_mm {pv['tx_mm']:7.4f} ty_mm {pv['ty_mm']:7.4f}"
+               if "rms_um" in pv else f"not registered: {pv.get('error')}")
+        typer.echo(f"[{bar}] {done}/{frames}  z_mm {rec.z_trolley_mm:8.2f}  range_mm {rec.range_mm:8.3f}  "
+                   f"points {pv['points']:5d}  {reg}")
+
+    try:
+        path, retried = run_acquisition(Ports(trolley, rangefinder, camera, turntable), out, meta, frames, settle_s,
+                                        timeout_s, retries, calibration, profile, seed, on_frame, overwrite=force)
+    except BoreError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        typer.echo(f"acquisition stopped: {out} is incomplete (no DONE) and will not be ingested", err=True)
+        raise typer.Exit(1)
+    extra = ", ".join(f"{k} {v}" for k, v in retried.items() if v)
+    typer.echo(f"wrote {path} ({frames} frames, DONE){'; retried: ' + extra if extra else ''}")
+
+
+@bench_app.command("extraction")
+def bench_extraction(
+    frames: int = typer.Option(120, min=10, help="Frames to extract (rendered 1280 x 1024 px, repeated)."),
+):
+    """Stripe + spot extraction throughput on rendered 1280 x 1024 frames (limit: >= 60 frames/s)."""
+    import pyarrow as pa
+
+    from pipelines.trolley import bench_extraction as run
+
+    rows = run(frames)
+    print_table(pa.table({k: [r[k] for r in rows] for k in rows[0]}))
+
+
 def main() -> None:
     """Entry point: BoreErrors and unexpected errors end as one line on stderr, never a traceback
     (set BORE_DEBUG=1 to see it)."""

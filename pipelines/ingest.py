@@ -56,12 +56,38 @@ def ingest_run(path: str | Path, store: Store, config: PipelineConfig = Pipeline
     """Read, validate, process and store one run. Raises BoreError subclasses on bad input; the
     store is only touched once everything has been computed."""
     t0 = time.perf_counter()
+    from sensors.raw import is_raw_run
+
+    if is_raw_run(path):  # a raw trolley run (bore-raw-run/1): extract it into a temporary bore-run/1 first
+        return _ingest_raw(Path(path), store, config, t0)
     run = read_run(path, min_points_per_frame=config.min_points_per_frame)
     results = process_run(run, config)
     where = store_results(store, results, Path(path).absolute())
     import numpy as np
 
     rms = float(np.nanmedian(results.registration.rms_um)) if results.registration.registered.any() else float("nan")
+    return IngestReport(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, run.n_frames,
+                        len(run.skipped), rms, where, results.warnings, time.perf_counter() - t0)
+
+
+def _ingest_raw(path: Path, store: Store, config: PipelineConfig, t0: float) -> IngestReport:
+    import shutil
+    import tempfile
+
+    import numpy as np
+
+    from sensors.raw import extract_raw_run
+
+    tmp = Path(tempfile.mkdtemp(prefix="bore-extract-"))
+    try:
+        extracted = extract_raw_run(path, tmp / "run")
+        run = read_run(extracted, min_points_per_frame=config.min_points_per_frame)
+        results = process_run(run, config)
+        where = store_results(store, results, path.absolute())
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    reg = results.registration
+    rms = float(np.nanmedian(reg.rms_um)) if reg.registered.any() else float("nan")
     return IngestReport(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, run.n_frames,
                         len(run.skipped), rms, where, results.warnings, time.perf_counter() - t0)
 

@@ -190,8 +190,13 @@ def find_corners(image: np.ndarray, board: Board) -> np.ndarray | None:
                                             cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
         return None
+    # refinement window: about a third of the smallest corner spacing (large windows average more
+    # of the edges, but must not reach the neighbouring corners)
+    c = corners.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(), np.linalg.norm(np.diff(c, axis=1), axis=2).min())
+    half = int(np.clip(0.35 * spacing, 3, 15))
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    corners = cv2.cornerSubPix(img, corners, (7, 7), (-1, -1), crit)
+    corners = cv2.cornerSubPix(img, corners, (half, half), (-1, -1), crit)
     return corners.reshape(-1, 2).astype(float)
 
 

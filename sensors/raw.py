@@ -27,8 +27,11 @@ RAW_FORMAT = "bore-raw-run/1"
 IMAGES_DIR = "images"
 
 
+IMAGE_EXT = ".pgm"  # binary 8-bit PGM: lossless and decoded ~100x faster than PNG (noise defeats compression)
+
+
 def image_name(frame: int) -> str:
-    return f"{frame:06d}.png"
+    return f"{frame:06d}{IMAGE_EXT}"
 
 
 def is_raw_run(path: str | os.PathLike) -> bool:
@@ -155,7 +158,7 @@ def extract_raw_run(raw_dir: str | os.PathLike, out_dir: str | os.PathLike,
 
 class RawRunWriter:
     """Writes a raw run frame by frame (what ``bore acquire`` does): run.json, profile.json and
-    calibration.json first, one PNG per frame as it is captured, frames.parquet rewritten atomically
+    calibration.json first, one image per frame as it is captured, frames.parquet rewritten atomically
     after every frame, and ``DONE`` only by :meth:`finish`. An interrupted acquisition leaves a
     readable but incomplete run (no DONE), which ingest refuses."""
 
@@ -179,9 +182,12 @@ class RawRunWriter:
     def add(self, frame: int, image: np.ndarray, range_mm: float, t_s: float) -> None:
         import cv2
 
-        ok, buf = cv2.imencode(".png", np.asarray(image))
+        img = np.asarray(image)
+        if img.ndim != 2 or img.dtype != np.uint8:
+            raise ValueError(f"image must be grey uint8 with shape (H, W), got {img.dtype} {img.shape}")
+        ok, buf = cv2.imencode(IMAGE_EXT, img)
         if not ok:
-            raise RunFormatError("cannot encode the image as PNG", file=str(self.path / IMAGES_DIR / image_name(frame)))
+            raise RunFormatError("cannot encode the image", file=str(self.path / IMAGES_DIR / image_name(frame)))
         atomic_write_bytes(self.path / IMAGES_DIR / image_name(frame), buf.tobytes())
         self.frame.append(int(frame))
         self.range_mm.append(float(range_mm))
