@@ -471,6 +471,30 @@ def bench_extraction(
     print_table(pa.table({k: [r[k] for r in rows] for k in rows[0]}))
 
 
+@bench_app.command("trolley")
+def bench_trolley(
+    seeds: int = typer.Option(3, min=1, help="Simulated launchers (seeds 0..N-1)."),
+    frames: int = typer.Option(60, min=5, help="Rendered frames per run."),
+    speckle: float = typer.Option(0.15, min=0, help="Relative speckle RMS of the rendered stripe."),
+    calibrated: bool = typer.Option(True, help="Also extract with a camera calibrated from rendered checkerboards."),
+):
+    """Pixels-to-grid accuracy on the virtual trolley's 1280 x 1024 frames of known bores (600 shots):
+    deviation grid error after registration (limit p99 <= 30 um), spot error (< 10 um), and with
+    --calibrated the calibration figures (focal error < 0.2 %, rms < 0.1 px)."""
+    import pyarrow as pa
+
+    from pipelines.trolley import bench_rendered_accuracy
+    from sensors.render import RenderConfig
+
+    rows = []
+    for seed in range(seeds):
+        for cal in ([False, True] if calibrated else [False]):
+            rows.append(bench_rendered_accuracy(seed, frames, render_cfg=RenderConfig(speckle=speckle), calibrated=cal))
+            typer.echo(f"  seed {seed}, {'calibrated' if cal else 'true'} camera: done", err=True)
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    print_table(pa.table({k: [r.get(k) for r in rows] for k in keys}))
+
+
 def main() -> None:
     """Entry point: BoreErrors and unexpected errors end as one line on stderr, never a traceback
     (set BORE_DEBUG=1 to see it)."""

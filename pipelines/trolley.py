@@ -236,3 +236,59 @@ def bench_extraction(frames: int = 120, distinct: int = 12, seed: int = 0) -> li
                      "frames_per_s": round(frames / dt, 1), "ms_per_frame": round(1000 * dt / frames, 2),
                      "points_per_frame": round(n_pts / frames), "limit_frames_per_s": ">= 60"})
     return rows
+
+
+def bench_rendered_accuracy(seed: int, frames: int = 60, shots: int = 600, render_cfg=None,
+                            calibrated: bool = False, extract_cfg=None) -> dict:
+    """Accuracy of the whole path from pixels to the deviation grid on the virtual trolley's frames
+    of a known bore: render, extract (with the true camera, or with one calibrated from rendered
+    checkerboards when ``calibrated``), register, grid, and compare with the simulator's truth."""
+    import tempfile
+
+    from analytics.deviation import deviation_grid
+    from analytics.registration import register_frames
+    from sensors.camera import Board, calibrate
+    from sensors.extraction import ExtractionConfig, extract_frame
+    from sensors.render import (RenderConfig, calibration_views, default_camera, plane_target_pose,
+                                render_checkerboard, render_run_frames)
+    from sensors.runformat import default_profile_path, load_profile
+    from analytics.frames import pad_frames
+    from sensors.simulator import LauncherModel, ScanConfig, simulate_run
+
+    prof = load_profile(default_profile_path())
+    model = LauncherModel.build("L01", prof, seed=seed, bore_length_mm=2000.0)
+    sim = simulate_run(model, shots, np.random.default_rng([seed, 6]),
+                       ScanConfig(n_frames=frames, points_per_frame=100, step_mm=1800.0 / frames))
+    truth_cam = default_camera()
+    cam = truth_cam
+    row = {"seed": seed, "frames": frames, "camera": "calibrated" if calibrated else "true"}
+    if calibrated:
+        board = Board()
+        rng = np.random.default_rng([seed, 7])
+        imgs = [render_checkerboard(truth_cam, board, rv, tv, noise=1.0, rng=rng) for rv, tv in calibration_views(12, seed)]
+        origin = (-32.0, -20.0)
+        plane = render_checkerboard(truth_cam, board, *plane_target_pose(truth_cam, board, origin), noise=1.0, rng=rng)
+        rep = calibrate(imgs, [plane], board, plane_origin_mm=origin)
+        cam = rep.camera
+        row.update(focal_err_pct=round(100 * (cam.K[0, 0] / truth_cam.K[0, 0] - 1), 4),
+                   cal_rms_px=round(cam.intrinsics_rms_px, 4), plane_rms_px=round(cam.plane_rms_px, 4))
+    fi, xy, spots = [], [], []
+    for r, img in render_run_frames(sim, truth_cam, np.random.default_rng([seed, 8]), render_cfg or RenderConfig()):
+        ex = extract_frame(img, cam, extract_cfg or ExtractionConfig())
+        fi.append(np.full(len(ex.xy_mm), r))
+        xy.append(ex.xy_mm)
+        spots.append(ex.spot_mm)
+    frames_p = pad_frames(np.concatenate(fi), np.concatenate(xy), frames)
+    reg = register_frames(frames_p, prof)
+    grid = deviation_grid(frames_p, reg, prof)
+    dense = grid.dense()
+    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.bin_mm)
+    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= 3.0)[None, :]
+    err = np.abs(dense - truth)[use]
+    true_spot = np.column_stack([sim.frames["spot_x_mm"], sim.frames["spot_y_mm"]])
+    spot_err = 1000 * np.linalg.norm(np.asarray(spots) - true_spot, axis=1)
+    off = 1000 * np.hypot(reg.tx_mm - sim.truth.tx_mm, reg.ty_mm - sim.truth.ty_mm)
+    row.update(points_per_frame=int(np.median(frames_p.counts)), grid_p50_um=round(float(np.percentile(err, 50)), 2),
+               grid_p99_um=round(float(np.percentile(err, 99)), 2), offset_p99_um=round(float(np.percentile(off, 99)), 2),
+               spot_max_um=round(float(np.nanmax(spot_err)), 2))
+    return row

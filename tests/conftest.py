@@ -83,3 +83,9 @@ def small_run(tmp_path_factory, launcher):
     d = tmp_path_factory.mktemp("runs") / "L01-000300-a"
     save_run(sim, d)
     return d
+
+# acceptance limits (issue 6: the trolley side; rendered 1280 x 1024 frames over a ~100 mm field)
+CAL_FOCAL_REL_TOL = 0.002          # calibrated focal length within 0.2 %
+CAL_RMS_PX = 0.1                   # reprojection RMS of the checkerboard views
+RENDERED_GRID_P99_UM = 30.0        # deviation grid error p99 from rendered frames, after registration
+SPOT_ERR_UM = 10.0                 # dot-laser spot centre error
