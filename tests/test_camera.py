@@ -69,3 +69,27 @@ def test_too_few_views_is_a_clear_error(views):
     blank = np.full_like(imgs[0], 100)
     with pytest.raises(CalibrationError, match="at least 3 views"):
         calibrate([imgs[0], blank, blank], [plane], board, names=["a.png", "b.png", "c.png"])
+
+
+def test_calibrate_cli(tmp_path, views):
+    import cv2
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    cam, _, imgs, plane = views
+    files = []
+    for i, im in enumerate(imgs):
+        files.append(str(tmp_path / f"b{i}.png"))
+        cv2.imwrite(files[-1], im)
+    cv2.imwrite(str(tmp_path / "plane.png"), plane)
+    out = tmp_path / "calibration.json"
+    res = CliRunner().invoke(app, ["calibrate", *files, "--plane", str(tmp_path / "plane.png"), "--out", str(out),
+                                   "--plane-origin-mm", f"{ORIGIN[0]},{ORIGIN[1]}"])
+    assert res.exit_code == 0, res.output
+    assert "reprojection rms_px" in res.output and "laser plane" in res.output
+    back = CameraModel.load(out)
+    assert abs(back.K[0, 0] / cam.K[0, 0] - 1) < CAL_FOCAL_REL_TOL
+    res = CliRunner().invoke(app, ["calibrate", str(tmp_path / "missing.png"), "--plane", str(tmp_path / "plane.png"),
+                                   "--out", str(tmp_path / "x.json")])
+    assert res.exit_code == 2 and "missing.png: cannot read the image" in res.output

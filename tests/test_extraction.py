@@ -143,3 +143,17 @@ def test_ingest_accepts_a_raw_run(rendered, tmp_path):
     assert rep.n_frames == SCAN6.n_frames
     n = st.query("SELECT count(*) AS n FROM deviation").to_pylist()[0]["n"]
     assert n > 0.8 * SCAN6.n_frames * 200
+
+
+def test_extract_cli_and_ingest_cli(rendered, tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    _, _, raw, _ = rendered
+    res = CliRunner().invoke(app, ["extract", str(raw), str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    run = read_run(tmp_path / "out")
+    assert run.n_frames == SCAN6.n_frames and "extraction" in run.meta.raw
+    res = CliRunner().invoke(app, ["extract", str(tmp_path / "nope"), str(tmp_path / "out2")])
+    assert res.exit_code == 2 and "nope: not a run directory" in res.output

@@ -51,12 +51,14 @@ class LineDevice:
         import serial
 
         last = None
+        # one sequence number for all attempts of this request: the device answers a repeated
+        # (seq, request) from its cache instead of executing it again (STEP must not step twice)
+        self._seq = (self._seq + 1) % 10000
+        seq = self._seq
+        line = encode(" ".join([str(seq), command, *[str(a) for a in args]]))
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retried += 1
-            self._seq = (self._seq + 1) % 10000
-            seq = self._seq
-            line = encode(" ".join([str(seq), command, *[str(a) for a in args]]))
             try:
                 self._ser.reset_input_buffer()
                 self._ser.write(line)

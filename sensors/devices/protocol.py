@@ -6,7 +6,9 @@ See ``docs/device-protocols.md``. One request, one response, ASCII, one line eac
     response:  <seq> OK [key=value ...]*<CK>\\n
                <seq> ERR <code> <message>*<CK>\\n
 
-``seq`` is a decimal request number (0-9999, chosen by the host, echoed by the device), ``CK`` two
+``seq`` is a decimal request number (0-9999, chosen by the host, echoed by the device; a retried
+request keeps its number, and a device that receives the same ``seq`` and request again answers it
+again without executing it twice), ``CK`` two
 upper-case hex digits: the XOR of every byte before the ``*`` (as in NMEA 0183). A line with a
 wrong or missing checksum is ignored by the device (so the host times out and retries) and refused
 by the host (so it retries). The host discards responses whose ``seq`` is not the one it waits for

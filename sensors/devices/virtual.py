@@ -53,6 +53,7 @@ class VirtualDevice:
     def __init__(self, faults: Faults | None = None):
         self.faults = faults or Faults()
         self.n_requests = 0
+        self._last = None
         self._lock = threading.Lock()
         self._srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -114,11 +115,16 @@ class VirtualDevice:
             f = self.faults
             if (f.silent_after is not None and n >= f.silent_after) or n in f.silent_at:
                 return None
-            try:
-                payload = self.handle(cmd, args)
-                text = f"{seq} OK" + (f" {payload}" if payload else "")
-            except _Refuse as exc:
-                text = f"{seq} ERR {exc.code} {exc.message}"
+            key = (seq, cmd, tuple(args))
+            if self._last is not None and self._last[0] == key:
+                text = self._last[1]  # a retry: answer again, do not execute again
+            else:
+                try:
+                    payload = self.handle(cmd, args)
+                    text = f"{seq} OK" + (f" {payload}" if payload else "")
+                except _Refuse as exc:
+                    text = f"{seq} ERR {exc.code} {exc.message}"
+                self._last = (key, text)
         out = encode(text)
         if n in f.corrupt_at:
             out = out[:-3] + (b"00" if out[-3:-1] != b"00" else b"FF") + b"\n"
