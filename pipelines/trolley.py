@@ -243,7 +243,6 @@ def bench_rendered_accuracy(seed: int, frames: int = 60, shots: int = 600, rende
     """Accuracy of the whole path from pixels to the deviation grid on the virtual trolley's frames
     of a known bore: render, extract (with the true camera, or with one calibrated from rendered
     checkerboards when ``calibrated``), register, grid, and compare with the simulator's truth."""
-    import tempfile
 
     from analytics.deviation import deviation_grid
     from analytics.registration import register_frames

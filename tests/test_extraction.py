@@ -1,7 +1,6 @@
 """Stripe and spot extraction on the virtual trolley's rendered frames, the raw run format and
 ingesting a raw run (issue 6): pixels -> laser-plane mm -> registration -> deviation grid, with truth."""
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from analytics.errors import RunFormatError
 from pipelines.processing import process_run
-from sensors.extraction import ExtractionConfig, extract_frame
+from sensors.extraction import extract_frame
 from sensors.raw import extract_raw_run, is_raw_run, read_raw_run, write_raw_run
 from sensors.render import RenderConfig, default_camera, render_run_frames, true_curve_plane_mm
 from sensors.runformat import read_run
