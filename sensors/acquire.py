@@ -26,14 +26,17 @@ class FrameSource(Protocol):
     def capture(self) -> np.ndarray: ...
 
 
+IMAGE_SUFFIXES = (".pgm", ".png", ".tif", ".tiff", ".bmp", ".jpg")
+
+
 class FolderCamera:
     """Replays the images of a folder (sorted by name) as a camera (for dry runs and tests)."""
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
-        self.files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg"))
+        self.files = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not self.files:
-            raise RunFormatError("no images (.png, .tif, .bmp, .jpg) in the camera folder", file=str(self.folder))
+            raise RunFormatError("no images (" + ", ".join(IMAGE_SUFFIXES) + ") in the camera folder", file=str(self.folder))
         self._k = 0
 
     def capture(self) -> np.ndarray:

@@ -182,3 +182,27 @@ def test_acquire_cli_reports_a_dead_device(tmp_path):
     assert res.exit_code == 1
     assert "error: trolley on sim://" in res.output and "no answer to '" in res.output and "incomplete (no DONE)" in res.output
     assert not (tmp_path / "r" / "DONE").exists()
+
+
+def test_acquire_replays_a_camera_folder_with_a_calibration(tmp_path):
+    """A non-virtual camera source (a folder of images) needs a calibration file; with one, the run
+    records those images."""
+    import shutil
+
+    from pipelines.trolley import Ports, run_acquisition
+    from analytics.errors import ConfigError
+
+    src, _, _ = _acquire(tmp_path, frames=3, name="src")
+    cam_dir = tmp_path / "camera"
+    shutil.copytree(src / "images", cam_dir)
+    meta = {"run_id": "L01-000600-b", "launcher_id": "L01", "shot_count": 600,
+            "trolley": {"wheelbase_mm": 150.0, "step_mm": 6.0, "reflector_to_laser_plane_mm": 85.0},
+            "range_offset_mm": 12.0}
+    ports = Ports("sim://?time_scale=50", "sim://", str(cam_dir), None)
+    path, _ = run_acquisition(ports, tmp_path / "replay", meta, 3, 0.0, 0.2, 2, src / "calibration.json", None)
+    a = sorted((src / "images").iterdir())
+    b = sorted((path / "images").iterdir())
+    assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
+    with pytest.raises(ConfigError, match="camera source must be sim:// or a folder"):
+        run_acquisition(Ports("sim://", "sim://", str(tmp_path / "nope"), None), tmp_path / "x", meta, 2, 0.0, 0.2, 0,
+                        None, None)
