@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from importlib import metadata
@@ -92,8 +94,17 @@ def ingest_run(path: str | Path, store: Store, config: PipelineConfig = Pipeline
     if catalog is not None:
         run_id = catalog_run_id(path)
         catalog.started(run_id, str(Path(path).absolute()), config.hash(), front_end)
+    tmp = None
     try:
-        run = read_run(path, min_points_per_frame=config.min_points_per_frame)
+        source = Path(path)
+        from sensors.raw import is_raw_run
+
+        if is_raw_run(source):  # a raw trolley run (bore-raw-run/1): extract it into a temporary bore-run/1
+            from sensors.raw import extract_raw_run
+
+            tmp = Path(tempfile.mkdtemp(prefix="bore-extract-"))
+            source = extract_raw_run(Path(path), tmp / "run")
+        run = read_run(source, min_points_per_frame=config.min_points_per_frame)
         t_read = time.perf_counter() - t0
         results = process_run(run, config)
         results.timings_s["read_s"] = t_read
@@ -103,6 +114,9 @@ def ingest_run(path: str | Path, store: Store, config: PipelineConfig = Pipeline
             reason = str(exc) if isinstance(exc, Exception) else type(exc).__name__
             catalog.failed(run_id, reason if reason else type(exc).__name__)
         raise
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
     rep = report_for(results, where, time.perf_counter() - t0)
     if catalog is not None:
         record_ingested(catalog, rep, results)
