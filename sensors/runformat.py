@@ -314,11 +314,23 @@ def read_run(path: str | os.PathLike, min_points_per_frame: int = MIN_POINTS_PER
 
 
 # ---------------------------------------------------------------------------- writing
+def _umask() -> int:
+    """The process umask, read without changing it (os.umask would race with other threads)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    return 0o022
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write a file atomically: a temporary file in the same folder, then rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; readers of a shared store need the usual mode
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
