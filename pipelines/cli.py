@@ -35,10 +35,10 @@ def _fail(message: str, code: int = 2) -> None:
 
 def _store(path: Optional[Path]):
     from analytics.errors import BoreError
-    from storage.store import Store, default_store
+    from storage.store import open_store
 
     try:
-        return Store(path or default_store())
+        return open_store(path)  # a folder, or s3://bucket/prefix ($BORE_STORE when not given)
     except BoreError as exc:
         _fail(str(exc))
 
@@ -370,6 +370,22 @@ def bench_accuracy(
     worst = {k: (min if LIMITS[k].startswith(">") else max)(cols[k]) for k in LIMITS}
     print_table(pa.table({"figure": list(LIMITS), "worst": [round(worst[k], 3) for k in LIMITS],
                           "limit": list(LIMITS.values())}))
+
+
+@bench_app.command("fleet")
+def bench_fleet(
+    store: Optional[Path] = typer.Option(None, help="Store folder to synthesise into (default: a temporary "
+                                                    "folder, deleted after). An existing fleet there is reused."),
+    scale: float = typer.Option(1.0, min=1e-6, help="Fleet size relative to 20 launchers x 25 inspections x 833 "
+                                                    "frames x ~250 bins (~100 M cells); 0.01 for a quick look."),
+    repeat: int = typer.Option(3, min=1, help="Times each query runs (best and worst are shown)."),
+):
+    """Synthesise a fleet-size store at the grid level (the real schemas and layout) and time the
+    queries users run: a launcher's trend, the worst locations across the fleet, one run's map.
+    Prints the timings against their limits and the storage per inspection."""
+    from pipelines.fleetbench import run_fleet_bench
+
+    run_fleet_bench(store, scale, repeat, echo=typer.echo, print_table=print_table)
 
 
 def main() -> None:

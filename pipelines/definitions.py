@@ -65,9 +65,9 @@ class BoreResource(dg.ConfigurableResource):
                    config_path=os.environ.get("BORE_CONFIG") or None)
 
     def store(self):
-        from storage.store import Store
+        from storage.store import open_store
 
-        return Store(self.store_dir)
+        return open_store(self.store_dir)  # a folder, or s3://bucket/prefix
 
     def catalog(self):
         from storage.catalog import Catalog
@@ -303,6 +303,12 @@ reprocess_job = dg.define_asset_job("reprocess_launcher_job", selection=dg.Asset
                                     executor_def=dg.in_process_executor,
                                     description="Re-process runs of a launcher's history (requested by "
                                                 "config_change_sensor when the effective config changes).")
+# The per-run assets with each step in its own process (deviation grid and straightness side by side);
+# several runs of it at once are how a deployment ingests a campaign in parallel (see README, Scale-out).
+parallel_ingest_job = dg.define_asset_job(
+    "ingest_run_multiprocess_job", selection=dg.AssetSelection.assets(*PER_RUN),
+    executor_def=dg.multiprocess_executor,
+    description="Ingest one inspection run, each step in its own process (multiprocess executor).")
 fleet_job = dg.define_asset_job("fleet_job", selection=dg.AssetSelection.assets(*FLEET),
                                 executor_def=dg.in_process_executor,
                                 description="Wear trends and maintenance alerts over every stored run.")
@@ -422,7 +428,7 @@ def after_campaign_sweep(context: dg.ScheduleEvaluationContext, bore: BoreResour
 def build_definitions(bore: BoreResource | None = None) -> dg.Definitions:
     return dg.Definitions(
         assets=PER_RUN + FLEET,
-        jobs=[ingest_job, reprocess_job, fleet_job],
+        jobs=[ingest_job, reprocess_job, fleet_job, parallel_ingest_job],
         sensors=[inbox_sensor, fleet_sensor, config_change_sensor],
         schedules=[after_campaign_sweep],
         resources={"bore": bore or BoreResource.from_env()},
@@ -430,3 +436,9 @@ def build_definitions(bore: BoreResource | None = None) -> dg.Definitions:
 
 
 defs = build_definitions()
+
+
+def reconstruct_parallel_ingest_job():
+    """The multiprocess ingest job, rebuilt from the environment in each step's process
+    (``dg.reconstructable(reconstruct_parallel_ingest_job)``)."""
+    return build_definitions().resolve_job_def(parallel_ingest_job.name)

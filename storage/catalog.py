@@ -118,6 +118,9 @@ def default_catalog_url(store_root: str | os.PathLike | None = None) -> str:
     url = os.environ.get("BORE_CATALOG_URL")
     if url:
         return url
+    if str(store_root or os.environ.get("BORE_STORE") or "").startswith("s3:/"):
+        raise StoreError("a store on object storage needs the catalog's URL in BORE_CATALOG_URL",
+                         field="BORE_CATALOG_URL")
     if store_root is None:
         from .store import default_store
 

@@ -215,3 +215,16 @@ class Store:
             raise StoreError(f"query failed: {str(exc).splitlines()[0]}") from None
         finally:
             con.close()
+
+
+def open_store(location: str | os.PathLike | None = None):
+    """The store at ``location`` (default ``$BORE_STORE``, else ``./bore-store``): a folder, or
+    ``s3://bucket/prefix`` for S3-compatible object storage (``storage.objectstore``)."""
+    loc = str(location) if location is not None else (os.environ.get("BORE_STORE") or "bore-store")
+    if loc.startswith("s3:/") and not loc.startswith("s3://"):  # a URL that went through pathlib.Path
+        loc = "s3://" + loc[len("s3:/"):]
+    if loc.startswith("s3://"):
+        from .objectstore import ObjectStore
+
+        return ObjectStore(loc)
+    return Store(loc)

@@ -1,0 +1,38 @@
+# Dagster instance of the compose deployment ($DAGSTER_HOME/dagster.yaml in the image).
+# Runs, events and schedules in PostgreSQL; runs queue in the daemon and are launched in the code
+# location's container; a failed run is retried (whole run, from failure); the store writer pool
+# (`stored_run` asset, pool "bore_store") takes one step at a time.
+storage:
+  postgres:
+    postgres_db:
+      username: {env: DAGSTER_PG_USER}
+      password: {env: DAGSTER_PG_PASSWORD}
+      hostname: {env: DAGSTER_PG_HOST}
+      port: {env: DAGSTER_PG_PORT}
+      db_name: {env: DAGSTER_PG_DB}
+
+run_coordinator:
+  module: dagster.core.run_coordinator
+  class: QueuedRunCoordinator
+
+run_launcher:
+  module: dagster.core.launcher
+  class: DefaultRunLauncher
+
+run_retries:
+  enabled: true
+  max_retries: 2
+  retry_on_asset_or_op_failure: false
+
+concurrency:
+  runs:                 # the queued run coordinator's limits
+    max_concurrent_runs: 4
+    tag_concurrency_limits:
+      - key: bore/launcher      # re-processing one launcher's history: one run at a time
+        value: {applyLimitPerUniqueValue: true}
+        limit: 1
+  pools:
+    default_limit: 1    # pool "bore_store": one store write at a time
+
+telemetry:
+  enabled: false
