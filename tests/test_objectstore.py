@@ -1,0 +1,174 @@
+"""The store on S3-compatible object storage, against a real S3 server on loopback: moto in server
+mode (HTTP on 127.0.0.1, a free port), reached through pyarrow's S3 client exactly as a deployment
+reaches MinIO (``BORE_S3_ENDPOINT``, AWS credentials from the environment). Nothing is mocked in
+the client. Checks: an ingest through the S3 store gives the same tables as the folder store;
+re-ingesting replaces (one version, old objects gone); a write that dies before its pointer is
+invisible and vacuumed; deleting; the Dagster per-run assets with ``BORE_STORE=s3://...``."""
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pyarrow.fs as pafs
+import pytest
+
+from analytics.errors import StoreError
+from pipelines.ingest import ingest_run
+from sensors.simulator import ScanConfig, save_run, simulate_run
+from storage.store import Store, open_store
+
+SMALL = ScanConfig(n_frames=60, points_per_frame=600)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def s3_server():
+    from moto.server import ThreadedMotoServer
+
+    port = _free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    try:
+        deadline = time.time() + 20
+        while time.time() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.stop()
+
+
+@pytest.fixture()
+def s3_env(s3_server, monkeypatch):
+    monkeypatch.setenv("BORE_S3_ENDPOINT", s3_server)
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "bore-test")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "bore-test-secret")
+    monkeypatch.setenv("AWS_REGION", "us-east-1")
+    return s3_server
+
+
+def _url(name: str) -> str:
+    return f"s3://bore-test-{name}/fleet"
+
+
+def _run(tmp_path, launcher, shots, seed=0):
+    sim = simulate_run(launcher, shots, np.random.default_rng([shots, seed]), SMALL)
+    return save_run(sim, tmp_path / f"L01-{shots:06d}-a")
+
+
+def _sorted(table, keys):
+    return table.sort_by([(k, "ascending") for k in keys])
+
+
+def test_ingest_through_s3_equals_the_folder_store(s3_env, tmp_path, launcher):
+    path = _run(tmp_path, launcher, 300)
+    s3 = open_store(_url("equal"))
+    assert type(s3).__name__ == "ObjectStore"
+    local = Store(tmp_path / "store")
+    rep = ingest_run(path, s3)
+    ingest_run(path, local)
+    assert str(rep.store_path).startswith("s3://bore-test-equal/fleet/runs/launcher_id=L01/shot_count=300/")
+    for name, keys in [("deviation", ["frame", "bin"]), ("poses", ["frame"]), ("region_summary", ["region"])]:
+        a = _sorted(s3.query(f"SELECT * EXCLUDE (run_id) FROM {name}"), keys)
+        b = _sorted(local.query(f"SELECT * EXCLUDE (run_id) FROM {name}"), keys)
+        assert a.num_rows == b.num_rows > 0
+        assert a.equals(b), name
+    # the contract views work over the S3 datasets too
+    assert s3.query("SELECT count(*) AS n FROM wear_trends").column("n")[0].as_py() > 0
+    # the objects are really on the server: a second client (fresh connection) sees them
+    fs = pafs.S3FileSystem(endpoint_override=s3_env.removeprefix("http://"), scheme="http",
+                           access_key="bore-test", secret_key="bore-test-secret", region="us-east-1")
+    names = [i.base_name for i in fs.get_file_info(pafs.FileSelector("bore-test-equal/fleet", recursive=True))]
+    assert "deviation.parquet" in names and "config.json" in names
+
+
+def test_reingest_replaces_and_old_objects_go(s3_env, tmp_path, launcher):
+    store = open_store(_url("replace"))
+    path = _run(tmp_path, launcher, 600)
+    first = ingest_run(path, store).store_path
+    second = ingest_run(path, store).store_path
+    assert first != second
+    assert store.query("SELECT count(*) AS n FROM runs").column("n")[0].as_py() == 1
+    n = store.query("SELECT count(*) AS n FROM deviation").column("n")[0].as_py()
+    assert n == store.query("SELECT count(*) AS n FROM deviation WHERE run_id = 'L01-000600-a'").column("n")[0].as_py()
+    fs, base = store.fs, store.base
+    assert fs.get_file_info(first.removeprefix("s3://")).type == pafs.FileType.NotFound
+    assert fs.get_file_info(second.removeprefix("s3://")).type == pafs.FileType.Directory
+    pointers = fs.get_file_info(pafs.FileSelector(f"{base}/_current", recursive=True))
+    assert len([p for p in pointers if p.type == pafs.FileType.File]) == 1
+
+
+def test_write_that_dies_before_its_pointer_is_invisible(s3_env, tmp_path, launcher, monkeypatch):
+    store = open_store(_url("crash"))
+    path = _run(tmp_path, launcher, 900)
+    ingest_run(path, store)
+    before = _sorted(store.query("SELECT * FROM deviation"), ["frame", "bin"])
+    real_put = store._put
+
+    def dying_put(key, data):
+        if "/_current/" in key:
+            raise OSError("connection reset (simulated)")
+        real_put(key, data)
+
+    monkeypatch.setattr(store, "_put", dying_put)
+    with pytest.raises(StoreError, match="writing run L01-000900-a failed"):
+        ingest_run(_run(tmp_path / "b", launcher, 900, seed=1), store)
+    monkeypatch.setattr(store, "_put", real_put)
+    after = _sorted(open_store(_url("crash")).query("SELECT * FROM deviation"), ["frame", "bin"])
+    assert after.equals(before)  # readers still see the old version, whole
+
+
+def test_leftover_of_a_crashed_write_is_vacuumed(s3_env, tmp_path, launcher):
+    store = open_store(_url("vacuum"))
+    ingest_run(_run(tmp_path, launcher, 300), store)
+    orphan = f"{store.run_path('L01', 300, 'L01-000300-a')}/v={1:020d}-deadbeef0000"
+    store._put(f"{orphan}/deviation.parquet", b"half a file")
+    assert store.query("SELECT count(DISTINCT run_id) AS n FROM deviation").column("n")[0].as_py() == 1
+    assert store.vacuum() == 1
+    assert store.fs.get_file_info(orphan).type == pafs.FileType.NotFound
+    assert store.query("SELECT count(*) AS n FROM runs").column("n")[0].as_py() == 1
+
+
+def test_delete_run(s3_env, tmp_path, launcher):
+    store = open_store(_url("delete"))
+    ingest_run(_run(tmp_path, launcher, 300), store)
+    assert store.delete_run("L01-000300-a") is True
+    assert store.query("SELECT count(*) AS n FROM deviation").column("n")[0].as_py() == 0
+    assert store.delete_run("L01-000300-a") is False
+
+
+def test_unreachable_server_is_one_line_error(monkeypatch):
+    monkeypatch.setenv("BORE_S3_ENDPOINT", f"http://127.0.0.1:{_free_port()}")
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "x")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "y")
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")
+    with pytest.raises(StoreError, match="cannot reach the object store"):
+        open_store("s3://nowhere/fleet")
+
+
+def test_dagster_assets_store_on_s3(s3_env, tmp_path, launcher, monkeypatch):
+    import dagster as dg
+
+    from pipelines import definitions as d
+
+    inbox = tmp_path / "inbox"
+    path = _run(inbox, launcher, 300)
+    bore = d.BoreResource(store_dir=_url("dagster"), inbox_dir=str(inbox),
+                          catalog_url=f"sqlite:///{tmp_path / 'catalog.sqlite'}")
+    with dg.instance_for_test() as instance:
+        instance.add_dynamic_partitions(d.RUNS.name, [path.name])
+        res = dg.materialize(d.PER_RUN + d.FLEET, partition_key=path.name, instance=instance,
+                             resources={"bore": bore}, selection=d.PER_RUN)
+        assert res.success
+    store = open_store(_url("dagster"))
+    assert store.query("SELECT count(*) AS n FROM runs").column("n")[0].as_py() == 1
+    assert bore.catalog().run(path.name)["status"] == "ingested"
