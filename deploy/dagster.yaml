@@ -10,6 +10,9 @@ storage:
       hostname: {env: DAGSTER_PG_HOST}
       port: {env: DAGSTER_PG_PORT}
       db_name: {env: DAGSTER_PG_DB}
+      # dagster-postgres needs psycopg2; SQLAlchemy 2.1 maps a bare postgresql:// to psycopg 3, on which
+      # Dagster's event log fails ("NOTIFY run_events, $1": syntax error)
+      scheme: postgresql+psycopg2
 
 run_coordinator:
   module: dagster.core.run_coordinator

@@ -209,8 +209,11 @@ def run_fleet_bench(store_dir, scale: float, repeat: int, echo=print, print_tabl
         if have != expected or store.query("SELECT count(*) AS n FROM runs WHERE config_hash <> 'synthetic'"
                                            ).column("n")[0].as_py():
             if have:
-                raise SystemExit(f"error: {store.root} holds {have} runs that are not this fleet "
-                                 f"({expected} synthetic runs); name an empty folder")
+                from analytics.errors import StoreError
+
+                raise StoreError(f"holds {have} runs that are not this fleet ({expected} synthetic runs); "
+                                 "name an empty folder or the folder of an earlier `bore bench fleet`",
+                                 file=str(store.root))
             echo(f"synthesising {spec.launchers} launchers x {spec.inspections} inspections x {spec.frames} frames "
                  f"into {store.root} ...")
             last = [0.0]

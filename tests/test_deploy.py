@@ -161,6 +161,7 @@ def test_dagster_instance_opens_from_dagster_yaml_on_postgres(tmp_path, monkeypa
     url, why = pg_server
     if url is None:
         pytest.skip(f"PostgreSQL not reachable: {why}")
+    import dagster as dg
     from dagster import DagsterInstance
     from dagster._core.run_coordinator import QueuedRunCoordinator
 
@@ -179,5 +180,13 @@ def test_dagster_instance_opens_from_dagster_yaml_on_postgres(tmp_path, monkeypa
         assert isinstance(instance.run_coordinator, QueuedRunCoordinator)
         assert instance.run_retries_enabled and instance.run_retries_max_retries == 2
         assert instance.get_runs_count() == 0  # the schema was created and answers
+
+        @dg.asset
+        def probe():
+            return 1
+
+        assert dg.materialize([probe], instance=instance).success  # runs, events (NOTIFY) and reads back
+        assert instance.get_runs_count() == 1
+        assert instance.fetch_materializations(dg.AssetKey("probe"), limit=1).records
     finally:
         instance.dispose()
