@@ -1,0 +1,49 @@
+"""`bore bench fleet` at a tiny scale: the synthesised fleet has the real schemas and layout (so the
+timed queries go through the store's real views), its summaries agree with its cells, the wear it
+was built with comes back out of the ``wear_trends`` view, and the command prints its table."""
+from __future__ import annotations
+
+import pyarrow.parquet as pq
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+from pipelines.fleetbench import FleetSpec, synthesise
+from storage.store import Store
+from storage.tables import SCHEMAS
+
+
+def test_synthetic_fleet_has_the_real_schemas_and_layout(tmp_path):
+    spec = FleetSpec(launchers=2, inspections=4, frames=12)
+    store = Store(tmp_path / "fleet")
+    out = synthesise(store, spec)
+    assert out["runs"] == 8 and out["cells"] == 8 * 12 * out["n_bins"]
+    runs = sorted(store.root.glob("runs/launcher_id=*/shot_count=*/run_id=*"))
+    assert len(runs) == 8
+    for r in runs:
+        for name, schema in SCHEMAS.items():
+            assert pq.read_schema(r / f"{name}.parquet").equals(schema, check_metadata=False), (r, name)
+    n = store.query("SELECT count(*) AS n FROM deviation").column("n")[0].as_py()
+    assert n == out["cells"]
+    # region summaries are those of the cells
+    chk = store.query("""SELECT s.mean_um, c.m, s.n_cells, c.k FROM region_summary s JOIN
+        (SELECT run_id, region, avg(deviation_um) AS m, count(*) AS k FROM deviation GROUP BY ALL) c
+        USING (run_id, region)""").to_pylist()
+    assert len(chk) == 8 * 4
+    assert all(abs(r["mean_um"] - r["m"]) < 1e-3 and r["n_cells"] == r["k"] for r in chk)
+    # rails wear with shots (the model's rate is 0.01-0.05 um/shot at the breech); insulators gather
+    # deposits (negative deviation, 1-4 nm/shot up to 2000 shots)
+    rates = store.query("SELECT region, rate_um_per_shot AS r FROM wear_trends WHERE metric = 'mean_um'").to_pylist()
+    assert all(r["r"] > 0.002 for r in rates if "rail" in r["region"])
+    assert all(-0.0045 < r["r"] < -0.0005 for r in rates if "insulator" in r["region"])
+
+
+def test_bench_fleet_command_prints_the_table(tmp_path):
+    res = CliRunner().invoke(app, ["bench", "fleet", "--scale", "0.001", "--repeat", "1",
+                                   "--store", str(tmp_path / "fleet")])
+    assert res.exit_code == 0, res.output
+    for q in ("launcher_trend", "fleet_worst_locations", "run_map", "MiB_per_inspection"):
+        assert q in res.output
+    # a second call reuses the fleet rather than writing it again
+    res2 = CliRunner().invoke(app, ["bench", "fleet", "--scale", "0.001", "--repeat", "1",
+                                    "--store", str(tmp_path / "fleet")])
+    assert res2.exit_code == 0 and "synthesising" not in res2.output
