@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from analytics.deviation import ContourBins
 from analytics.errors import ConfigError
@@ -42,7 +41,8 @@ class FleetConfig:
 
 def load_limits(store_root: Path, path: Path | None = None) -> Limits:
     """The limits in force: ``path``, else ``STORE/limits.toml``, else the packaged example."""
-    for p in ([Path(path)] if path else []) + [Path(store_root) / "limits.toml", EXAMPLE_LIMITS]:
+    in_store = [] if str(store_root).startswith("s3://") else [Path(store_root) / "limits.toml"]
+    for p in ([Path(path)] if path else []) + in_store + [EXAMPLE_LIMITS]:
         if p.exists() or p == Path(path or ""):
             try:
                 text = p.read_text()
@@ -152,12 +152,15 @@ def _alerts(launcher_id, runs, shots, obs, limits: Limits, fleet_rates: dict) ->
 
 def _run_grid(store, run_id: str, step_mm: float):
     """A stored run's deviation on the common z grid, and its contour bins."""
-    from sensors.runformat import load_profile
 
-    path = store.run_paths(run_id)[0]
-    dev = pq.read_table(path / "deviation.parquet", columns=["frame", "z_mm", "bin", "deviation_um"]).to_pydict()
-    bin_mm = pq.read_table(path / "runs.parquet", columns=["bin_mm"]).column(0)[0].as_py()
-    bins = ContourBins.for_profile(load_profile(path / "profile.json"), bin_mm)
+    import json
+
+    from analytics.profile import BoreProfile
+
+    dev = store.read_run_table(run_id, "deviation", ["frame", "z_mm", "bin", "deviation_um"]).to_pydict()
+    bin_mm = store.read_run_table(run_id, "runs", ["bin_mm"]).column(0)[0].as_py()
+    bins = ContourBins.for_profile(BoreProfile.from_dict(json.loads(store.read_run_bytes(run_id, "profile.json"))),
+                                   bin_mm)
     frame = np.asarray(dev["frame"])
     frames, pos = np.unique(frame, return_inverse=True)
     z = np.full(frames.size, np.nan)
@@ -264,8 +267,7 @@ def repeatability(store, launcher_id: str, shot_count: int | None = None) -> lis
         step = float(np.nanmedian([r["step_mm"] or 6.0 for r in group]))
         st_grids, dev_grids = [], []
         for r in group:
-            path = store.run_paths(r["run_id"])[0]
-            t = pq.read_table(path / "straightness.parquet", columns=["z_mm", "side_um", "arch_um"]).to_pydict()
+            t = store.read_run_table(r["run_id"], "straightness", ["z_mm", "side_um", "arch_um"]).to_pydict()
             st_grids.append(resample_z(np.asarray(t["z_mm"], float),
                                        np.stack([np.asarray(t["side_um"], float), np.asarray(t["arch_um"], float)], 1),
                                        step, 1.0, np.array([0.0, 1.0])))

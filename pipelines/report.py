@@ -205,7 +205,6 @@ def build_report(store, launcher_id: str) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
-    import pyarrow.parquet as pq
 
     from pipelines.fleet import _run_grid, alert_records, load_limits
 
@@ -274,8 +273,7 @@ def build_report(store, launcher_id: str) -> str:
     # 5. straightness
     curves = []
     for r in runs:
-        t = pq.read_table(store.run_paths(r["run_id"])[0] / "straightness.parquet",
-                          columns=["z_mm", "side_um", "arch_um"]).to_pydict()
+        t = store.read_run_table(r["run_id"], "straightness", ["z_mm", "side_um", "arch_um"]).to_pydict()
         curves.append((f"{r['shot_count']} ({r['run_id'][-1]})", t["z_mm"], t["side_um"], t["arch_um"]))
     parts.append("<h2>Straightness (eq. 8)</h2>")
     parts.append(_straightness_plot(curves))

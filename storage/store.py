@@ -160,6 +160,20 @@ class Store:
             out.append(f"CREATE OR REPLACE VIEW {name} AS {sql}")
         return out
 
+    def read_run_table(self, run_id: str, name: str, columns: list[str] | None = None) -> pa.Table:
+        """One dataset (``deviation``, ``straightness``, ...) of a stored run."""
+        paths = self.run_paths(run_id)
+        if not paths:
+            raise StoreError(f"run {run_id!r} is not in the store", file=str(self.root))
+        return pq.read_table(paths[0] / f"{name}.parquet", columns=columns)
+
+    def read_run_bytes(self, run_id: str, name: str) -> bytes:
+        """One file (``profile.json``, ``config.json``, ``run.json``) of a stored run."""
+        paths = self.run_paths(run_id)
+        if not paths:
+            raise StoreError(f"run {run_id!r} is not in the store", file=str(self.root))
+        return (paths[0] / name).read_bytes()
+
     def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
         """Replace ``launcher_id``'s rows (or all rows) of fleet datasets, atomically per file, and
         rewrite ``bore.duckdb``."""
@@ -211,3 +225,16 @@ class Store:
             raise StoreError(f"query failed: {str(exc).splitlines()[0]}") from None
         finally:
             con.close()
+
+
+def open_store(location: str | os.PathLike | None = None):
+    """The store at ``location`` (default ``$BORE_STORE``, else ``./bore-store``): a folder, or
+    ``s3://bucket/prefix`` for S3-compatible object storage (``storage.objectstore``)."""
+    loc = str(location) if location is not None else (os.environ.get("BORE_STORE") or "bore-store")
+    if loc.startswith("s3:/") and not loc.startswith("s3://"):  # a URL that went through pathlib.Path
+        loc = "s3://" + loc[len("s3:/"):]
+    if loc.startswith("s3://"):
+        from .objectstore import ObjectStore
+
+        return ObjectStore(loc)
+    return Store(loc)
