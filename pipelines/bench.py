@@ -207,6 +207,17 @@ def registration_table(br: BenchRun, repeats: int = 3, with_open3d: bool = True,
     run("LS-circle + LS-parabola", "ls", "icp")
     run("LS-circle + LS-parabola", "ls", "p2l")
     if with_open3d:
+        # the peer as a user would run it: Open3D alone, from the identity (it has no coarse stage;
+        # 5 mm correspondences to reach 4 degrees of roll and 2 mm of offset) ...
+        f = frames.n_frames
+        tf, (roll, t) = _timed(lambda: open3d_icp(frames, profile, np.zeros(f), np.zeros((f, 2)),
+                                                  max_distance_mm=5.0), 1)
+        pose, rl, off = _errors(roll, t, br.truth)
+        rows.append({"coarse": "none", "fine": "open3d-icp (peer)", "coarse_s": 0.0, "fine_s": tf, "total_s": tf,
+                     "mean_iterations": float("nan"), "converged_pct": float("nan"),
+                     "coarse_pose_p99_um": _errors(np.zeros(f), np.zeros((f, 2)), br.truth)[0],
+                     "pose_p99_um": pose, "roll_p99_mrad": rl, "offset_p99_um": off})
+        # ... and as the fine stage only, from our LS coarse poses
         cfg = RegistrationConfig()
         tc, co = _timed(lambda: coarse_register(frames, profile, cfg), 1)
         r0, t0 = co.roll_rad, np.c_[co.tx_mm, co.ty_mm]

@@ -509,13 +509,17 @@ def bench_registration(
     typer.echo("Live registration (frames pushed one at a time, registered per chunk):")
     print_table(_rows_table(live))
     default = next(r for r in rows if r["fine"] == "p2l")
-    peer = next((r for r in rows if r["fine"].startswith("open3d")), None)
+    peers = [r for r in rows if r["fine"].startswith("open3d")]
     summary = [{"figure": "default registration total_s (LS coarse + p2l)", "value": default["total_s"], "target": "<= 0.25"},
                {"figure": "default pose_p99_um", "value": default["pose_p99_um"], "target": "<= 10"},
                {"figure": "live frames_per_s (chunk 1)", "value": live[0]["frames_per_s"], "target": ">= 600"}]
-    if peer:
-        summary.insert(1, {"figure": "speed-up over the Open3D peer (fine stage, x)",
-                           "value": peer["fine_s"] / default["fine_s"], "target": ">= 50"})
+    if peers:
+        alone, fine_only = peers
+        summary[1:1] = [
+            {"figure": "speed-up over Open3D alone (its total / ours, x)",
+             "value": alone["total_s"] / default["total_s"], "target": ">= 50"},
+            {"figure": "speed-up over Open3D as a fine stage (its fine_s / ours, x)",
+             "value": fine_only["fine_s"] / default["fine_s"], "target": "(fine stage only)"}]
     print_table(_rows_table(summary))
 
 
