@@ -248,8 +248,8 @@ def live_table(br: BenchRun, chunks=(1, 8, 32)):
 # ---------------------------------------------------------------------------- whole-run ingest
 def ingest_table(sizes=(833, 5000), points: int = 2000, workdir=None):
     """Wall time and peak memory of ``bore ingest`` (a fresh process each, start-up included) of
-    simulated runs of each size."""
-    import json
+    simulated runs of each size, with the launcher refresh that follows by default (trends, alerts)
+    and without it (``--no-refresh``: read, register, grid, straightness, write)."""
     import shutil
     import subprocess
     import sys
@@ -270,24 +270,36 @@ def ingest_table(sizes=(833, 5000), points: int = 2000, workdir=None):
             n_points = int(sim.points["frame"].size)
             del sim
             store = root / f"store-{n}"
-            cmd = [sys.executable, "-c", "from pipelines.cli import main; main()", "ingest", str(run_dir),
-                   "--store", str(store)]
+            base = [sys.executable, "-c", "from pipelines.cli import main; main()", "ingest", str(run_dir),
+                    "--store", str(store)]
             # one untimed ingest so the numba cache is warm, as it is after installation
-            subprocess.run(cmd, check=True, capture_output=True)
-            # Linux carries a process's peak RSS across fork+exec, so a child forked from this (large)
-            # process would report this process's peak: start it from a small launcher instead, which
-            # reports its child's peak RSS and wall time.
-            launcher_code = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
-                             "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL); "
-                             "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
-            out = subprocess.run([sys.executable, "-c", launcher_code, *cmd], capture_output=True, text=True, check=True)
-            wall, maxrss_kb, code = out.stdout.split()
-            if code != "0":
-                raise RuntimeError(f"bore ingest of {run_dir} failed with exit code {code}")
-            cfg = json.loads(next(store.glob("runs/*/*/*/config.json")).read_text())
-            rows.append({"frames": n, "points": n_points, "wall_s": float(wall), "peak_rss_mb": int(maxrss_kb) / 1024,
-                         **{k: v for k, v in cfg["timings_s"].items()}})
+            subprocess.run(base, check=True, capture_output=True)
+            for refresh in (True, False):
+                cmd = base + ([] if refresh else ["--no-refresh"])
+                rows.append(_timed_ingest(cmd, run_dir, store, n, n_points, refresh))
     finally:
         if workdir is None:
             shutil.rmtree(root, ignore_errors=True)
     return rows
+
+
+def _timed_ingest(cmd, run_dir, store, n, n_points, refresh):
+    """Run one ``bore ingest`` command; its wall time, peak RSS and per-stage timings.
+
+    Linux carries a process's peak RSS across fork+exec, so a child forked from this (large) process
+    would report this process's peak: it is started from a small launcher instead, which reports its
+    own child's peak RSS and wall time."""
+    import json
+    import subprocess
+    import sys
+
+    launcher_code = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
+                     "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL); "
+                     "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
+    out = subprocess.run([sys.executable, "-c", launcher_code, *cmd], capture_output=True, text=True, check=True)
+    wall, maxrss_kb, code = out.stdout.split()
+    if code != "0":
+        raise RuntimeError(f"bore ingest of {run_dir} failed with exit code {code}")
+    cfg = json.loads(next(store.glob("runs/*/*/*/config.json")).read_text())
+    return {"frames": n, "points": n_points, "refresh": refresh, "wall_s": float(wall),
+            "peak_rss_mb": int(maxrss_kb) / 1024, **cfg["timings_s"]}

@@ -109,6 +109,9 @@ def ingest(
     debug: bool = typer.Option(False, help="Show the traceback of unexpected errors."),
     limits: Optional[Path] = typer.Option(None, help="Limits file (TOML) for the alerts; default STORE/limits.toml, "
                                                      "else the packaged example limits."),
+    refresh: bool = typer.Option(True, "--refresh/--no-refresh",
+                                 help="Recompute the touched launchers' trends and alerts afterwards (default); "
+                                      "--no-refresh for a batch to be followed by one 'bore refresh'."),
 ):
     """Ingest runs: validate, register every profile, grid the deviation, compute straightness and
     region summaries, and write them to the store (re-ingesting a run replaces it). Then the
@@ -156,8 +159,9 @@ def ingest(
             typer.echo(f"{prefix}   warning: {w}")
         if rep.launcher_id not in touched:
             touched.append(rep.launcher_id)
-    _refresh(st, touched, lim)
-    if touched:
+    if refresh:
+        _refresh(st, touched, lim)
+    if refresh and touched:
         from pipelines.fleet import alert_records
 
         cat.sync_alerts(alert_records(st), touched)

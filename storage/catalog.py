@@ -144,8 +144,24 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur.close()
 
 
+#: The newest migration in storage/migrations/versions (a test checks it is Alembic's head). A
+#: catalog already there is opened without importing Alembic (a fifth of a second per CLI call).
+HEAD_REVISION = "0002"
+
+
+def _current_revision(engine: Engine) -> str | None:
+    from sqlalchemy import inspect as sa_inspect
+
+    with engine.connect() as conn:
+        if not sa_inspect(conn).has_table("alembic_version"):
+            return None
+        return conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
+
+
 def upgrade(engine: Engine) -> None:
     """Apply the shipped Alembic migrations up to head (no-op when current)."""
+    if _current_revision(engine) == HEAD_REVISION:
+        return
     from alembic import command
     from alembic.config import Config
     from alembic.runtime.migration import MigrationContext

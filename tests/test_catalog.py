@@ -30,6 +30,17 @@ def catalog_url(request, tmp_path, pg_server):
     return fresh_database(url, f"bore_test_{uuid.uuid4().hex[:10]}")
 
 
+def test_head_revision_constant_is_alembics_head():
+    from alembic.config import Config
+    from alembic.script import ScriptDirectory
+
+    from storage.catalog import HEAD_REVISION, MIGRATIONS
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    assert ScriptDirectory.from_config(cfg).get_current_head() == HEAD_REVISION
+
+
 def test_migrations_applied_on_open_and_idempotent(catalog_url):
     Catalog(catalog_url).close()
     eng = create_engine(catalog_url)
