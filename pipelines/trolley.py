@@ -1,22 +1,35 @@
 """Orchestration of the trolley-side commands (``bore calibrate``, ``extract``, ``acquire``,
-``simulate-trolley``, ``bench extraction``): thin glue between files, devices and ``sensors/``."""
+``simulate-trolley``): thin glue between files, devices and ``sensors/``."""
 from __future__ import annotations
 
-import time
+import json
+import shutil
+import tempfile
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 from urllib.parse import urlsplit
 
+import cv2
 import numpy as np
 
 from analytics.errors import BoreError, ConfigError
+from analytics.registration import register_frame
+from sensors.acquire import AcquireConfig, FolderCamera, acquire
+from sensors.camera import Board, CameraModel, calibrate, read_image
+from sensors.devices.clients import RangefinderClient, TrolleyClient, TurntableClient
+from sensors.devices.virtual import Faults, start_virtual_system
+from sensors.extraction import extract_frame
+from sensors.raw import write_raw_run
+from sensors.render import (RenderConfig, calibration_views, default_camera, plane_target_pose, render_checkerboard,
+                            render_run_frames)
+from sensors.runformat import default_profile_path, load_profile, run_id_for
+from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
+from sensors.trolley_geometry import TROLLEY
 
 
 def parse_board(text: str, square_mm: float):
-    from sensors.camera import Board
-
     try:
         c, r = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -27,8 +40,6 @@ def parse_board(text: str, square_mm: float):
 
 
 def calibrate_files(images: list[Path], plane_images: list[Path], board, plane_origin_mm):
-    from sensors.camera import calibrate, read_image
-
     return calibrate([read_image(p) for p in images], [read_image(p) for p in plane_images], board,
                      plane_origin_mm=plane_origin_mm, names=[str(p) for p in images],
                      plane_names=[str(p) for p in plane_images])
@@ -37,13 +48,6 @@ def calibrate_files(images: list[Path], plane_images: list[Path], board, plane_o
 def simulate_boards(out: Path, n_views: int = 12, seed: int = 0) -> dict:
     """Rendered checkerboard views and two laser-plane target views of the virtual camera, with the
     true camera in ``truth.json``."""
-    import json
-
-    import cv2
-
-    from sensors.camera import Board
-    from sensors.render import calibration_views, default_camera, plane_target_pose, render_checkerboard
-
     out.mkdir(parents=True, exist_ok=True)
     cam, board = default_camera(), Board()
     rng = np.random.default_rng(seed)
@@ -63,11 +67,6 @@ def simulate_trolley_run(out: Path, launcher: str = "L01", shots: int = 600, fra
                          step_mm: float = 6.0, render_cfg=None) -> Path:
     """A raw run of the virtual trolley (rendered frames of a simulated bore), with its truth as the
     simulator's ``truth/`` files."""
-    from sensors.raw import write_raw_run
-    from sensors.render import RenderConfig, default_camera, render_run_frames
-    from sensors.runformat import default_profile_path, load_profile
-    from sensors.simulator import LauncherModel, ScanConfig, run_id_for, simulate_run
-
     prof = load_profile(default_profile_path())
     model = LauncherModel.build(launcher, prof, seed=seed, bore_length_mm=2000.0)
     sim = simulate_run(model, shots, np.random.default_rng([seed, shots]),
@@ -83,11 +82,6 @@ def simulate_trolley_run(out: Path, launcher: str = "L01", shots: int = 600, fra
 
 def _write_truth(sim, path: Path) -> None:
     """The simulator's truth files beside a raw run (readers ignore ``truth/``)."""
-    import shutil
-    import tempfile
-
-    from sensors.simulator import save_run
-
     with tempfile.TemporaryDirectory() as tmp:
         d = save_run(sim, Path(tmp) / "r")
         shutil.copytree(d / "truth", path / "truth", dirs_exist_ok=True)
@@ -102,9 +96,16 @@ class Ports:
     turntable: str | None
 
 
-def _faults(url: str):
-    from sensors.devices.virtual import Faults
+def acquisition_meta(launcher_id: str, shot_count: int, run_id: str | None = None, virtual: bool = False) -> dict:
+    """run.json of a raw run about to be recorded: ids and the trolley's default geometry."""
+    return {"format": "bore-raw-run/1", "run_id": run_id or run_id_for(launcher_id, shot_count),
+            "launcher_id": launcher_id, "shot_count": shot_count,
+            "trolley": {"id": "T-VIRTUAL" if virtual else "T1", "wheelbase_mm": TROLLEY.wheelbase_mm,
+                        "step_mm": TROLLEY.step_mm, "reflector_to_laser_plane_mm": TROLLEY.reflector_to_laser_plane_mm},
+            "range_offset_mm": TROLLEY.range_offset_mm, "notes": "bore acquire"}
 
+
+def _faults(url: str):
     q = urlsplit(url).query
     opts = dict(item.partition("=")[::2] for item in q.split("&") if item)
     ts = float(opts.pop("time_scale", 1.0))
@@ -120,12 +121,6 @@ def run_acquisition(ports: Ports, out: Path, meta: dict, n_frames: int, settle_s
     """Open the devices (starting in-process virtual ones for ``sim://`` ports; a query such as
     ``sim://?silent_after=12&corrupt_at=3&time_scale=10`` injects faults / speeds up the clock),
     record the run and return (path, virtual system or None, per-device retry counts)."""
-    from sensors.acquire import AcquireConfig, FolderCamera, acquire
-    from sensors.camera import CameraModel
-    from sensors.devices.clients import RangefinderClient, TrolleyClient, TurntableClient
-    from sensors.devices.virtual import start_virtual_system
-    from sensors.runformat import default_profile_path, load_profile
-
     with ExitStack() as stack:
         system = None
         urls = [ports.trolley, ports.rangefinder, ports.camera, ports.turntable or ""]
@@ -176,9 +171,6 @@ def run_acquisition(ports: Ports, out: Path, meta: dict, n_frames: int, settle_s
 
 def preview(image: np.ndarray, camera, profile) -> dict:
     """Live numbers of one frame: extracted points and the registration (register_frame)."""
-    from analytics.registration import register_frame
-    from sensors.extraction import extract_frame
-
     ex = extract_frame(image, camera)
     out = {"points": len(ex.xy_mm), "spot_x_mm": float(ex.spot_mm[0]), "spot_y_mm": float(ex.spot_mm[1])}
     try:
@@ -188,106 +180,3 @@ def preview(image: np.ndarray, camera, profile) -> dict:
     except (BoreError, ValueError) as exc:
         out["error"] = str(exc)
     return out
-
-
-# ---------------------------------------------------------------------------- benchmark
-def bench_extraction(frames: int = 120, distinct: int = 12, seed: int = 0) -> list[dict]:
-    """Extraction throughput on rendered 1280 x 1024 frames: in memory with 1 and 2 threads, and
-    from the raw run's PGM files (read and decode included) with 2 threads."""
-    import tempfile
-    from concurrent.futures import ThreadPoolExecutor
-
-    import cv2
-
-    from sensors.extraction import extract_frame
-    from sensors.render import default_camera, render_run_frames
-    from sensors.runformat import default_profile_path, load_profile
-    from sensors.simulator import LauncherModel, ScanConfig, simulate_run
-
-    prof = load_profile(default_profile_path())
-    sim = simulate_run(LauncherModel.build("L01", prof, seed=seed), 600, np.random.default_rng(seed),
-                       ScanConfig(n_frames=distinct, points_per_frame=100))
-    cam = default_camera()
-    imgs = [im for _, im in render_run_frames(sim, cam, np.random.default_rng(seed + 1))]
-    work = [imgs[k % len(imgs)] for k in range(frames)]
-    extract_frame(work[0], cam)  # warm-up
-    rows = []
-    for workers in (1, 2):
-        t0 = time.perf_counter()
-        with ThreadPoolExecutor(workers) as pool:
-            n_pts = sum(len(e.xy_mm) for e in pool.map(lambda im: extract_frame(im, cam), work))
-        dt = time.perf_counter() - t0
-        rows.append({"input": "in memory", "workers": workers, "frames": frames, "seconds": round(dt, 3),
-                     "frames_per_s": round(frames / dt, 1), "ms_per_frame": round(1000 * dt / frames, 2),
-                     "points_per_frame": round(n_pts / frames), "limit_frames_per_s": ">= 60"})
-    with tempfile.TemporaryDirectory() as tmp:
-        paths = []
-        for k, im in enumerate(imgs):
-            p = Path(tmp) / f"{k:06d}.pgm"
-            cv2.imwrite(str(p), im)
-            paths.append(p)
-        files = [paths[k % len(paths)] for k in range(frames)]
-        t0 = time.perf_counter()
-        with ThreadPoolExecutor(2) as pool:
-            n_pts = sum(len(e.xy_mm) for e in pool.map(
-                lambda p: extract_frame(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), cam), files))
-        dt = time.perf_counter() - t0
-        rows.append({"input": "PGM files", "workers": 2, "frames": frames, "seconds": round(dt, 3),
-                     "frames_per_s": round(frames / dt, 1), "ms_per_frame": round(1000 * dt / frames, 2),
-                     "points_per_frame": round(n_pts / frames), "limit_frames_per_s": ">= 60"})
-    return rows
-
-
-def bench_rendered_accuracy(seed: int, frames: int = 60, shots: int = 600, render_cfg=None,
-                            calibrated: bool = False, extract_cfg=None) -> dict:
-    """Accuracy of the whole path from pixels to the deviation grid on the virtual trolley's frames
-    of a known bore: render, extract (with the true camera, or with one calibrated from rendered
-    checkerboards when ``calibrated``), register, grid, and compare with the simulator's truth."""
-
-    from analytics.deviation import deviation_grid
-    from analytics.registration import register_frames
-    from sensors.camera import Board, calibrate
-    from sensors.extraction import ExtractionConfig, extract_frame
-    from sensors.render import (RenderConfig, calibration_views, default_camera, plane_target_pose,
-                                render_checkerboard, render_run_frames)
-    from sensors.runformat import default_profile_path, load_profile
-    from analytics.frames import pad_frames
-    from sensors.simulator import LauncherModel, ScanConfig, simulate_run
-
-    prof = load_profile(default_profile_path())
-    model = LauncherModel.build("L01", prof, seed=seed, bore_length_mm=2000.0)
-    sim = simulate_run(model, shots, np.random.default_rng([seed, 6]),
-                       ScanConfig(n_frames=frames, points_per_frame=100, step_mm=1800.0 / frames))
-    truth_cam = default_camera()
-    cam = truth_cam
-    row = {"seed": seed, "frames": frames, "camera": "calibrated" if calibrated else "true"}
-    if calibrated:
-        board = Board()
-        rng = np.random.default_rng([seed, 7])
-        imgs = [render_checkerboard(truth_cam, board, rv, tv, noise=1.0, rng=rng) for rv, tv in calibration_views(12, seed)]
-        origin = (-32.0, -20.0)
-        plane = render_checkerboard(truth_cam, board, *plane_target_pose(truth_cam, board, origin), noise=1.0, rng=rng)
-        rep = calibrate(imgs, [plane], board, plane_origin_mm=origin)
-        cam = rep.camera
-        row.update(focal_err_pct=round(100 * (cam.K[0, 0] / truth_cam.K[0, 0] - 1), 4),
-                   cal_rms_px=round(cam.intrinsics_rms_px, 4), plane_rms_px=round(cam.plane_rms_px, 4))
-    fi, xy, spots = [], [], []
-    for r, img in render_run_frames(sim, truth_cam, np.random.default_rng([seed, 8]), render_cfg or RenderConfig()):
-        ex = extract_frame(img, cam, extract_cfg or ExtractionConfig())
-        fi.append(np.full(len(ex.xy_mm), r))
-        xy.append(ex.xy_mm)
-        spots.append(ex.spot_mm)
-    frames_p = pad_frames(np.concatenate(fi), np.concatenate(xy), frames)
-    reg = register_frames(frames_p, prof)
-    grid = deviation_grid(frames_p, reg, prof)
-    dense = grid.dense()
-    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.bin_mm)
-    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= 3.0)[None, :]
-    err = np.abs(dense - truth)[use]
-    true_spot = np.column_stack([sim.frames["spot_x_mm"], sim.frames["spot_y_mm"]])
-    spot_err = 1000 * np.linalg.norm(np.asarray(spots) - true_spot, axis=1)
-    off = 1000 * np.hypot(reg.tx_mm - sim.truth.tx_mm, reg.ty_mm - sim.truth.ty_mm)
-    row.update(points_per_frame=int(np.median(frames_p.counts)), grid_p50_um=round(float(np.percentile(err, 50)), 2),
-               grid_p99_um=round(float(np.percentile(err, 99)), 2), offset_p99_um=round(float(np.percentile(off, 99)), 2),
-               spot_max_um=round(float(np.nanmax(spot_err)), 2))
-    return row

@@ -21,6 +21,7 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 
+from analytics.frames import PaddedFrames, pad_frames
 from analytics.profile import RAIL_REGIONS, BoreProfile
 from analytics.straightness import chord_deviation_um
 
@@ -250,6 +251,12 @@ class SimulatedRun:
         z = self.truth.z_mm[:, None, None]
         dev = self.launcher.deviation_mm(s, z, self.shots, self.truth.extra_pits, self.truth.foreign_body)
         return 1000.0 * np.median(dev, axis=-1)
+
+    def padded(self) -> PaddedFrames:
+        """The run's points as padded per-frame arrays (what registration takes), every frame kept."""
+        p = self.points
+        return pad_frames(p["frame"], np.stack([p["x_mm"], p["y_mm"]], axis=1).astype(float),
+                          len(self.frames["frame"]))
 
 
 def _smooth(rng: np.random.Generator, z: np.ndarray, amplitude: float, wavelengths=(1500.0, 430.0)) -> np.ndarray:

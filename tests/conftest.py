@@ -1,6 +1,7 @@
 """Shared fixtures: profiles and simulated runs with known truth.
 
-The acceptance limits of the foundation issue live here, in one place.
+The acceptance limits the tests assert are ``pipelines.bench.targets.ACCEPTANCE`` (also printed by
+``bore bench accuracy`` and ``bore bench trolley``).
 """
 from __future__ import annotations
 
@@ -15,16 +16,6 @@ from sensors.runformat import default_profile_path, load_profile
 from sensors.simulator import LauncherModel, ScanConfig, default_foreign_body, save_run, simulate_run
 
 SHARED_PROFILE = Path(__file__).resolve().parents[1].parent / "shared" / "profiles" / "concave-R60-w50.json"
-
-# acceptance limits (issue 2)
-POSE_P99_UM = 10.0          # offset error + 40 mm x roll error, 99th percentile
-ROLL_P99_MRAD = 0.25
-GRID_P99_UM = 20.0          # bins >= 3 mm from segment junctions, away from foreign-body edges
-JUNCTION_MARGIN_MM = 3.0
-FOREIGN_BODY_TOL_UM = 25.0
-STRAIGHTNESS_RMS_UM = 10.0
-TRICP_FB_OFFSET_UM = 10.0   # TrICP offset error with a foreign body stays below
-ICP_FB_OFFSET_UM = 100.0    # plain ICP's exceeds
 
 # the issue's test conditions: 300-800 frames, ~2000 points, 8-10 um noise, 0.5-1 % outliers,
 # a 6-8 degree occluded sector, roll up to 4 degrees, offset up to 2 mm
@@ -62,13 +53,7 @@ def convex_profile() -> BoreProfile:
                                                         apex_height_mm=36, convex=True, fillet_mm=1.5))
 
 
-def padded(sim):
-    from analytics.frames import pad_frames
-
-    p = sim.points
-    return pad_frames(p["frame"], np.stack([p["x_mm"], p["y_mm"]], axis=1).astype(float), len(sim.frames["frame"]))
-
-
+# TODO use analytics.metrics.pose_errors (being added on branch i10-analytics)
 def pose_errors(reg, truth):
     """(offset error um, roll error mrad, pose error um = offset + 40 mm x roll) per frame."""
     off = 1000 * np.hypot(reg.tx_mm - truth.tx_mm, reg.ty_mm - truth.ty_mm)
@@ -83,9 +68,3 @@ def small_run(tmp_path_factory, launcher):
     d = tmp_path_factory.mktemp("runs") / "L01-000300-a"
     save_run(sim, d)
     return d
-
-# acceptance limits (issue 6: the trolley side; rendered 1280 x 1024 frames over a ~100 mm field)
-CAL_FOCAL_REL_TOL = 0.002          # calibrated focal length within 0.2 %
-CAL_RMS_PX = 0.1                   # reprojection RMS of the checkerboard views
-RENDERED_GRID_P99_UM = 30.0        # deviation grid error p99 from rendered frames, after registration
-SPOT_ERR_UM = 10.0                 # dot-laser spot centre error

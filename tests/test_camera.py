@@ -7,7 +7,7 @@ import pytest
 from sensors.camera import Board, CalibrationError, CameraModel, calibrate
 from sensors.render import calibration_views, default_camera, plane_target_pose, render_checkerboard
 
-from .conftest import CAL_FOCAL_REL_TOL, CAL_RMS_PX
+from pipelines.bench.targets import ACCEPTANCE
 
 ORIGIN = (-32.0, -20.0)
 
@@ -30,10 +30,10 @@ def report(views):
 def test_focal_length_and_reprojection(views, report):
     truth = views[0]
     k = report.camera.K
-    assert abs(k[0, 0] / truth.K[0, 0] - 1) < CAL_FOCAL_REL_TOL
-    assert abs(k[1, 1] / truth.K[1, 1] - 1) < CAL_FOCAL_REL_TOL
+    assert abs(k[0, 0] / truth.K[0, 0] - 1) < ACCEPTANCE.cal_focal_rel_tol
+    assert abs(k[1, 1] / truth.K[1, 1] - 1) < ACCEPTANCE.cal_focal_rel_tol
     assert np.hypot(k[0, 2] - truth.K[0, 2], k[1, 2] - truth.K[1, 2]) < 2.0
-    assert report.camera.intrinsics_rms_px < CAL_RMS_PX
+    assert report.camera.intrinsics_rms_px < ACCEPTANCE.cal_rms_px
     assert report.camera.n_views >= 8
 
 
@@ -89,7 +89,7 @@ def test_calibrate_cli(tmp_path, views):
     assert res.exit_code == 0, res.output
     assert "reprojection rms_px" in res.output and "laser plane" in res.output
     back = CameraModel.load(out)
-    assert abs(back.K[0, 0] / cam.K[0, 0] - 1) < CAL_FOCAL_REL_TOL
+    assert abs(back.K[0, 0] / cam.K[0, 0] - 1) < ACCEPTANCE.cal_focal_rel_tol
     res = CliRunner().invoke(app, ["calibrate", str(tmp_path / "missing.png"), "--plane", str(tmp_path / "plane.png"),
                                    "--out", str(tmp_path / "x.json")])
     assert res.exit_code == 2 and "missing.png: cannot read the image" in res.output

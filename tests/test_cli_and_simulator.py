@@ -17,9 +17,30 @@ def cli(*args):
 def test_help_is_there_for_every_command():
     r = cli("--help")
     assert r.exit_code == 0
-    for cmd in ("simulate", "ingest", "query", "attitude", "demo"):
+    commands = ("simulate", "ingest", "refresh", "demo", "query", "runs", "report", "repeatability", "attitude",
+                "calibrate", "simulate-trolley", "extract", "acquire", "bench")
+    for cmd in commands:
         assert cmd in r.stdout
-        assert cli(cmd, "--help").exit_code == 0
+        h = cli(cmd, "--help")
+        assert h.exit_code == 0 and len(h.stdout.split("Options")[0]) > 60, cmd  # a description, not only usage
+    for cmd in ("accuracy", "registration", "ingest", "extraction", "trolley", "fleet"):
+        h = cli("bench", cmd, "--help")
+        assert h.exit_code == 0 and "Options" in h.stdout, cmd
+    assert "--ingest" in cli("acquire", "--help").stdout and "--shots" in cli("demo", "--help").stdout
+
+
+def test_python_m_pipelines_cli_and_fast_help():
+    """``python -m pipelines.cli`` is the same CLI, and ``--help`` imports no heavy library."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from pipelines.cli import app; "
+            "heavy = sorted(m for m in ('numpy', 'pyarrow', 'duckdb', 'numba', 'sqlalchemy', 'dagster') if m in sys.modules); "
+            "print(heavy)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]", r.stdout
+    r = subprocess.run([sys.executable, "-m", "pipelines.cli", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "bench" in r.stdout
 
 
 def test_simulate_ingest_query(tmp_path):
@@ -52,10 +73,12 @@ def test_attitude_command_prints_table_1():
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    r = cli("demo", "--out", tmp_path / "demo", "--frames", "30")
+    r = cli("demo", "--out", tmp_path / "demo", "--frames", "30", "--shots", "0,400", "--no-dagster")
     assert r.exit_code == 0, r.output
-    assert "Region summary" in r.stdout and "Wear trends" in r.stdout
+    assert "Region summary" in r.stdout and "Wear trends" in r.stdout and "Run catalog" in r.stdout
     assert (tmp_path / "demo" / "store" / "bore.duckdb").exists()
+    assert sorted(p.name for p in (tmp_path / "demo" / "runs").iterdir()) == ["L01-000000-a", "L01-000400-a"]
+    assert (tmp_path / "demo" / "report-L01.html").exists()
 
 
 def test_simulator_is_deterministic_and_keeps_the_launcher(launcher):

@@ -8,19 +8,21 @@ from analytics.errors import DegenerateFitError
 from analytics.registration import register_frames
 from analytics.straightness import axial_z_mm, eq8_um, straightness
 
-from .conftest import FOREIGN_BODY_TOL_UM, GRID_P99_UM, JUNCTION_MARGIN_MM, SCAN, STRAIGHTNESS_RMS_UM, padded
+from pipelines.bench.targets import ACCEPTANCE
+
+from .conftest import SCAN
 
 
 @pytest.fixture(scope="module")
 def fb_result(sim_fb, profile):
-    frames = padded(sim_fb)
+    frames = sim_fb.padded()
     reg = register_frames(frames, profile)
     return reg, deviation_grid(frames, reg, profile)
 
 
 @pytest.fixture(scope="module")
 def worn_result(sim600, profile):
-    frames = padded(sim600)
+    frames = sim600.padded()
     reg = register_frames(frames, profile)
     return reg, deviation_grid(frames, reg, profile)
 
@@ -28,7 +30,7 @@ def worn_result(sim600, profile):
 def _grid_error(sim, grid):
     dense = grid.dense()
     truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.bin_mm)
-    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= JUNCTION_MARGIN_MM)[None, :]
+    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= ACCEPTANCE.junction_margin_mm)[None, :]
     fb = sim.truth.foreign_body
     if fb is not None:
         near_edge = fb.covers(grid.bins.centres_mm[None, :], sim.truth.z_mm[:, None], 2.0, 2 * SCAN.step_mm) & \
@@ -40,14 +42,14 @@ def _grid_error(sim, grid):
 def test_grid_error_on_a_worn_bore(sim600, worn_result):
     err, use = _grid_error(sim600, worn_result[1])
     assert use.sum() > 0.8 * use.size * 0.9
-    assert np.percentile(np.abs(err), 99) <= GRID_P99_UM
+    assert np.percentile(np.abs(err), 99) <= ACCEPTANCE.grid_p99_um
     # the bore really is worn: the check is not against a flat truth
     assert sim600.truth_grid_um(worn_result[1].bins.centres_mm).max() > 80
 
 
 def test_grid_error_with_foreign_body(sim_fb, fb_result):
     err, _ = _grid_error(sim_fb, fb_result[1])
-    assert np.percentile(np.abs(err), 99) <= GRID_P99_UM
+    assert np.percentile(np.abs(err), 99) <= ACCEPTANCE.grid_p99_um
 
 
 def test_foreign_body_reads_minus_5000_um(sim_fb, fb_result):
@@ -57,7 +59,7 @@ def test_foreign_body_reads_minus_5000_um(sim_fb, fb_result):
     inside = fb.covers(grid.bins.centres_mm[None, :], sim_fb.truth.z_mm[:, None], -1.0, -1.0)
     vals = dense[inside & np.isfinite(dense)]
     assert vals.size >= 20
-    assert np.abs(vals + 1000 * fb.height_mm).max() <= FOREIGN_BODY_TOL_UM
+    assert np.abs(vals + 1000 * fb.height_mm).max() <= ACCEPTANCE.foreign_body_tol_um
 
 
 def test_straightness_recovers_centre_line(sim_fb, fb_result):
@@ -68,8 +70,8 @@ def test_straightness_recovers_centre_line(sim_fb, fb_result):
     st = straightness(z, np.stack([fr["spot_x_mm"], fr["spot_y_mm"]], 1), reg.roll_rad, reg.t_mm)
     t = sim_fb.truth
     assert np.abs(t.side_um).max() > 50 and np.abs(t.arch_um).max() > 50  # a real bow to recover
-    assert np.sqrt(np.mean((st.side_um - t.side_um) ** 2)) <= STRAIGHTNESS_RMS_UM
-    assert np.sqrt(np.mean((st.arch_um - t.arch_um) ** 2)) <= STRAIGHTNESS_RMS_UM
+    assert np.sqrt(np.mean((st.side_um - t.side_um) ** 2)) <= ACCEPTANCE.straightness_rms_um
+    assert np.sqrt(np.mean((st.arch_um - t.arch_um) ** 2)) <= ACCEPTANCE.straightness_rms_um
 
 
 def test_eq8_is_zero_on_a_straight_tilted_line_and_signed():
@@ -111,7 +113,7 @@ def test_region_summary_matches_numpy(worn_result):
 
 
 def test_bin_width_is_configurable(sim600, profile, worn_result):
-    frames = padded(sim600).subset(np.arange(20))
+    frames = sim600.padded().subset(np.arange(20))
     reg = register_frames(frames, profile)
     g2 = deviation_grid(frames, reg, profile, DeviationConfig(bin_mm=2.0))
     assert g2.bins.n_bins == int(np.ceil(profile.perimeter_mm / 2.0))

@@ -14,7 +14,7 @@ from sensors.render import RenderConfig, default_camera, render_run_frames, true
 from sensors.runformat import read_run
 from sensors.simulator import ScanConfig, simulate_run
 
-from .conftest import JUNCTION_MARGIN_MM, RENDERED_GRID_P99_UM, SPOT_ERR_UM
+from pipelines.bench.targets import ACCEPTANCE
 
 SCAN6 = ScanConfig(n_frames=30, points_per_frame=100, step_mm=30.0)
 
@@ -43,10 +43,10 @@ def test_grid_error_from_rendered_frames(rendered):
     grid = res.grid
     dense = grid.dense()
     truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.bin_mm)
-    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= JUNCTION_MARGIN_MM)[None, :]
+    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= ACCEPTANCE.junction_margin_mm)[None, :]
     assert use.sum() > 0.8 * use.size * 0.85  # a 7 degree sector is missing in every frame
     err = np.abs(dense - truth)[use]
-    assert np.percentile(err, 99) <= RENDERED_GRID_P99_UM
+    assert np.percentile(err, 99) <= ACCEPTANCE.rendered_grid_p99_um
     assert truth.max() > 80  # the bore really is worn
 
 
@@ -56,7 +56,7 @@ def test_spot_centre(rendered):
     true = np.column_stack([sim.frames["spot_x_mm"], sim.frames["spot_y_mm"]])
     err_um = 1000 * np.linalg.norm(run.spot_xy_mm - true, axis=1)
     assert np.all(np.isfinite(err_um))
-    assert err_um.max() < SPOT_ERR_UM
+    assert err_um.max() < ACCEPTANCE.spot_err_um
 
 
 def test_points_are_on_the_true_surface(rendered):
@@ -84,7 +84,7 @@ def test_extraction_robustness(launcher, case):
     # stray points are few: TrICP trims a quarter
     assert np.mean(err > 200) < 0.05
     true_spot = np.array([sim.frames["spot_x_mm"][1], sim.frames["spot_y_mm"][1]])
-    assert 1000 * np.linalg.norm(ex.spot_mm - true_spot) < SPOT_ERR_UM
+    assert 1000 * np.linalg.norm(ex.spot_mm - true_spot) < ACCEPTANCE.spot_err_um
 
 
 def test_missing_sector_gives_no_points_there(launcher):

@@ -9,7 +9,7 @@ from analytics.registration import (COARSE_METHODS, RegistrationConfig, coarse_r
                                     register_frames, register_stream)
 from pipelines.cli import app
 
-from .conftest import padded, pose_errors
+from .conftest import pose_errors
 
 REF_TOL_UM = 0.1  # kernels vs references
 
@@ -21,7 +21,7 @@ def frames(sim600):
 
     sel = np.arange(0, 300, 3)
     assert sel.size >= PARALLEL_MIN_FRAMES
-    return padded(sim600).subset(sel)
+    return sim600.padded().subset(sel)
 
 
 def test_coarse_kernel_matches_reference(frames, profile):
@@ -77,7 +77,7 @@ def test_ransac_is_reproducible_from_the_rng(frames, profile):
 
 
 def test_default_point_to_line_is_as_accurate_as_tricp(sim600, profile):
-    full = padded(sim600)
+    full = sim600.padded()
     p2l = register_frames(full, profile)
     tricp = register_frames(full, profile, RegistrationConfig(method="tricp"))
     _, _, e_p2l = pose_errors(p2l, sim600.truth)
@@ -112,6 +112,8 @@ def test_bench_commands_run(tmp_path):
     assert r.exit_code == 0, r.output
     for label in ("LS-circle + LS-parabola", "RANSAC-circle + RANSAC-parabola", "p2l", "frames_per_s"):
         assert label in r.stdout
-    r = CliRunner().invoke(app, ["bench", "ingest", "--sizes", "20", "--points", "400"])
+    r = CliRunner().invoke(app, ["bench", "ingest", "--frames", "20", "--batch", "2", "--sizes", "30",
+                                 "--points", "400", "--repeats", "1"])
     assert r.exit_code == 0, r.output
-    assert "peak_rss_mb" in r.stdout and "wall_s" in r.stdout
+    for figure in ("peak_rss_mb", "wall_s", "s_per_run after the first", "bore query", "target", "met"):
+        assert figure in r.stdout

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.fleetbench import FleetSpec, synthesise
+from pipelines.bench.fleet import FleetSpec, synthesise
 from storage.store import Store
 from storage.tables import SCHEMAS
 

@@ -7,13 +7,14 @@ from analytics.errors import DegenerateFitError
 from analytics.registration import RegistrationConfig, coarse_register, fine_register, register_frame, register_frames
 from sensors.simulator import LauncherModel, ScanConfig, simulate_run
 
-from .conftest import (ICP_FB_OFFSET_UM, POSE_P99_UM, ROLL_P99_MRAD, TRICP_FB_OFFSET_UM, padded,
-                       pose_errors)
+from pipelines.bench.targets import ACCEPTANCE
+
+from .conftest import pose_errors
 
 
 @pytest.fixture(scope="module")
 def reg600(sim600, profile):
-    return register_frames(padded(sim600), profile)
+    return register_frames(sim600.padded(), profile)
 
 
 def test_truth_poses_span_the_issue_conditions(sim600):
@@ -25,8 +26,8 @@ def test_truth_poses_span_the_issue_conditions(sim600):
 def test_tricp_recovers_poses(reg600, sim600):
     off, roll, pose = pose_errors(reg600, sim600.truth)
     assert reg600.converged.all()
-    assert np.percentile(pose, 99) <= POSE_P99_UM
-    assert np.percentile(roll, 99) <= ROLL_P99_MRAD
+    assert np.percentile(pose, 99) <= ACCEPTANCE.pose_p99_um
+    assert np.percentile(roll, 99) <= ACCEPTANCE.roll_p99_mrad
     assert (reg600.status == "ok").all()
     assert np.isfinite(reg600.rms_um).all()
 
@@ -46,10 +47,10 @@ def test_coarse_registration_is_close_and_fine_improves_it(reg600, sim600):
 def test_convex_profile_with_fillets(convex_profile):
     launcher = LauncherModel.build("L07", convex_profile, seed=2)
     sim = simulate_run(launcher, 600, np.random.default_rng(5), ScanConfig(n_frames=120))
-    reg = register_frames(padded(sim), convex_profile)
+    reg = register_frames(sim.padded(), convex_profile)
     _, roll, pose = pose_errors(reg, sim.truth)
-    assert np.percentile(pose, 99) <= POSE_P99_UM
-    assert np.percentile(roll, 99) <= ROLL_P99_MRAD
+    assert np.percentile(pose, 99) <= ACCEPTANCE.pose_p99_um
+    assert np.percentile(roll, 99) <= ACCEPTANCE.roll_p99_mrad
 
 
 def test_foreign_body_trimmed_icp_vs_plain_icp(sim_fb, profile):
@@ -58,18 +59,18 @@ def test_foreign_body_trimmed_icp_vs_plain_icp(sim_fb, profile):
     z = sim_fb.truth.z_mm
     hit = np.abs(z - fb.z_mm) <= 0.5 * fb.length_z_mm - 1.0
     assert hit.sum() >= 3
-    frames = padded(sim_fb).subset(np.flatnonzero(hit))
+    frames = sim_fb.padded().subset(np.flatnonzero(hit))
     truth = sim_fb.truth.subset(hit)
     tricp = register_frames(frames, profile, RegistrationConfig(method="tricp"))
     icp = register_frames(frames, profile, RegistrationConfig(method="icp"))
     off_tr, _, _ = pose_errors(tricp, truth)
     off_icp, _, _ = pose_errors(icp, truth)
-    assert off_tr.max() < TRICP_FB_OFFSET_UM
-    assert off_icp.min() > ICP_FB_OFFSET_UM
+    assert off_tr.max() < ACCEPTANCE.tricp_fb_offset_um
+    assert off_icp.min() > ACCEPTANCE.icp_fb_offset_um
 
 
 def test_compiled_engine_matches_numpy_reference(sim600, profile):
-    frames = padded(sim600).subset(np.arange(0, 300, 10))
+    frames = sim600.padded().subset(np.arange(0, 300, 10))
     cfg = RegistrationConfig()
     co = coarse_register(frames, profile, cfg)
     start = (co.roll_rad, np.stack([co.tx_mm, co.ty_mm], 1))
@@ -81,7 +82,7 @@ def test_compiled_engine_matches_numpy_reference(sim600, profile):
 
 
 def test_plain_icp_is_pulled_by_outliers_but_tricp_is_not(sim600, profile):
-    frames = padded(sim600).subset(np.arange(0, 300, 5))
+    frames = sim600.padded().subset(np.arange(0, 300, 5))
     t = sim600.truth
     sel = np.arange(0, 300, 5)
     icp = register_frames(frames, profile, RegistrationConfig(method="icp"))
@@ -93,7 +94,7 @@ def test_plain_icp_is_pulled_by_outliers_but_tricp_is_not(sim600, profile):
 
 def test_method_stopping_rule_alone_is_available(sim600, profile):
     """step_rule="off" is the method's rule (decrease of J below 0.1 um) on its own: fewer iterations."""
-    frames = padded(sim600).subset(np.arange(0, 300, 10))
+    frames = sim600.padded().subset(np.arange(0, 300, 10))
     strict = register_frames(frames, profile, RegistrationConfig(method="tricp"))
     method = register_frames(frames, profile, RegistrationConfig(method="tricp", step_rule="off"))
     assert method.iterations.mean() < strict.iterations.mean()
@@ -108,7 +109,7 @@ def test_degenerate_frame_fails_with_a_reason(profile):
 
 
 def test_identity_start_still_converges_without_coarse(sim600, profile):
-    frames = padded(sim600).subset(np.arange(0, 300, 15))
+    frames = sim600.padded().subset(np.arange(0, 300, 15))
     reg = register_frames(frames, profile, RegistrationConfig(coarse="none"))
     off, roll, pose = pose_errors(reg, sim600.truth.subset(np.arange(0, 300, 15)))
-    assert np.percentile(pose, 99) <= POSE_P99_UM
+    assert np.percentile(pose, 99) <= ACCEPTANCE.pose_p99_um

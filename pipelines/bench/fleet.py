@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
@@ -22,7 +24,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from analytics.deviation import ContourBins
+from analytics.errors import StoreError
+from sensors.runformat import default_profile_path, load_profile
+from storage.store import Store
 from storage.tables import SCHEMAS, _keys, _table
+
+from .targets import BENCH_TARGETS
 
 
 @dataclass(frozen=True)
@@ -45,9 +53,6 @@ class FleetSpec:
 
 
 def _bins():
-    from analytics.deviation import ContourBins
-    from sensors.runformat import default_profile_path, load_profile
-
     profile = load_profile(default_profile_path())
     return profile, ContourBins.for_profile(profile, 1.0)
 
@@ -136,8 +141,6 @@ def synthesise(store, spec: FleetSpec, progress=None) -> dict:
                 pq.write_table(table, tmp / f"{name}.parquet", compression="zstd")
             (tmp / "config.json").write_text(json.dumps({"config": "synthetic", "config_hash": "synthetic"}) + "\n")
             if final.exists():
-                import shutil
-
                 shutil.rmtree(final)
             os.replace(tmp, final)
             n_cells += tables["deviation"].num_rows
@@ -160,42 +163,40 @@ def storage_per_run(store) -> dict:
 
 QUERIES = {
     # a launcher's wear trend: every inspection's region summary, by shot count
-    "launcher_trend": ("SELECT shot_count, region, mean_um, p99_um, max_um FROM region_summary "
-                       "WHERE launcher_id = '{launcher}' ORDER BY shot_count, region", 0.2),
+    "launcher_trend": "SELECT shot_count, region, mean_um, p99_um, max_um FROM region_summary "
+                      "WHERE launcher_id = ? ORDER BY shot_count, region",
     # the worst locations across the fleet: the 20 cells of largest |deviation| over every run
-    "fleet_worst_locations": ("SELECT launcher_id, run_id, shot_count, z_mm, s_mm, region, deviation_um "
-                              "FROM deviation ORDER BY abs(deviation_um) DESC LIMIT 20", 3.0),
+    "fleet_worst_locations": "SELECT launcher_id, run_id, shot_count, z_mm, s_mm, region, deviation_um "
+                             "FROM deviation ORDER BY abs(deviation_um) DESC LIMIT 20",
     # one run's map: the whole deviation grid of one inspection
-    "run_map": ("SELECT frame, z_mm, bin, s_mm, deviation_um FROM deviation WHERE run_id = '{run}' "
-                "ORDER BY frame, bin", 0.5),
+    "run_map": "SELECT frame, z_mm, bin, s_mm, deviation_um FROM deviation WHERE run_id = ? ORDER BY frame, bin",
 }
+PARAMS = {"launcher_trend": "launcher", "run_map": "run"}
 
 
 def time_queries(store, launcher: str, run: str, repeat: int = 3) -> list[dict]:
-    """Each query of QUERIES on a fresh connection over the store's views: best of ``repeat`` (s)."""
+    """Each query of QUERIES on a fresh connection over the store's views: best of ``repeat`` (s),
+    against its target ``BENCH_TARGETS["fleet_<query>_s"]``."""
     rows = []
-    for name, (sql, limit) in QUERIES.items():
-        sql = sql.format(launcher=launcher, run=run)
+    values = {"launcher": launcher, "run": run}
+    for name, sql in QUERIES.items():
+        params = [values[PARAMS[name]]] if name in PARAMS else []
+        target = BENCH_TARGETS[f"fleet_{name}_s"]
         times, n = [], 0
         for _ in range(repeat):
             con = store.connect()
             t0 = time.perf_counter()
-            res = con.execute(sql).fetchall()
+            res = con.execute(sql, params).fetchall()
             times.append(time.perf_counter() - t0)
             con.close()
             n = len(res)
-        rows.append({"query": name, "rows": n, "best_s": min(times), "worst_s": max(times), "limit_s": limit,
-                     "ok": min(times) < limit})
+        rows.append({"query": name, "rows": n, "best_s": min(times), "worst_s": max(times), "limit_s": target.limit,
+                     "ok": target.met(min(times))})
     return rows
 
 
 def run_fleet_bench(store_dir, scale: float, repeat: int, echo=print, print_table=None) -> dict:
     """What ``bore bench fleet`` does; returns the figures (also printed)."""
-    import shutil
-    import tempfile
-
-    from storage.store import Store
-
     spec = FleetSpec().scaled(scale)
     tmp = None
     if store_dir is None:
@@ -208,8 +209,6 @@ def run_fleet_bench(store_dir, scale: float, repeat: int, echo=print, print_tabl
         if have != expected or store.query("SELECT count(*) AS n FROM runs WHERE config_hash <> 'synthetic'"
                                            ).column("n")[0].as_py():
             if have:
-                from analytics.errors import StoreError
-
                 raise StoreError(f"holds {have} runs that are not this fleet ({expected} synthetic runs); "
                                  "name an empty folder or the folder of an earlier `bore bench fleet`",
                                  file=str(store.root))
@@ -228,8 +227,6 @@ def run_fleet_bench(store_dir, scale: float, repeat: int, echo=print, print_tabl
                                ).column("run_id")[0].as_py()
         rows = time_queries(store, "L01", last_run, repeat)
         per_run = storage_per_run(store)
-        import pyarrow as pa
-
         out = print_table or (lambda t: echo(t.to_pandas().to_string()))
         echo(f"fleet: {spec.launchers} launchers, {spec.launchers * spec.inspections} inspections, "
              f"{cells:,} deviation cells")

@@ -1,0 +1,130 @@
+"""``bore bench ingest``: what a user waits for, measured on whole ``bore`` processes.
+
+(a) one 833-frame x 2,000-point run: a whole ``bore ingest`` in a fresh process, start-up and the
+launcher refresh included (wall s and peak RSS MB, best of the repeats); (b) a batch of 6 such runs
+of one launcher in one ``bore ingest`` call (total wall s, and s per run after the first:
+(total - single) / (n - 1)); (c) ``bore query`` of a one-row answer (wall s, best of the repeats);
+(d) runs of other sizes (5,000 frames: the memory target), with and without the refresh, with the
+stage timings the ingest stored. Targets: ``BENCH_TARGETS``.
+
+Every command runs in a fresh process started from a small launcher process: Linux carries a
+process's peak RSS across fork+exec, so a child forked from this (large) process would report this
+process's peak; the launcher reports its own child's wall time and peak RSS instead.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pipelines
+from sensors.campaign import simulate_campaign
+from sensors.simulator import ScanConfig
+
+from .targets import BENCH_TARGETS
+
+_LAUNCHER = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
+             "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL); "
+             "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
+ONE_ROW_SQL = "SELECT count(*) AS n FROM runs"
+
+
+def bore_command(*args: str) -> list[str]:
+    """``bore ARGS`` as this interpreter running this checkout's ``pipelines.cli``."""
+    return [sys.executable, "-m", "pipelines.cli", *map(str, args)]
+
+
+def _env() -> dict:
+    root = str(Path(pipelines.__file__).resolve().parents[1])  # benchmark the code that is running
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+
+
+def measure(cmd: list[str]) -> tuple[float, float]:
+    """(wall s, peak RSS MB) of one command in a fresh process; a failure raises naming the command."""
+    out = subprocess.run([sys.executable, "-c", _LAUNCHER, *cmd], capture_output=True, text=True, check=True,
+                         env=_env())
+    wall, maxrss_kb, code = out.stdout.split()
+    if code != "0":
+        raise RuntimeError(f"{' '.join(cmd[2:])} failed with exit code {code}")
+    return float(wall), int(maxrss_kb) / 1024
+
+
+def best_of(cmd: list[str], repeats: int) -> tuple[float, float]:
+    """The best wall s and the best peak RSS MB of ``repeats`` runs of ``cmd``."""
+    runs = [measure(cmd) for _ in range(max(1, repeats))]
+    return min(r[0] for r in runs), min(r[1] for r in runs)
+
+
+def make_runs(out: Path, n_runs: int, frames: int, points: int, seed: int = 0) -> list[Path]:
+    """``n_runs`` inspections of launcher L01 (300 shots apart) of ``frames`` x ``points``."""
+    scan = ScanConfig(n_frames=frames, points_per_frame=points)
+    return simulate_campaign(out, launcher_id="L01", shots=tuple(300 * (k + 1) for k in range(n_runs)),
+                             scan=scan, seed=seed)
+
+
+def _figure(target_name: str | None, figure: str, value: float) -> dict:
+    if target_name is None:
+        return {"figure": figure, "value": round(value, 3), "target": "", "met": None}
+    t = BENCH_TARGETS[target_name]
+    return {"figure": figure, "value": round(value, 3), "target": t.text(), "met": t.met(value)}
+
+
+def ingest_figures(frames: int = 833, points: int = 2000, batch: int = 6, repeats: int = 3,
+                   workdir: Path | None = None, echo=None) -> list[dict]:
+    """Figures (a)-(c): one run, a batch of ``batch`` runs, a one-row query; each with its target."""
+    say = echo or (lambda _msg: None)
+    root = Path(workdir or tempfile.mkdtemp(prefix="bore-bench-"))
+    try:
+        say(f"simulating 1 + {batch} runs of {frames} frames x {points} points into {root}")
+        single = make_runs(root / "single", 1, frames, points)[0]
+        make_runs(root / "batch", batch, frames, points, seed=1)
+        cmd = bore_command("ingest", single, "--store", root / "store-single")
+        measure(cmd)  # one untimed ingest, so the numba cache is warm, as it is after installation
+        say(f"timing bore ingest of one run (best of {repeats})")
+        wall, rss = best_of(cmd, repeats)
+        say(f"timing bore ingest of a batch of {batch} runs")
+        total = min(measure(bore_command("ingest", root / "batch", "--store", root / f"store-batch-{k}"))[0]
+                    for k in range(max(1, repeats)))
+        say(f"timing bore query (best of {repeats})")
+        q_wall, _ = best_of(bore_command("query", "--store", root / "store-batch-0", ONE_ROW_SQL), repeats)
+    finally:
+        if workdir is None:
+            shutil.rmtree(root, ignore_errors=True)
+    size = f"{frames} frames x {points} points"
+    rows = [_figure("ingest_833_wall_s", f"bore ingest, one run of {size}: wall_s", wall),
+            _figure("ingest_833_peak_rss_mb", f"bore ingest, one run of {size}: peak_rss_mb", rss),
+            _figure(None, f"bore ingest, a batch of {batch} such runs: total wall_s", total)]
+    if batch > 1:
+        rows.append(_figure("batch_s_per_run_after_first", "batch: s_per_run after the first ((total - one) / "
+                            f"{batch - 1})", (total - wall) / (batch - 1)))
+    rows.append(_figure("query_one_row_wall_s", f"bore query '{ONE_ROW_SQL}': wall_s", q_wall))
+    return rows
+
+
+def size_rows(sizes=(5000,), points: int = 2000, repeats: int = 1, workdir: Path | None = None) -> list[dict]:
+    """Figure (d): ``bore ingest`` of one run of each size, with the launcher refresh that follows by
+    default and without it (``--no-refresh``), with the stage timings the ingest stored."""
+    root = Path(workdir or tempfile.mkdtemp(prefix="bore-bench-"))
+    rows = []
+    try:
+        for n in sizes:
+            run_dir = make_runs(root / f"size-{n}", 1, n, points, seed=n)[0]
+            store = root / f"store-{n}"
+            base = bore_command("ingest", run_dir, "--store", store)
+            measure(base)  # warm the numba cache
+            for refresh in (True, False):
+                wall, rss = best_of(base + ([] if refresh else ["--no-refresh"]), repeats)
+                cfg = json.loads(next(store.glob("runs/*/*/*/config.json")).read_text())
+                target = BENCH_TARGETS.get(f"ingest_{n}_peak_rss_mb")
+                rows.append({"frames": n, "points_per_frame": points, "refresh": refresh, "wall_s": round(wall, 3),
+                             "peak_rss_mb": round(rss, 1), "rss_target": target.text() if target else "",
+                             "rss_met": target.met(rss) if target else None,
+                             **{k: round(v, 3) for k, v in cfg["timings_s"].items()}})
+    finally:
+        if workdir is None:
+            shutil.rmtree(root, ignore_errors=True)
+    return rows

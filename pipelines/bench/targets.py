@@ -1,0 +1,83 @@
+"""The two sets of numbers the benchmarks and tests hold the service to, kept apart by name.
+
+``BENCH_TARGETS``: speed and memory targets the benchmarks (``bore bench ...``) print beside what
+they measure. Missing one is a regression to look into, not a wrong answer.
+
+``ACCEPTANCE``: the accuracy limits of the foundation issue (issue 2) and of the trolley side
+(issue 6), against the simulator's truth. The tests assert them (``tests/``) and ``bore bench
+accuracy`` / ``bore bench trolley`` print the worst measured value beside each.
+
+Neither is a maintenance limit (``analytics.limits.MaintenanceLimits``, the TOML file) nor a run
+check threshold (``pipelines.checks.CheckThresholds``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+
+
+@dataclass(frozen=True)
+class Target:
+    """One benchmark figure's target: ``value op limit`` must hold (``op`` is "<=" or ">=")."""
+
+    figure: str
+    op: str
+    limit: float
+    unit: str
+
+    def met(self, value: float) -> bool:
+        if value != value:  # NaN: not measured
+            return False
+        return value <= self.limit if self.op == "<=" else value >= self.limit
+
+    def text(self) -> str:
+        return f"{self.op} {self.limit:g} {self.unit}".rstrip()
+
+
+def _targets(*items: Target):
+    return MappingProxyType({t.figure: t for t in items})
+
+
+#: speed and memory targets printed by the benchmarks (issues 3, 4, 6, 7)
+BENCH_TARGETS = _targets(
+    # bore bench registration (issue 3)
+    Target("registration_s", "<=", 0.25, "s"),                  # 833 frames x 2,000 points, LS coarse + p2l
+    Target("speedup_over_open3d_x", ">=", 50.0, "x"),           # Open3D alone, its total / ours
+    Target("live_frames_per_s", ">=", 600.0, "frames/s"),       # register_stream, chunk of 1
+    # bore bench ingest (issue 4): whole `bore ingest` processes, start-up and refresh included
+    Target("ingest_833_wall_s", "<=", 2.0, "s"),                # one 833-frame x 2,000-point run
+    Target("batch_s_per_run_after_first", "<=", 0.6, "s"),      # a batch of 6 such runs, (total - single) / 5
+    Target("query_one_row_wall_s", "<=", 0.5, "s"),             # bore query "SELECT count(*) ... FROM runs"
+    Target("ingest_833_peak_rss_mb", "<=", 1024.0, "MB"),
+    Target("ingest_5000_peak_rss_mb", "<=", 2048.0, "MB"),
+    # bore bench extraction (issue 6)
+    Target("extraction_frames_per_s", ">=", 60.0, "frames/s"),
+    # bore bench fleet (issue 7): best of the repeats over a 100 M-cell fleet
+    Target("fleet_launcher_trend_s", "<=", 0.2, "s"),
+    Target("fleet_worst_locations_s", "<=", 3.0, "s"),
+    Target("fleet_run_map_s", "<=", 0.5, "s"),
+)
+
+
+@dataclass(frozen=True)
+class Acceptance:
+    """Accuracy limits against the simulator's truth (tests and ``bore bench accuracy``/``trolley``)."""
+
+    # issue 2: registration, deviation grid, straightness (simulated point runs)
+    pose_p99_um: float = 10.0            # offset error + 40 mm x roll error, 99th percentile
+    roll_p99_mrad: float = 0.25
+    grid_p99_um: float = 20.0            # bins >= junction_margin_mm from segment junctions, off foreign-body edges
+    junction_margin_mm: float = 3.0
+    foreign_body_tol_um: float = 25.0    # a 5 mm foreign body reads -5000 um within this
+    foreign_body_um: float = -5000.0
+    straightness_rms_um: float = 10.0    # side and arch straightness against the truth
+    tricp_fb_offset_um: float = 10.0     # TrICP's offset error on foreign-body frames stays below
+    icp_fb_offset_um: float = 100.0      # plain ICP's exceeds
+    # issue 6: the trolley side (rendered 1280 x 1024 frames over a ~100 mm field)
+    cal_focal_rel_tol: float = 0.002     # calibrated focal length within 0.2 %
+    cal_rms_px: float = 0.1              # reprojection rms of the checkerboard views
+    rendered_grid_p99_um: float = 30.0   # deviation grid error p99 from rendered frames, after registration
+    spot_err_um: float = 10.0            # dot-laser spot centre error
+
+
+ACCEPTANCE = Acceptance()

@@ -1,0 +1,70 @@
+"""``bore``: the command line of the bore health-monitoring service.
+
+Each command is a thin wrapper over one library call (``pipelines.service``, ``sensors.campaign``,
+``pipelines.demo``, ``pipelines.bench``...): it parses options, calls, prints. Heavy libraries are
+imported inside the commands, so ``bore --help`` and ``bore query`` start fast.
+
+=================  ============================================================================
+module             commands
+=================  ============================================================================
+``ingest``         ``ingest``, ``refresh``, ``demo``
+``query``          ``query``, ``runs``, ``report``, ``repeatability``, ``attitude``
+``simulate``       ``simulate``
+``trolley``        ``calibrate``, ``simulate-trolley``, ``extract``, ``acquire``
+``bench``          ``bench accuracy|registration|ingest|extraction|trolley|fleet``
+=================  ============================================================================
+"""
+from __future__ import annotations
+
+import sys
+
+import typer
+from typer.core import TyperGroup
+
+from analytics.errors import BoreError
+
+
+class _BoreGroup(TyperGroup):
+    """A BoreError from any command ends it as ``error: ...`` on stderr with exit code 2."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except BoreError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+
+app = typer.Typer(
+    name="bore", cls=_BoreGroup, no_args_is_help=True, add_completion=False, rich_markup_mode=None,
+    pretty_exceptions_enable=False,
+    help=("Bore health monitoring for electromagnetic launchers.\n\n"
+          "Typical use: 'bore simulate runs/' (or take real trolley runs), 'bore ingest runs/', "
+          "then 'bore query \"SELECT * FROM region_summary\"'. The store is $BORE_STORE or ./bore-store; "
+          "every BORE_* variable is described in pipelines/settings.py."),
+)
+
+from . import bench, ingest, query, simulate, trolley  # noqa: E402  (each registers its commands on app)
+
+for _module in (simulate, ingest, query, trolley, bench):
+    _module.register(app)
+
+
+def main() -> None:
+    """Entry point: BoreErrors (exit 2) and unexpected errors (exit 3) end as one line on stderr,
+    never a traceback (BORE_DEBUG=1 shows it)."""
+    try:
+        app(standalone_mode=True)
+    except BoreError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+    except Exception as exc:
+        from pipelines.settings import get_settings
+
+        if get_settings().debug:
+            raise
+        typer.echo(f"error: unexpected {type(exc).__name__}: {exc} (set BORE_DEBUG=1 for the traceback)", err=True)
+        sys.exit(3)

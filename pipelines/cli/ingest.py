@@ -1,0 +1,74 @@
+"""``bore ingest``, ``bore refresh``, ``bore demo``: the service's ingest and fleet refresh
+(``pipelines.service``) and the end-to-end demo (``pipelines.demo``)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from ._common import LIMITS_HELP, STORE_HELP, enable_debug, ingest_batch, ints, load_limits, open_catalog, open_store
+
+
+def ingest(
+    run_dirs: List[Path] = typer.Argument(..., help="Run folders (bore-run/1 or raw bore-raw-run/1), or folders containing runs."),
+    store: Optional[Path] = typer.Option(None, help=STORE_HELP),
+    config: Optional[Path] = typer.Option(None, help="JSON file of settings overriding the defaults (keys: registration, "
+                                                     "deviation, min_points_per_frame); default $BORE_CONFIG."),
+    debug: bool = typer.Option(False, help="Show the traceback of unexpected errors (as BORE_DEBUG=1)."),
+    limits: Optional[Path] = typer.Option(None, help=LIMITS_HELP),
+    refresh: bool = typer.Option(True, "--refresh/--no-refresh",
+                                 help="Recompute the touched launchers' trends and alerts afterwards (default); "
+                                      "--no-refresh for a batch to be followed by one 'bore refresh'."),
+):
+    """Ingest runs: validate, register every profile, grid the deviation, compute straightness and
+    region summaries, run the quality checks and write them to the store (re-ingesting a run
+    replaces it). A run that fails is one FAILED line and the others still ingest (exit code 1).
+    Then the trends, forecasts, findings, wear-rate map and alerts of each launcher touched are
+    recomputed."""
+    if debug:
+        enable_debug()
+    report = ingest_batch(run_dirs, store, config, limits, front_end="cli", refresh=refresh)
+    raise typer.Exit(report.exit_code)
+
+
+def refresh(
+    launcher: Optional[List[str]] = typer.Option(None, help="Launcher id (repeatable); default: every launcher."),
+    store: Optional[Path] = typer.Option(None, help=STORE_HELP),
+    limits: Optional[Path] = typer.Option(None, help=LIMITS_HELP),
+):
+    """Recompute trends, forecasts, findings, the wear-rate map and alerts, and mirror the alerts into
+    the run catalog (after changing the limits)."""
+    from pipelines import service
+
+    st = open_store(store)
+    lim = load_limits(st, limits)
+    ids = launcher or st.query("SELECT DISTINCT launcher_id FROM runs ORDER BY 1").column(0).to_pylist()
+    counts = service.refresh_fleet(st, ids, lim)
+    service.sync_alerts(st, open_catalog(st), ids)
+    for lid, c in counts.items():
+        typer.echo(f"launcher {lid}: {c['trends']} trends, {c['findings']} finding(s), "
+                   f"{c['open_alerts']} open alert(s) of {c['alerts']} (limits: {lim.source})")
+
+
+def demo(
+    out: Path = typer.Option(Path("demo-output"), help="Folder for the simulated runs, the store and the report."),
+    frames: int = typer.Option(833, min=10, help="Frames per run."),
+    seed: int = typer.Option(0, help="Seed of the simulated launcher and noise."),
+    shots: str = typer.Option("0,300,600", help="Shot counts of the inspections, comma-separated (a foreign body in the last)."),
+    dagster: bool = typer.Option(True, "--dagster/--no-dagster",
+                                 help="Ingest through the Dagster job in-process (default), or directly like 'bore ingest'."),
+):
+    """The main job end to end on the embedded default: simulate a launcher's inspections (a foreign
+    body in the last) into OUT/runs, ingest them (through the Dagster inbox sensor and job,
+    in-process, by default), print the summaries, the catalog, open alerts and where to look, and
+    write the maintenance planner's report."""
+    from pipelines.demo import run_demo
+
+    run_demo(out, frames, seed, dagster, shots=tuple(ints(shots, "--shots")), echo=typer.echo)
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(ingest)
+    app.command()(refresh)
+    app.command()(demo)
