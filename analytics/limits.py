@@ -1,6 +1,6 @@
 """Maintenance limits and alerts.
 
-Limits come from a TOML document (see ``pipelines/limits.example.toml``) with three levels,
+Maintenance limits come from a TOML document (see ``pipelines/limits.example.toml``) with three levels,
 ``watch`` < ``warning`` < ``limit``, for
 
 - a region's metric (``[regions.upper_rail] p99_um = {watch = 250, warning = 350, limit = 500}``):
@@ -75,7 +75,7 @@ class RateLimits:
 
 
 @dataclass(frozen=True)
-class Limits:
+class MaintenanceLimits:
     """All limits: ``regions[region][metric]``, ``straightness[metric]`` and ``rate``."""
 
     regions: dict = field(default_factory=dict)
@@ -84,7 +84,7 @@ class Limits:
     source: str = ""
 
     @classmethod
-    def from_dict(cls, doc: dict, source: str = "") -> "Limits":
+    def from_dict(cls, doc: dict, source: str = "") -> "MaintenanceLimits":
         known = {"regions", "straightness", "rate", "about"}
         extra = set(doc) - known
         if extra:
@@ -112,7 +112,7 @@ class Limits:
         return cls(regions, st, rate, source)
 
     @classmethod
-    def from_toml(cls, text: str, source: str = "") -> "Limits":
+    def from_toml(cls, text: str, source: str = "") -> "MaintenanceLimits":
         import tomllib
 
         try:

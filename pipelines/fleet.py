@@ -21,10 +21,11 @@ import pyarrow as pa
 
 from analytics.deviation import ContourBins
 from analytics.errors import ConfigError
-from analytics.limits import LEVELS, Alert, Levels, Limits, alert_episodes, inter_inspection_rates, message
+from analytics.limits import LEVELS, Alert, Levels, MaintenanceLimits, alert_episodes, inter_inspection_rates, message
 from analytics.profile import RAIL_REGIONS
 from analytics.wear import TrendConfig, fit_trend
 from analytics.zgrid import ChangeConfig, ZGrid, detect_changes, rate_map, resample_z
+from sensors.trolley_geometry import TROLLEY
 from storage.fleet import FLEET_SCHEMAS
 
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
@@ -39,7 +40,7 @@ class FleetConfig:
     rate_map_min_runs: int = 3
 
 
-def load_limits(store_root: Path, path: Path | None = None) -> Limits:
+def load_limits(store_root: Path, path: Path | None = None) -> MaintenanceLimits:
     """The limits in force: ``path``, else ``STORE/limits.toml``, else the packaged example."""
     in_store = [] if str(store_root).startswith("s3://") else [Path(store_root) / "limits.toml"]
     for p in ([Path(path)] if path else []) + in_store + [EXAMPLE_LIMITS]:
@@ -48,20 +49,19 @@ def load_limits(store_root: Path, path: Path | None = None) -> Limits:
                 text = p.read_text()
             except OSError as exc:
                 raise ConfigError(f"cannot read the limits: {exc.strerror}", file=str(p)) from None
-            return Limits.from_toml(text, str(p))
+            return MaintenanceLimits.from_toml(text, str(p))
     raise ConfigError("no limits file found", file=str(EXAMPLE_LIMITS))
 
 
 def _observations(store, launcher_id: str):
     """Per run and (region, metric): the values, in inspection order."""
-    q = store.query
-    lid = launcher_id.replace("'", "''")
-    runs = q(f"SELECT run_id, shot_count, started_at, step_mm FROM runs WHERE launcher_id = '{lid}' "
-             "ORDER BY shot_count, started_at, run_id").to_pylist()
+    q, lid = store.query, [launcher_id]
+    runs = q("SELECT run_id, shot_count, started_at, step_mm FROM runs WHERE launcher_id = ? "
+             "ORDER BY shot_count, started_at, run_id", lid).to_pylist()
     rs = q(f"SELECT run_id, region, {', '.join(SUMMARY_METRICS)} FROM region_summary "
-           f"WHERE launcher_id = '{lid}'").to_pylist()
+           "WHERE launcher_id = ?", lid).to_pylist()
     st = q("SELECT s.run_id, max(abs(side_um)) AS max_abs_side_um, max(abs(arch_um)) AS max_abs_arch_um "
-           f"FROM straightness s WHERE launcher_id = '{lid}' GROUP BY s.run_id").to_pylist()
+           "FROM straightness s WHERE launcher_id = ? GROUP BY s.run_id", lid).to_pylist()
     order = {r["run_id"]: i for i, r in enumerate(runs)}
     obs: dict[tuple[str, str], np.ndarray] = {}
     n = len(runs)
@@ -89,7 +89,7 @@ def maintenance_index(shots: np.ndarray, obs: dict, drop_um: float) -> int:
     return start
 
 
-def _trend_rows(launcher_id, shots, obs, start, limits: Limits, cfg: TrendConfig):
+def _trend_rows(launcher_id, shots, obs, start, limits: MaintenanceLimits, cfg: TrendConfig):
     rows = []
     for (region, metric), v in sorted(obs.items()):
         tr = fit_trend(shots[start:], v[start:], cfg)
@@ -114,7 +114,7 @@ def _trend_rows(launcher_id, shots, obs, start, limits: Limits, cfg: TrendConfig
     return rows
 
 
-def _alerts(launcher_id, runs, shots, obs, limits: Limits, fleet_rates: dict) -> list[Alert]:
+def _alerts(launcher_id, runs, shots, obs, limits: MaintenanceLimits, fleet_rates: dict) -> list[Alert]:
     ids = [r["run_id"] for r in runs]
     out = []
     for (region, metric), v in sorted(obs.items()):
@@ -150,7 +150,13 @@ def _alerts(launcher_id, runs, shots, obs, limits: Limits, fleet_rates: dict) ->
     return out
 
 
-def _run_grid(store, run_id: str, step_mm: float):
+def grid_step_mm(runs: list[dict]) -> float:
+    """The common grid's step: the runs' median trolley step (the default trolley's when none says)."""
+    steps = [r["step_mm"] for r in runs if r.get("step_mm")]
+    return float(np.median(steps)) if steps else TROLLEY.step_mm
+
+
+def run_grid(store, run_id: str, step_mm: float):
     """A stored run's deviation on the common z grid, and its contour bins."""
 
     import json
@@ -170,7 +176,7 @@ def _run_grid(store, run_id: str, step_mm: float):
     return resample_z(z, dense, step_mm, bin_mm, bins.centres_mm), bins
 
 
-def refresh_launcher(store, launcher_id: str, limits: Limits | None = None,
+def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None = None,
                      config: FleetConfig = FleetConfig()) -> dict:
     """Recompute and store the fleet datasets of ``launcher_id``. Returns counts for the caller."""
     limits = limits or load_limits(store.root)
@@ -180,8 +186,8 @@ def refresh_launcher(store, launcher_id: str, limits: Limits | None = None,
     trends = _trend_rows(launcher_id, shots, obs, start, limits, config.trend)
     # the fleet's rate per region and metric: median over the other launchers' trends
     others = store.query("SELECT region, metric, median(rate_um_per_shot) AS r FROM wear_trends "
-                         f"WHERE launcher_id <> '{launcher_id.replace(chr(39), chr(39) * 2)}' "
-                         "AND rate_um_per_shot IS NOT NULL GROUP BY region, metric").to_pylist()
+                         "WHERE launcher_id <> ? AND rate_um_per_shot IS NOT NULL GROUP BY region, metric",
+                         [launcher_id]).to_pylist()
     fleet_rates = {(o["region"], o["metric"]): o["r"] for o in others}
     alerts = _alerts(launcher_id, runs, shots, obs, limits, fleet_rates)
     alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
@@ -190,10 +196,10 @@ def refresh_launcher(store, launcher_id: str, limits: Limits | None = None,
     grids: list[ZGrid] = []
     finding_rows, map_rows = [], {}
     if runs:
-        step = float(np.nanmedian([r["step_mm"] or np.nan for r in runs])) if any(r["step_mm"] for r in runs) else 6.0
+        step = grid_step_mm(runs)
         bins = None
         for r in runs:
-            g, bins = _run_grid(store, r["run_id"], step)
+            g, bins = run_grid(store, r["run_id"], step)
             grids.append(g)
         regions = np.asarray(bins.regions, dtype=object)
         for i in range(1, len(runs)):
@@ -233,15 +239,16 @@ def refresh_launcher(store, launcher_id: str, limits: Limits | None = None,
 def alert_records(store, launcher_id: str | None = None, open_only: bool = False) -> list[dict]:
     """The stored alerts as plain dicts (one per alert, open first) — the function a catalog
     (storage/catalog.py) can call to mirror them."""
-    where = []
+    where, params = [], []
     if launcher_id:
-        where.append(f"launcher_id = '{launcher_id.replace(chr(39), chr(39) * 2)}'")
+        where.append("launcher_id = ?")
+        params.append(launcher_id)
     if open_only:
         where.append("status = 'open'")
     sql = "SELECT * FROM alerts" + (" WHERE " + " AND ".join(where) if where else "")
     sql += (" ORDER BY status <> 'open', CASE level WHEN 'limit' THEN 0 WHEN 'warning' THEN 1 ELSE 2 END, "
             "launcher_id, region, metric")
-    return store.query(sql).to_pylist()
+    return store.query(sql, params).to_pylist()
 
 
 __all__ = ["FleetConfig", "Levels", "load_limits", "refresh_launcher", "alert_records", "EXAMPLE_LIMITS"]
@@ -254,9 +261,8 @@ def repeatability(store, launcher_id: str, shot_count: int | None = None) -> lis
     from analytics.errors import DegenerateFitError
     from analytics.repeatability import icc
 
-    lid = launcher_id.replace("'", "''")
-    runs = store.query(f"SELECT run_id, shot_count, step_mm FROM runs WHERE launcher_id = '{lid}' "
-                       "ORDER BY shot_count, started_at, run_id").to_pylist()
+    runs = store.query("SELECT run_id, shot_count, step_mm FROM runs WHERE launcher_id = ? "
+                       "ORDER BY shot_count, started_at, run_id", [launcher_id]).to_pylist()
     by_shot: dict[int, list[dict]] = {}
     for r in runs:
         by_shot.setdefault(r["shot_count"], []).append(r)
@@ -264,14 +270,14 @@ def repeatability(store, launcher_id: str, shot_count: int | None = None) -> lis
     for sh, group in sorted(by_shot.items()):
         if len(group) < 2 or (shot_count is not None and sh != shot_count):
             continue
-        step = float(np.nanmedian([r["step_mm"] or 6.0 for r in group]))
+        step = grid_step_mm(group)
         st_grids, dev_grids = [], []
         for r in group:
             t = store.read_run_table(r["run_id"], "straightness", ["z_mm", "side_um", "arch_um"]).to_pydict()
             st_grids.append(resample_z(np.asarray(t["z_mm"], float),
                                        np.stack([np.asarray(t["side_um"], float), np.asarray(t["arch_um"], float)], 1),
                                        step, 1.0, np.array([0.0, 1.0])))
-            dev_grids.append(_run_grid(store, r["run_id"], step)[0])
+            dev_grids.append(run_grid(store, r["run_id"], step)[0])
         k0 = max(g.k0 for g in st_grids)
         k1 = min(g.k0 + g.deviation_um.shape[0] for g in st_grids)
         st = np.stack([g.window(k0, k1) for g in st_grids], axis=-1)  # (K, 2, R)

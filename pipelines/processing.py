@@ -1,45 +1,21 @@
-"""The one processing path of a run: validated run -> poses -> deviation grid -> straightness ->
-region summary. ``bore ingest`` and the Dagster assets both call these functions."""
+"""The one processing path of a run, in small stages: validated run -> poses -> deviation grid ->
+straightness -> region summary. Pure glue over ``analytics/``; ``pipelines.service`` calls these
+stages for every front end (``bore ingest``, the demo, the Dagster assets)."""
 from __future__ import annotations
 
-import hashlib
-import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
-from analytics.deviation import DeviationConfig, DeviationGrid, RegionSummary, deviation_grid, region_summary
-from analytics.errors import ConfigError, DegenerateFitError
-from analytics.registration import RegistrationConfig, RegistrationResult, register_frames
+from analytics.deviation import DeviationGrid, RegionSummary, deviation_grid, region_summary
+from analytics.errors import DegenerateFitError
+from analytics.registration import RegistrationResult, register_frames
 from analytics.straightness import Straightness, axial_z_mm, straightness
-from sensors.runformat import MIN_POINTS_PER_FRAME, Run
+from sensors.runformat import Run
 
-
-@dataclass(frozen=True)
-class PipelineConfig:
-    """Effective configuration of every stage; stored with each run's results."""
-
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    deviation: DeviationConfig = field(default_factory=DeviationConfig)
-    min_points_per_frame: int = MIN_POINTS_PER_FRAME
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-    def hash(self) -> str:
-        """Short, stable hash of the configuration (changes when any setting changes)."""
-        return hashlib.sha256(json.dumps(self.as_dict(), sort_keys=True).encode()).hexdigest()[:16]
-
-    @classmethod
-    def from_dict(cls, doc: dict) -> "PipelineConfig":
-        reg = {k: v for k, v in doc.get("registration", {}).items() if k != "step_rule_effective"}
-        try:
-            return cls(RegistrationConfig(**reg),
-                       DeviationConfig(**doc.get("deviation", {})),
-                       int(doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME)))
-        except TypeError as exc:
-            raise ConfigError(f"unknown or malformed setting: {exc}") from None
+from .config import PipelineConfig
 
 
 @dataclass(frozen=True)
@@ -81,6 +57,11 @@ def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, t
         return Straightness(z, nan, nan, nan, nan), (f"straightness not computed: {exc}",)
 
 
+def summarise_run(grid: DeviationGrid) -> RegionSummary:
+    """Per contour region: mean, 1st/99th percentile, min and max deviation (um)."""
+    return region_summary(grid)
+
+
 def finish_results(run: Run, config: PipelineConfig, reg: RegistrationResult, grid: DeviationGrid,
                    st: Straightness, st_warnings: tuple[str, ...], summary: RegionSummary,
                    timings_s: dict) -> RunResults:
@@ -92,15 +73,26 @@ def finish_results(run: Run, config: PipelineConfig, reg: RegistrationResult, gr
     return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s))
 
 
-def process_run(run: Run, config: PipelineConfig = PipelineConfig()) -> RunResults:
-    """Register, grid, straightness and summarise a validated run."""
+def process_run(run: Run, config: PipelineConfig = PipelineConfig(),
+                gate: Callable[..., None] | None = None) -> RunResults:
+    """Register, grid, straightness and summarise a validated run.
+
+    ``gate(stages, run=, registration=, grid=)``, when given, is called after the stages that have
+    run-quality checks, in the order Dagster runs them: ``("registered_poses",)`` after the
+    registration, then ``("deviation_grid", "straightness")`` once both are computed (they are
+    siblings downstream of the poses). It raises to refuse the run (``pipelines.service`` applies the
+    checks of ``pipelines.checks`` through it)."""
     t0 = time.perf_counter()
     reg = register_run(run, config)
     t1 = time.perf_counter()
+    if gate is not None:
+        gate(("registered_poses",), run=run, registration=reg)
     grid = grid_run(run, reg, config)
     t2 = time.perf_counter()
     st, warnings = straightness_run(run, reg)
-    summary = region_summary(grid)
+    if gate is not None:
+        gate(("deviation_grid", "straightness"), run=run, registration=reg, grid=grid)
+    summary = summarise_run(grid)
     t3 = time.perf_counter()
     return finish_results(run, config, reg, grid, st, warnings, summary,
                           {"register_s": t1 - t0, "grid_s": t2 - t1, "straightness_summary_s": t3 - t2})

@@ -14,7 +14,9 @@ import numpy as np
 
 from analytics.errors import StoreError
 from analytics.limits import LEVELS
-from sensors.runformat import atomic_write_bytes
+from storage.files import atomic_write_bytes
+
+from .fleet import alert_records, grid_step_mm, load_limits, run_grid
 
 LEVEL_COLOURS = {"watch": "#e6b800", "warning": "#e67300", "limit": "#cc0000"}
 
@@ -206,21 +208,20 @@ def build_report(store, launcher_id: str) -> str:
 
     matplotlib.use("Agg")
 
-    from pipelines.fleet import _run_grid, alert_records, load_limits
+    def q(sql: str, *extra) -> list[dict]:  # every query of the report is about this launcher (bound: ?)
+        return store.query(sql, [launcher_id, *extra]).to_pylist()
 
-    lid = launcher_id.replace("'", "''")
-    q = lambda sql: store.query(sql).to_pylist()  # noqa: E731
-    runs = q(f"SELECT run_id, shot_count, started_at, n_frames, n_frames_skipped, step_mm, rms_median_um, notes "
-             f"FROM runs WHERE launcher_id = '{lid}' ORDER BY shot_count, started_at, run_id")
+    runs = q("SELECT run_id, shot_count, started_at, n_frames, n_frames_skipped, step_mm, rms_median_um, notes "
+             "FROM runs WHERE launcher_id = ? ORDER BY shot_count, started_at, run_id")
     if not runs:
         raise StoreError(f"launcher {launcher_id!r} has no runs in the store", file=str(store.root))
     alerts = alert_records(store, launcher_id)
     open_alerts = [a for a in alerts if a["status"] == "open"]
     cleared = [a for a in alerts if a["status"] != "open"]
     latest = runs[-1]
-    findings = q(f"SELECT * FROM findings WHERE launcher_id = '{lid}' AND run_id = '{latest['run_id']}' "
-                 "ORDER BY abs(depth_um) DESC")
-    trends = q(f"SELECT * FROM wear_trends WHERE launcher_id = '{lid}' ORDER BY region, metric")
+    findings = q("SELECT * FROM findings WHERE launcher_id = ? AND run_id = ? ORDER BY abs(depth_um) DESC",
+                 latest["run_id"])
+    trends = q("SELECT * FROM wear_trends WHERE launcher_id = ? ORDER BY region, metric")
     tmap = {(t["region"], t["metric"]): t for t in trends}
     limits_source = alerts[0]["limits_source"] if alerts else None
     try:
@@ -265,8 +266,8 @@ def build_report(store, launcher_id: str) -> str:
                                ("n_frames", "frames", 0), ("n_frames_skipped", "skipped", 0), ("step_mm", "step_mm", 1),
                                ("rms_median_um", "median rms_um", 2), ("notes", "notes", None)]))
     # 4. latest deviation map
-    step = float(np.nanmedian([r["step_mm"] or 6.0 for r in runs]))
-    grid, bins = _run_grid(store, latest["run_id"], step)
+    step = grid_step_mm(runs)
+    grid, bins = run_grid(store, latest["run_id"], step)
     parts.append("<h2>Latest deviation map</h2>")
     parts.append(_deviation_map(grid, bins, findings, f"{latest['run_id']} at {latest['shot_count']:,} shots: "
                                 "bore surface unrolled over (z, s)"))
@@ -279,10 +280,10 @@ def build_report(store, launcher_id: str) -> str:
     parts.append(_straightness_plot(curves))
     # 6. trends
     parts.append("<h2>Wear trends and forecasts</h2>")
-    summ = q(f"SELECT r.shot_count, r.region, r.mean_um, r.p99_um, r.min_um FROM region_summary r "
-             f"WHERE r.launcher_id = '{lid}' ORDER BY shot_count")
-    st_max = q(f"SELECT shot_count, max(abs(side_um)) AS max_abs_side_um, max(abs(arch_um)) AS max_abs_arch_um "
-               f"FROM straightness WHERE launcher_id = '{lid}' GROUP BY run_id, shot_count ORDER BY shot_count")
+    summ = q("SELECT r.shot_count, r.region, r.mean_um, r.p99_um, r.min_um FROM region_summary r "
+             "WHERE r.launcher_id = ? ORDER BY shot_count")
+    st_max = q("SELECT shot_count, max(abs(side_um)) AS max_abs_side_um, max(abs(arch_um)) AS max_abs_arch_um "
+               "FROM straightness WHERE launcher_id = ? GROUP BY run_id, shot_count ORDER BY shot_count")
     plots = []
     regions = sorted({s["region"] for s in summ})
     for region in regions:
@@ -308,11 +309,11 @@ def build_report(store, launcher_id: str) -> str:
                  "limit, with the 90 % prediction interval; given only when the slope is significant (least-squares "
                  "t-test, p &lt; 0.05, at least 3 inspections since the last maintenance).</p>")
     # 7. wear-rate map
-    rm = q(f"SELECT z_mm, s_mm, rate_um_per_shot FROM wear_rate_map WHERE launcher_id = '{lid}'")
+    rm = q("SELECT z_mm, s_mm, rate_um_per_shot FROM wear_rate_map WHERE launcher_id = ?")
     img = _rate_map_plot(rm, bins)
     parts.append("<h2>Where it wears</h2>")
     parts.append(img or "<p class='note'>Fewer than 3 inspections since the last maintenance: no wear-rate map yet.</p>")
-    worst = q(f"SELECT region, z_mm, s_mm, rate_um_per_shot, latest_um FROM wear_rate_map WHERE launcher_id = '{lid}' "
+    worst = q("SELECT region, z_mm, s_mm, rate_um_per_shot, latest_um FROM wear_rate_map WHERE launcher_id = ? "
               "AND rate_um_per_shot IS NOT NULL ORDER BY rate_um_per_shot DESC LIMIT 5")
     if worst:
         parts.append("<p>Fastest-wearing cells:</p>" + _table(worst, [("region", "region", None), ("z_mm", "z_mm", 0),

@@ -178,6 +178,30 @@ def read_meta(run_dir: Path) -> RunMeta:
     return RunMeta(run_id, launcher_id, int(shots), started, trolley, range_offset, notes, prof, doc)
 
 
+# ---------------------------------------------------------------------------- run ids
+def run_id_for(launcher_id: str, shots: int, repeat: int = 0) -> str:
+    """The run id convention of the contract's example: ``L01-000600-a`` (repeat 0 -> a, 1 -> b, ...)."""
+    return f"{launcher_id}-{shots:06d}-{chr(ord('a') + repeat)}"
+
+
+def peek_run_id(run_dir: str | os.PathLike) -> str:
+    """The id a run is known by before it is validated (catalog rows, the inbox, partitions): the
+    ``run_id`` of its run.json when that is readable and a non-empty string, else the folder name
+    (the run then fails validation with the reason, under that id)."""
+    doc = peek_meta(run_dir)
+    rid = doc.get("run_id")
+    return rid if isinstance(rid, str) and rid.strip() else Path(run_dir).name
+
+
+def peek_meta(run_dir: str | os.PathLike) -> dict:
+    """run.json of a run as a dict, unvalidated; ``{}`` when it is missing or unreadable."""
+    try:
+        doc = json.loads((Path(run_dir) / "run.json").read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
 # ---------------------------------------------------------------------------- parquet tables
 def _read_table(path: Path, required: dict, optional: dict) -> dict[str, np.ndarray]:
     import pyarrow as pa

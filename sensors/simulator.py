@@ -24,6 +24,9 @@ import numpy as np
 from analytics.profile import RAIL_REGIONS, BoreProfile
 from analytics.straightness import chord_deviation_um
 
+from .runformat import run_id_for
+from .trolley_geometry import TROLLEY
+
 
 @dataclass(frozen=True)
 class Pit:
@@ -187,8 +190,8 @@ class ScanConfig:
     """The trolley, its sensors and the scan."""
 
     n_frames: int = 800
-    step_mm: float = 6.0
-    z_start_mm: float = 150.0
+    step_mm: float = TROLLEY.step_mm
+    z_start_mm: float = TROLLEY.z_start_mm
     points_per_frame: int = 2000
     point_noise_um: float = 10.0
     outlier_fraction: float = 0.008
@@ -201,9 +204,9 @@ class ScanConfig:
     spot_dropout: float = 0.0
     beam_offset_mm: tuple[float, float] = (0.6, -0.4)
     beam_tilt_rad: tuple[float, float] = (2e-5, -1e-5)
-    range_offset_mm: float = 12.0
-    reflector_to_laser_plane_mm: float = 85.0
-    wheelbase_mm: float = 150.0
+    range_offset_mm: float = TROLLEY.range_offset_mm
+    reflector_to_laser_plane_mm: float = TROLLEY.reflector_to_laser_plane_mm
+    wheelbase_mm: float = TROLLEY.wheelbase_mm
     trolley_id: str = "T-SIM"
     frame_rate_hz: float = 6.0
 
@@ -258,11 +261,6 @@ def _smooth(rng: np.random.Generator, z: np.ndarray, amplitude: float, wavelengt
     ph = rng.uniform(0, 2 * np.pi, size=2)
     sig = sum(wi * np.sin(2 * np.pi * z / lam + p) for wi, lam, p in zip(w, wavelengths, ph))
     return amplitude * sig * rng.uniform(0.7, 1.0)
-
-
-def run_id_for(launcher_id: str, shots: int, repeat: int = 0) -> str:
-    """The run id convention of the contract's example: ``L01-000600-a``."""
-    return f"{launcher_id}-{shots:06d}-{chr(ord('a') + repeat)}"
 
 
 def simulate_run(launcher: LauncherModel, shots: int, rng: np.random.Generator,

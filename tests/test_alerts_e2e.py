@@ -2,7 +2,7 @@
 alerts at the level the simulator's truth puts them at."""
 import numpy as np
 
-from analytics.limits import Limits
+from analytics.limits import MaintenanceLimits
 from pipelines.ingest import ingest_run
 from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
 from storage.store import Store
@@ -26,7 +26,7 @@ def test_straightness_alert_follows_the_growing_bow(tmp_path, profile):
     t = sorted(truth)
     watch, warning, limit = (t[0] + t[1]) / 2, (t[2] + t[3]) / 2, (t[3] + t[4]) / 2
     assert min(abs(v - lv) for v in truth for lv in (watch, warning, limit)) > 40
-    limits = Limits.from_toml(f"""
+    limits = MaintenanceLimits.from_toml(f"""
 [straightness]
 max_abs_side_um = {{ watch = {watch}, warning = {warning}, limit = {limit} }}
 [rate]
@@ -48,7 +48,7 @@ def test_rate_alert_for_a_launcher_wearing_far_faster_than_the_fleet(tmp_path, p
     """Two launchers of a fleet; the second wears its rails 4x faster: a rate-vs-fleet alert at the
     'warning' level (3x <= ratio < 5x) for it, none for the first. (Rate limits apply to the
     region/metric pairs that have level limits; these are set out of reach.)"""
-    limits = Limits.from_toml("""
+    limits = MaintenanceLimits.from_toml("""
 [regions.upper_rail]
 p99_um = { watch = 5000.0, warning = 6000.0, limit = 7000.0 }
 [regions.lower_rail]

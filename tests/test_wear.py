@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from analytics.deviation import ContourBins
-from analytics.limits import Limits
+from analytics.limits import MaintenanceLimits
 from analytics.profile import RAIL_REGIONS
 from analytics.wear import fit_trend
 from pipelines.ingest import ingest_run
@@ -38,7 +38,7 @@ def campaign(tmp_path_factory, profile):
     bins = ContourBins.for_profile(profile, 1.0)
     root = tmp_path_factory.mktemp("campaign")
     store = Store(root / "store")
-    limits = Limits.from_toml(LIMITS_TOML, "test-limits")
+    limits = MaintenanceLimits.from_toml(LIMITS_TOML, "test-limits")
     truth_p99, levels_after = [], []
     for sh in SHOTS + [AFTER_SHOT]:
         sim = simulate_run(model, sh, np.random.default_rng([5, sh]), scan)
@@ -139,10 +139,10 @@ def test_limits_file_errors_name_the_field():
     from analytics.errors import ConfigError
 
     with pytest.raises(ConfigError, match="regions.upper_rail.p99_um"):
-        Limits.from_toml("[regions.upper_rail]\np99_um = { watch = 300, warning = 200, limit = 500 }", "x.toml")
+        MaintenanceLimits.from_toml("[regions.upper_rail]\np99_um = { watch = 300, warning = 200, limit = 500 }", "x.toml")
     with pytest.raises(ConfigError, match="x.toml"):
-        Limits.from_toml("[regions.upper_rail\n", "x.toml")
-    ex = Limits.from_toml(open(__import__("pipelines.fleet", fromlist=["x"]).EXAMPLE_LIMITS).read())
+        MaintenanceLimits.from_toml("[regions.upper_rail\n", "x.toml")
+    ex = MaintenanceLimits.from_toml(open(__import__("pipelines.fleet", fromlist=["x"]).EXAMPLE_LIMITS).read())
     assert ex.levels_for("upper_rail", "p99_um").limit == 500.0
 
 
@@ -151,7 +151,7 @@ def test_rate_and_straightness_alerts_on_a_known_history():
     maintenance; and a side bow that crosses the straightness warning level."""
     from pipelines.fleet import _alerts
 
-    limits = Limits.from_toml("""
+    limits = MaintenanceLimits.from_toml("""
 [regions.upper_rail]
 p99_um = { watch = 1000.0, warning = 2000.0, limit = 3000.0 }
 [straightness]

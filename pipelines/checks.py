@@ -1,0 +1,183 @@
+"""The run-quality checks: one list, applied the same way by every front end.
+
+Each check belongs to a stage (the Dagster asset it checks) and returns a :class:`CheckResult` with a
+verdict: ``pass``, ``warn`` (failed, not blocking) or ``fail`` (failed and blocking: the run is
+refused, nothing of it is stored). Dagster shows them as asset checks (a blocking check stops the
+run's downstream assets); ``bore ingest`` prints warnings and refuses on a failure; both record the
+verdicts in the catalog.
+
+``registration_rms`` is a warning, not a refusal: the median trimmed RMS is the distance to the
+*design* profile, so it grows with wear (5 um on a new bore, ~25 um at 1,800 shots) and would refuse
+exactly the worn inspections that matter most.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import numpy as np
+
+from analytics.errors import BoreError
+
+from .processing import frame_z_mm
+
+Verdict = Literal["pass", "warn", "fail"]
+STAGES = ("validated_run", "registered_poses", "deviation_grid", "straightness")
+
+
+@dataclass(frozen=True)
+class CheckThresholds:
+    """Thresholds of the run-quality checks (not the maintenance limits, which are a TOML file)."""
+
+    max_skipped_fraction: float = 0.10     # run reader: frames skipped (too few points, bad range)
+    max_rms_median_um: float = 20.0        # registration: median trimmed RMS over frames (warning)
+    min_converged_fraction: float = 0.95   # registration: frames that converged
+    min_coverage_median: float = 0.30      # deviation grid: median fraction of contour bins filled per frame
+    #                                        (600 points a frame fill ~0.49, 2000 fill more; a half-blind laser less)
+    min_spot_fraction: float = 0.90        # straightness: frames with a visible spot (warning)
+
+
+@dataclass(frozen=True)
+class CheckSpec:
+    """A check's name, its stage (the asset it checks), whether a failure refuses the run, and what it
+    asks (``template`` fills in the thresholds)."""
+
+    name: str
+    stage: str
+    blocking: bool
+    template: Callable[[CheckThresholds], str]
+
+    @property
+    def description(self) -> str:
+        """What the check asks, with the default thresholds."""
+        return self.template(CheckThresholds())
+
+    def describe(self, thresholds: CheckThresholds) -> str:
+        return self.template(thresholds)
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    name: str
+    stage: str
+    verdict: Verdict
+    blocking: bool
+    description: str
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return self.verdict == "pass"
+
+    def as_dict(self) -> dict:
+        """JSON-safe form (what the catalog stores): non-finite numbers become None."""
+        def clean(v):
+            if isinstance(v, (float, np.floating)):
+                return float(v) if math.isfinite(v) else None
+            if isinstance(v, (np.integer, np.bool_)):
+                return v.item()
+            return v
+        return {"name": self.name, "stage": self.stage, "verdict": self.verdict, "blocking": self.blocking,
+                "description": self.description, "metadata": {k: clean(v) for k, v in self.metadata.items()}}
+
+
+CHECKS: tuple[CheckSpec, ...] = (
+    CheckSpec("z_strictly_increasing", "validated_run", True, lambda t: "axial position z_mm increases frame to frame"),
+    CheckSpec("frames_skipped", "validated_run", True,
+              lambda t: f"at most {t.max_skipped_fraction:.0%} of frames skipped"),
+    CheckSpec("registration_rms", "registered_poses", False,
+              lambda t: f"median trimmed RMS <= {t.max_rms_median_um:g} um (grows with wear: a warning)"),
+    CheckSpec("registration_converged", "registered_poses", True,
+              lambda t: f"at least {t.min_converged_fraction:.0%} of frames converged"),
+    CheckSpec("contour_coverage", "deviation_grid", True,
+              lambda t: f"median per-frame coverage of the contour >= {t.min_coverage_median:.0%}"),
+    CheckSpec("spot_visibility", "straightness", False,
+              lambda t: f"the muzzle laser spot is seen on >= {t.min_spot_fraction:.0%} of frames"),
+)
+_BY_NAME = {c.name: c for c in CHECKS}
+
+
+def specs_for(stage: str) -> tuple[CheckSpec, ...]:
+    if stage not in STAGES:
+        raise ValueError(f"expected a stage in {STAGES}, got {stage!r}")
+    return tuple(c for c in CHECKS if c.stage == stage)
+
+
+def _f(x) -> float:
+    x = float(x)
+    return x if math.isfinite(x) else float("nan")
+
+
+def _result(name: str, ok: bool, description: str, metadata: dict) -> CheckResult:
+    spec = _BY_NAME[name]
+    verdict: Verdict = "pass" if ok else ("fail" if spec.blocking else "warn")
+    return CheckResult(name, spec.stage, verdict, spec.blocking, description, metadata)
+
+
+def check_validated_run(run, t: CheckThresholds) -> list[CheckResult]:
+    dz = np.diff(frame_z_mm(run))
+    n_bad = int((dz <= 0).sum())
+    skipped = len(run.skipped) / max(run.n_frames_total, 1)
+    return [
+        _result("z_strictly_increasing", n_bad == 0, f"{n_bad} step(s) where z_mm does not increase",
+                {"min_step_mm": _f(dz.min()) if dz.size else 0.0, "non_increasing_steps": n_bad}),
+        _result("frames_skipped", skipped <= t.max_skipped_fraction,
+                f"{len(run.skipped)} of {run.n_frames_total} frames skipped ({skipped:.1%}, "
+                f"limit {t.max_skipped_fraction:.0%})", {"frames_skipped": len(run.skipped), "fraction": _f(skipped)}),
+    ]
+
+
+def check_registered_poses(reg, t: CheckThresholds) -> list[CheckResult]:
+    rms = _f(np.nanmedian(reg.rms_um)) if reg.registered.any() else float("nan")
+    conv = float(reg.converged.mean()) if reg.n_frames else 0.0
+    return [
+        _result("registration_rms", math.isfinite(rms) and rms <= t.max_rms_median_um,
+                f"median rms_um {rms:.2f} (limit {t.max_rms_median_um:g})", {"rms_median_um": rms}),
+        _result("registration_converged", conv >= t.min_converged_fraction,
+                f"{conv:.1%} of frames converged (limit {t.min_converged_fraction:.0%})", {"converged_fraction": conv}),
+    ]
+
+
+def check_deviation_grid(grid, t: CheckThresholds) -> list[CheckResult]:
+    coverage = grid.coverage()
+    cov = _f(np.median(coverage)) if coverage.size else 0.0
+    return [_result("contour_coverage", cov >= t.min_coverage_median,
+                    f"median coverage {cov:.1%} (limit {t.min_coverage_median:.0%})", {"coverage_median": cov})]
+
+
+def check_straightness(run, t: CheckThresholds) -> list[CheckResult]:
+    seen = float(np.isfinite(run.spot_xy_mm).all(axis=1).mean()) if run.n_frames else 0.0
+    return [_result("spot_visibility", seen >= t.min_spot_fraction,
+                    f"spot seen on {seen:.1%} of frames (limit {t.min_spot_fraction:.0%})", {"spot_fraction": seen})]
+
+
+def run_checks(stage: str, *, run=None, registration=None, grid=None,
+               thresholds: CheckThresholds = CheckThresholds()) -> list[CheckResult]:
+    """The checks of ``stage``: ``validated_run`` and ``straightness`` need the run, ``registered_poses``
+    the registration, ``deviation_grid`` the grid."""
+    specs_for(stage)  # validates the name
+    if stage == "validated_run":
+        return check_validated_run(run, thresholds)
+    if stage == "registered_poses":
+        return check_registered_poses(registration, thresholds)
+    if stage == "deviation_grid":
+        return check_deviation_grid(grid, thresholds)
+    return check_straightness(run, thresholds)
+
+
+def blocking_failure(results) -> CheckResult | None:
+    """The first failed blocking check, or None."""
+    return next((r for r in results if r.verdict == "fail"), None)
+
+
+def refusal_reason(result: CheckResult) -> str:
+    return f"check {result.stage}.{result.name} failed: {result.description}"
+
+
+class RunRefused(BoreError):
+    """A run failed a blocking run-quality check: nothing of it is stored."""
+
+    def __init__(self, result: CheckResult):
+        super().__init__(refusal_reason(result))
+        self.result = result

@@ -1,0 +1,71 @@
+"""The stage settings of the processing path (registration, deviation, run reader), loaded once.
+
+A settings file is JSON overriding any default, e.g.
+``{"registration": {"method": "icp"}, "deviation": {"bin_mm": 2.0}}``; the effective configuration,
+its hash and the software versions are stored with every run's results.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from analytics.deviation import DeviationConfig
+from analytics.errors import BoreError, ConfigError
+from analytics.registration import RegistrationConfig
+from sensors.runformat import MIN_POINTS_PER_FRAME
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Effective configuration of every stage; stored with each run's results."""
+
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    deviation: DeviationConfig = field(default_factory=DeviationConfig)
+    min_points_per_frame: int = MIN_POINTS_PER_FRAME
+
+    def __post_init__(self):
+        n = self.min_points_per_frame
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"expected a whole number >= 1, got {n!r}", field="min_points_per_frame")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def hash(self) -> str:
+        """Short, stable hash of the configuration (changes when any setting changes)."""
+        return hashlib.sha256(json.dumps(self.as_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    @classmethod
+    def from_dict(cls, doc: dict) -> "PipelineConfig":
+        if not isinstance(doc, dict):
+            raise ConfigError(f"expected a JSON object of stage settings, got {type(doc).__name__}")
+        unknown = set(doc) - {"registration", "deviation", "min_points_per_frame"}
+        if unknown:
+            raise ConfigError(f"unknown setting(s) {sorted(unknown)}; expected registration, deviation, "
+                              "min_points_per_frame")
+        reg = {k: v for k, v in (doc.get("registration") or {}).items() if k != "step_rule_effective"}
+        try:
+            return cls(RegistrationConfig(**reg), DeviationConfig(**(doc.get("deviation") or {})),
+                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME))
+        except (TypeError, AttributeError) as exc:
+            raise ConfigError(f"unknown or malformed setting: {exc}") from None
+
+
+def load_pipeline_config(path: str | os.PathLike | None) -> PipelineConfig:
+    """The stage settings in ``path`` (JSON), or the defaults when ``path`` is None. Errors name the file."""
+    if path is None:
+        return PipelineConfig()
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError("settings file not found", file=str(p)) from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ConfigError(f"cannot read the settings: {exc}", file=str(p)) from None
+    try:
+        return PipelineConfig.from_dict(doc)
+    except BoreError as exc:
+        raise exc.with_file(str(p))

@@ -1,0 +1,103 @@
+"""The service's settings: every ``BORE_*`` environment variable is read here, and only here.
+
+=====================  ==============================  ==============================================
+variable               default                         what it sets
+=====================  ==============================  ==============================================
+``BORE_STORE``         ``./bore-store``                the store: a folder, or ``s3://bucket/prefix``
+``BORE_INBOX``         ``./inbox``                     the folder the trolley drops complete runs into
+``BORE_CATALOG_URL``   SQLite in the store             the run catalog (any SQLAlchemy URL)
+``BORE_CONFIG``        the defaults                    JSON file of stage settings (``pipelines.config``)
+``BORE_LIMITS``        ``STORE/limits.toml``, else     the maintenance limits (TOML: watch/warning/limit)
+                       the packaged example
+``BORE_S3_ENDPOINT``   AWS                             S3-compatible endpoint, e.g. ``http://minio:9000``
+``BORE_DEBUG``         off                             show tracebacks of unexpected errors
+``BORE_TEST_PG_URL``   a throw-away server             PostgreSQL for the tests (``tests/pg.py``)
+=====================  ==============================  ==============================================
+
+Front ends take a :class:`Settings` (``get_settings()`` reads the environment) and pass explicit
+values down: ``storage/`` and ``analytics/`` never read the environment. Command-line options
+override settings (``Settings.replace``).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Mapping
+
+from storage.open import open_store as _open_store
+
+if TYPE_CHECKING:
+    from storage.base import BoreStore
+    from storage.catalog import Catalog
+
+#: variable name -> Settings field
+VARIABLES = {
+    "BORE_STORE": "store", "BORE_INBOX": "inbox", "BORE_CATALOG_URL": "catalog_url",
+    "BORE_CONFIG": "config_path", "BORE_LIMITS": "limits_path", "BORE_S3_ENDPOINT": "s3_endpoint",
+    "BORE_DEBUG": "debug", "BORE_TEST_PG_URL": "test_pg_url",
+}
+_FALSE = {"", "0", "false", "no", "off"}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Where things are, and how the service behaves. Empty variables count as unset."""
+
+    store: str = "bore-store"
+    inbox: str = "inbox"
+    catalog_url: str | None = None
+    config_path: str | None = None
+    limits_path: str | None = None
+    s3_endpoint: str | None = None
+    debug: bool = False
+    test_pg_url: str | None = None
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None) -> "Settings":
+        env = os.environ if environ is None else environ
+        values: dict = {}
+        for var, name in VARIABLES.items():
+            raw = env.get(var)
+            if raw is None or raw == "":
+                continue
+            values[name] = raw.strip().lower() not in _FALSE if name == "debug" else raw
+        return cls(**values)
+
+    def replace(self, **changes) -> "Settings":
+        """These settings with the given fields changed; ``None`` values are ignored (an option not given)."""
+        known = {f.name for f in fields(self)}
+        unknown = set(changes) - known
+        if unknown:
+            raise TypeError(f"unknown settings: {sorted(unknown)}")
+        return replace(self, **{k: (str(v) if isinstance(v, Path) else v) for k, v in changes.items()
+                                if v is not None})
+
+
+def get_settings() -> Settings:
+    """The settings of this process's environment."""
+    return Settings.from_env()
+
+
+def store_location(location: str | os.PathLike | None, settings: Settings | None = None) -> str:
+    """``location``, else the settings' store; a ``s3:/x`` that went through ``pathlib`` is repaired."""
+    loc = str(location) if location is not None else (settings or get_settings()).store
+    if loc.startswith("s3:/") and not loc.startswith("s3://"):
+        loc = "s3://" + loc[len("s3:/"):]
+    return loc
+
+
+def open_store(location: str | os.PathLike | None = None, settings: Settings | None = None) -> "BoreStore":
+    """The store at ``location`` (default: the settings' ``store``)."""
+    s = settings or get_settings()
+    return _open_store(store_location(location, s), s3_endpoint=s.s3_endpoint)
+
+
+def open_catalog(store: "BoreStore | str | os.PathLike", settings: Settings | None = None) -> "Catalog":
+    """The run catalog: the settings' ``catalog_url``, else SQLite in the store folder."""
+    # deferred: SQLAlchemy costs ~0.2 s to import, and commands without a catalog (query) need not pay it
+    from storage.catalog import Catalog
+
+    s = settings or get_settings()
+    root = getattr(store, "root", None) or store_location(store, s)
+    return Catalog(s.catalog_url, store_root=root)
