@@ -7,11 +7,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from ..trolley_geometry import TROLLEY
 from .protocol import (DeviceError, DeviceProtocolError, DeviceRefused, DeviceTimeout, decode, encode,
                        parse_response)
 
 SPEED_LIMIT_MM_S = 36.0
-STEP_MM = 6.0
+STEP_MM = TROLLEY.step_mm
 
 
 class LineDevice:

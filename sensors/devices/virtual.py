@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..trolley_geometry import TROLLEY
 from .clients import SPEED_LIMIT_MM_S, STEP_MM
 from .protocol import DeviceProtocolError, decode, encode, parse_request
 
@@ -154,8 +155,9 @@ class VirtualWorld:
     """Shared state of the virtual devices. ``time_scale`` > 1 runs the motion faster than real time
     (tests); positions are mm along the bore (trolley's laser plane)."""
 
-    def __init__(self, sim=None, z_start_mm: float = 150.0, time_scale: float = 1.0,
-                 range_offset_mm: float = 12.0, reflector_to_laser_plane_mm: float = 85.0,
+    def __init__(self, sim=None, z_start_mm: float = TROLLEY.z_start_mm, time_scale: float = 1.0,
+                 range_offset_mm: float = TROLLEY.range_offset_mm,
+                 reflector_to_laser_plane_mm: float = TROLLEY.reflector_to_laser_plane_mm,
                  range_noise_mm: float = 0.0, rng: np.random.Generator | None = None):
         self.sim = sim
         self.z_start_mm = z_start_mm
