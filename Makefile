@@ -1,4 +1,4 @@
-# The two commands of the README: `make demo` and `make test`.
+# The commands of the README: `make demo`, `make test` (and `make test-fast`).
 # Each creates .venv, installs the project (and the Debian libraries its packages need), then runs.
 PYTHON ?= python3
 VENV   := .venv
@@ -6,13 +6,17 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo-output
 
-.PHONY: demo test install system-deps clean dagster
+.PHONY: demo test test-fast install system-deps clean dagster
 
 demo: install
 	$(BIN)/bore demo --out $(DEMO_DIR)
 
 test: install
 	$(BIN)/python -m pytest -q
+
+# everything but the slow tests and those needing PostgreSQL, S3 or Dagster (markers in pyproject.toml)
+test-fast: install
+	$(BIN)/python -m pytest -q -m "not slow and not postgres and not s3 and not dagster"
 
 # The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox.
 dagster: install

@@ -67,7 +67,7 @@ def run_demo(out: Path, frames: int = 833, seed: int = 0, dagster: bool = True,
             echo(f"    {line}")
     else:
         echo(f"2/3 ingesting into {store.root}")
-        report = ingest_runs(paths, store, open_catalog(store), PipelineConfig(), load_limits(store),
+        report = ingest_runs(paths, store, open_catalog(store), PipelineConfig(), load_limits(store.root),
                              front_end="demo")
         for rep in report.runs:
             echo(f"    {rep.run_id}: {rep.n_frames} frames, median rms_um {rep.rms_median_um:.2f}, {rep.seconds:.1f} s"

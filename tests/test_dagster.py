@@ -19,6 +19,8 @@ from sensors.simulator import ScanConfig, run_id_for, save_run, simulate_run
 from storage.catalog import Catalog
 from storage.store import Store
 
+pytestmark = pytest.mark.dagster
+
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 
 

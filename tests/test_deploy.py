@@ -17,6 +17,8 @@ import yaml
 
 from .pg import fresh_database, local_server
 
+pytestmark = pytest.mark.dagster
+
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
@@ -156,6 +158,7 @@ def test_dagster_yaml_passes_dagsters_validation(tmp_path, monkeypatch):
         dagster_instance_config(str(tmp_path))
 
 
+@pytest.mark.postgres
 def test_dagster_instance_opens_from_dagster_yaml_on_postgres(tmp_path, monkeypatch, pg_server):
     """The deployment's instance, built by Dagster from deploy/dagster.yaml, on a real PostgreSQL."""
     url, why = pg_server

@@ -18,6 +18,8 @@ from pipelines.ingest import ingest_run
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.store import Store, open_store
 
+pytestmark = pytest.mark.s3
+
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 
 
@@ -155,6 +157,7 @@ def test_unreachable_server_is_one_line_error(monkeypatch):
         open_store("s3://nowhere/fleet")
 
 
+@pytest.mark.dagster
 def test_dagster_assets_store_on_s3(s3_env, tmp_path, launcher, monkeypatch):
     import dagster as dg
 

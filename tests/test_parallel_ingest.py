@@ -26,6 +26,8 @@ from storage.store import Store
 
 from .pg import fresh_database, local_server
 
+pytestmark = [pytest.mark.dagster, pytest.mark.postgres, pytest.mark.slow]
+
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 N_RUNS = int(__import__("os").environ.get("BORE_TEST_N_PAR", "5"))
 

@@ -4,7 +4,6 @@ catalog, the maintenance limits, the stage settings; and parsing of list options
 Each helper imports its library when called, so ``bore --help`` does not pay for it."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -36,9 +35,10 @@ def open_catalog(store):
 
 
 def load_limits(store, path: Optional[Path]):
+    """The maintenance limits: ``--limits``, else ``$BORE_LIMITS``, else STORE/limits.toml, else the example."""
     from pipelines.service import load_limits as _load
 
-    return _load(store, path or settings().limits_path)
+    return _load(store.root, path or settings().limits_path)
 
 
 def load_config(path: Optional[Path]):
@@ -48,24 +48,27 @@ def load_config(path: Optional[Path]):
     return load_pipeline_config(path or settings().config_path)
 
 
-def enable_debug() -> None:
-    """``--debug``: the service prints the traceback of unexpected errors (as BORE_DEBUG=1)."""
-    os.environ["BORE_DEBUG"] = "1"
-
-
 def ingest_batch(paths: list[Path], store: Optional[Path], config: Optional[Path], limits: Optional[Path],
-                 front_end: str, refresh: bool = True):
-    """``service.ingest_runs`` of ``paths`` into the store of the options; prints its lines and
-    returns the BatchReport (the caller exits with its ``exit_code``)."""
+                 front_end: str, refresh: bool = True, debug: bool = False):
+    """``service.ingest_runs`` of ``paths`` into the store of the options, printing each run as it is
+    done, then the launchers refreshed and the totals; returns the BatchReport (the caller exits
+    with its ``exit_code``)."""
     from pipelines import service
 
-    from ._output import print_batch
+    from ._output import print_batch_end, print_run
 
     st = open_store(store)
     cfg = load_config(config)
     lim = load_limits(st, limits)
-    report = service.ingest_runs(paths, st, open_catalog(st), cfg, lim, front_end=front_end, refresh=refresh)
-    print_batch(report, st.root)
+    debug = debug or settings().debug
+
+    def progress(event, rep, i, n):
+        if event == "done":
+            print_run(rep, i, n, debug)
+
+    report = service.ingest_runs(paths, st, open_catalog(st), cfg, lim, progress=progress, front_end=front_end,
+                                 refresh=refresh)
+    print_batch_end(report, st.root)
     return report
 
 

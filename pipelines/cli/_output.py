@@ -83,28 +83,27 @@ def rows_table(rows: list[dict]):
     return pa.table({k: [r.get(k) for r in rows] for k in keys})
 
 
-def run_lines(rep, i: int, n: int) -> tuple[list[str], list[str]]:
-    """(stdout lines, stderr lines) of one ``RunReport`` of a batch."""
+def print_run(rep, i: int, n: int, debug: bool = False) -> None:
+    """The lines of one ``RunReport`` of a batch: ingested (frames, skipped, rms, seconds) and its
+    warnings, or ``FAILED <path>: <reason>`` on stderr (with the traceback of a bug when ``debug``)."""
     prefix = f"[{i}/{n}]"
     if not rep.ok:
-        return [], [f"{prefix} FAILED {rep.source}: {rep.reason}"]
+        typer.echo(f"{prefix} FAILED {rep.source}: {rep.reason}", err=True)
+        if debug and rep.traceback:
+            typer.echo(rep.traceback.rstrip("\n"), err=True)
+        return
     skipped = f", {rep.n_skipped} frame(s) skipped" if rep.n_skipped else ""
-    lines = [f"{prefix} ingested {rep.run_id} (launcher {rep.launcher_id}, {rep.shot_count} shots): "
-             f"{rep.n_frames} frames{skipped}, median rms_um {rep.rms_median_um:.2f}, {rep.seconds:.1f} s"]
-    lines += [f"{prefix}   warning: check {c.stage}.{c.name}: {c.description}" for c in rep.checks if c.verdict == "warn"]
-    lines += [f"{prefix}   warning: {w}" for w in rep.warnings]
-    return lines, []
+    typer.echo(f"{prefix} ingested {rep.run_id} (launcher {rep.launcher_id}, {rep.shot_count} shots): "
+               f"{rep.n_frames} frames{skipped}, median rms_um {rep.rms_median_um:.2f}, {rep.seconds:.1f} s")
+    for c in rep.checks:
+        if c.verdict == "warn":
+            typer.echo(f"{prefix}   warning: check {c.stage}.{c.name}: {c.description}")
+    for w in rep.warnings:
+        typer.echo(f"{prefix}   warning: {w}")
 
 
-def print_batch(report, store_root) -> None:
-    """The lines of ``bore ingest``: one per run, one per launcher refreshed, then the totals."""
-    n = len(report.runs)
-    for i, rep in enumerate(report.runs, 1):
-        out, err = run_lines(rep, i, n)
-        for line in out:
-            typer.echo(line)
-        for line in err:
-            typer.echo(line, err=True)
+def print_batch_end(report, store_root) -> None:
+    """After the runs of ``bore ingest``: one line per launcher refreshed, then the totals."""
     for lid, c in report.refreshed.items():
         typer.echo(f"launcher {lid}: {c['trends']} trends, {c['findings']} finding(s), "
                    f"{c['open_alerts']} open alert(s) of {c['alerts']} (limits: {report.limits_source})")

@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from ._common import LIMITS_HELP, STORE_HELP, enable_debug, ingest_batch, ints, load_limits, open_catalog, open_store
+from ._common import LIMITS_HELP, STORE_HELP, ingest_batch, ints, load_limits, open_catalog, open_store
 
 
 def ingest(
@@ -15,7 +15,7 @@ def ingest(
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     config: Optional[Path] = typer.Option(None, help="JSON file of settings overriding the defaults (keys: registration, "
                                                      "deviation, min_points_per_frame); default $BORE_CONFIG."),
-    debug: bool = typer.Option(False, help="Show the traceback of unexpected errors (as BORE_DEBUG=1)."),
+    debug: bool = typer.Option(False, help="Show the traceback of unexpected errors (as BORE_DEBUG=1 does)."),
     limits: Optional[Path] = typer.Option(None, help=LIMITS_HELP),
     refresh: bool = typer.Option(True, "--refresh/--no-refresh",
                                  help="Recompute the touched launchers' trends and alerts afterwards (default); "
@@ -26,9 +26,7 @@ def ingest(
     replaces it). A run that fails is one FAILED line and the others still ingest (exit code 1).
     Then the trends, forecasts, findings, wear-rate map and alerts of each launcher touched are
     recomputed."""
-    if debug:
-        enable_debug()
-    report = ingest_batch(run_dirs, store, config, limits, front_end="cli", refresh=refresh)
+    report = ingest_batch(run_dirs, store, config, limits, front_end="cli", refresh=refresh, debug=debug)
     raise typer.Exit(report.exit_code)
 
 
@@ -43,7 +41,7 @@ def refresh(
 
     st = open_store(store)
     lim = load_limits(st, limits)
-    ids = launcher or st.query("SELECT DISTINCT launcher_id FROM runs ORDER BY 1").column(0).to_pylist()
+    ids = launcher or service.all_launchers(st)
     counts = service.refresh_fleet(st, ids, lim)
     service.sync_alerts(st, open_catalog(st), ids)
     for lid, c in counts.items():
