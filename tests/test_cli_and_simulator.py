@@ -46,7 +46,7 @@ def test_python_m_pipelines_cli_and_fast_help():
 def test_simulate_ingest_query(tmp_path):
     out = tmp_path / "runs"
     r = cli("simulate", out, "--launcher", "L09", "--shots", "0,500", "--repeats", "2", "--frames", "40",
-            "--points", "500", "--seed", "3")
+            "--points", "2000", "--seed", "3")  # enough points for the coverage check
     assert r.exit_code == 0, r.output
     names = sorted(p.name for p in out.iterdir())
     assert names == ["L09-000000-a", "L09-000000-b", "L09-000500-a", "L09-000500-b"]
@@ -131,3 +131,13 @@ def test_profile_path_in_run_json_and_config_file(tmp_path, small_run, profile):
     bad.write_text(json.dumps({"registration": {"overlap": 5}}))
     r = cli("ingest", run, "--store", tmp_path / "s", "--config", bad)
     assert r.exit_code == 2 and "registration.overlap" in r.stderr
+
+
+def test_acquire_with_ingest_prints_the_ingest_lines(tmp_path):
+    r = cli("acquire", "--trolley", "sim://?time_scale=50", "--rangefinder", "sim://", "--camera", "sim://",
+            "--out", tmp_path / "raw", "--frames", "12", "--settle-s", "0", "--ingest", "--store", tmp_path / "store")
+    assert r.exit_code == 0, r.output
+    assert "DONE" in r.stdout and "[1/1] ingested L01-000600-a" in r.stdout
+    assert "1 ingested, 0 failed" in r.stdout and "launcher L01:" in r.stdout
+    q = cli("query", "--store", tmp_path / "store", "--format", "csv", "SELECT run_id, n_frames FROM runs")
+    assert q.stdout.split() == ["run_id,n_frames", "L01-000600-a,12"]

@@ -107,13 +107,14 @@ def test_live_registration_matches_batch_and_streams(frames, profile):
         list(register_stream([(0, np.zeros(5))], profile))
 
 
+@pytest.mark.slow  # fresh `bore ingest` processes: ~25 s
 def test_bench_commands_run(tmp_path):
     r = CliRunner().invoke(app, ["bench", "registration", "--frames", "24", "--repeats", "1", "--no-open3d"])
     assert r.exit_code == 0, r.output
     for label in ("LS-circle + LS-parabola", "RANSAC-circle + RANSAC-parabola", "p2l", "frames_per_s"):
         assert label in r.stdout
     r = CliRunner().invoke(app, ["bench", "ingest", "--frames", "20", "--batch", "2", "--sizes", "30",
-                                 "--points", "400", "--repeats", "1"])
+                                 "--points", "2000", "--repeats", "1"])
     assert r.exit_code == 0, r.output
     for figure in ("peak_rss_mb", "wall_s", "s_per_run after the first", "bore query", "target", "met"):
         assert figure in r.stdout

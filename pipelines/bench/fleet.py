@@ -172,16 +172,18 @@ QUERIES = {
     "run_map": "SELECT frame, z_mm, bin, s_mm, deviation_um FROM deviation WHERE run_id = ? ORDER BY frame, bin",
 }
 PARAMS = {"launcher_trend": "launcher", "run_map": "run"}
+TARGETS = {"launcher_trend": "fleet_launcher_trend_s", "fleet_worst_locations": "fleet_worst_locations_s",
+           "run_map": "fleet_run_map_s"}
 
 
 def time_queries(store, launcher: str, run: str, repeat: int = 3) -> list[dict]:
     """Each query of QUERIES on a fresh connection over the store's views: best of ``repeat`` (s),
-    against its target ``BENCH_TARGETS["fleet_<query>_s"]``."""
+    against its target in ``BENCH_TARGETS``."""
     rows = []
     values = {"launcher": launcher, "run": run}
     for name, sql in QUERIES.items():
         params = [values[PARAMS[name]]] if name in PARAMS else []
-        target = BENCH_TARGETS[f"fleet_{name}_s"]
+        target = BENCH_TARGETS[TARGETS[name]]
         times, n = [], 0
         for _ in range(repeat):
             con = store.connect()

@@ -49,7 +49,8 @@ def measure(cmd: list[str]) -> tuple[float, float]:
                          env=_env())
     wall, maxrss_kb, code = out.stdout.split()
     if code != "0":
-        raise RuntimeError(f"{' '.join(cmd[2:])} failed with exit code {code}")
+        why = out.stderr.strip().splitlines()[-1:] or [""]
+        raise RuntimeError(f"bore {' '.join(cmd[3:])} failed with exit code {code}: {why[0]}")
     return float(wall), int(maxrss_kb) / 1024
 
 
