@@ -137,7 +137,7 @@ class CameraModel:
                    int(doc.get("n_views") or 0), {k: v for k, v in doc.items() if k not in known})
 
     def save(self, path: str | os.PathLike) -> Path:
-        from sensors.runformat import atomic_write_bytes
+        from storage.files import atomic_write_bytes
 
         p = Path(path)
         atomic_write_bytes(p, (json.dumps(self.to_dict(), indent=2) + "\n").encode())

@@ -18,10 +18,11 @@ import numpy as np
 
 from analytics.errors import BoreError, RunFormatError
 from analytics.profile import BoreProfile
+from storage.files import atomic_write_bytes
 
 from .camera import CameraModel, read_image
 from .extraction import ExtractionConfig, extract_frame
-from .runformat import RUN_FORMAT, atomic_write_bytes, load_profile, read_meta, write_run
+from .runformat import RUN_FORMAT, load_profile, read_meta, write_run
 
 RAW_FORMAT = "bore-raw-run/1"
 IMAGES_DIR = "images"

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ import numpy as np
 from analytics.errors import BoreError, ProfileError, RunFormatError
 from analytics.frames import PaddedFrames, pad_frames_xy
 from analytics.profile import BoreProfile
+from storage.files import SAFE_ID, atomic_write_bytes, path_component  # noqa: F401 (re-exported)
 
 RUN_FORMAT = "bore-run/1"
 FRAMES_COLUMNS = {"frame": "int", "range_mm": "float", "spot_x_mm": "float", "spot_y_mm": "float"}
@@ -314,34 +314,6 @@ def read_run(path: str | os.PathLike, min_points_per_frame: int = MIN_POINTS_PER
 
 
 # ---------------------------------------------------------------------------- writing
-def _umask() -> int:
-    """The process umask, read without changing it (os.umask would race with other threads)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    except OSError:
-        pass
-    return 0o022
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file atomically: a temporary file in the same folder, then rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; readers of a shared store need the usual mode
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_run(run_dir: str | os.PathLike, meta: dict, frames: dict[str, np.ndarray],
               points: dict[str, np.ndarray], profile: BoreProfile, extra: dict[str, Any] | None = None) -> Path:
     """Write a ``bore-run/1`` run directory atomically (built beside it, renamed into place, with
@@ -389,12 +361,3 @@ def write_run(run_dir: str | os.PathLike, meta: dict, frames: dict[str, np.ndarr
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
-
-
-SAFE_ID = re.compile(r"[^A-Za-z0-9._-]")
-
-
-def path_component(value: str) -> str:
-    """A run or launcher id made safe as one path component (percent-encoding other characters)."""
-    out = SAFE_ID.sub(lambda m: "%%%02X" % ord(m.group(0)) if ord(m.group(0)) < 256 else "_", value)
-    return out if out not in (".", "..") else out.replace(".", "%2E")

@@ -1,12 +1,15 @@
-"""The run catalog: launchers, campaigns, inspection runs, alerts and thresholds (SQLAlchemy 2.x).
+"""The run catalog: launchers, campaigns, inspection runs with their checks, and alerts (SQLAlchemy 2.x).
 
 One row per inspection run says what happened to it: ``received`` (seen complete in the inbox),
-``processing``, ``ingested`` or ``failed`` with the reason, with the effective config hash and the
-timings. Alerts are raised, acknowledged and cleared against thresholds.
+``processing``, ``ingested`` or ``failed`` with the reason, with the effective config hash, the
+timings and the verdicts of its checks (:meth:`Catalog.record_checks`). Alerts are not evaluated
+here: the one alert engine is the limits file over each launcher's history (pipelines/fleet.py),
+mirrored into the catalog by :meth:`Catalog.sync_alerts`, where they are acknowledged.
 
-The database is SQLite inside the store (``STORE/catalog.sqlite``) unless ``$BORE_CATALOG_URL`` (or the
-``url`` argument) names another SQLAlchemy URL, e.g. ``postgresql+psycopg://user@host/bore``. The
-schema is managed by Alembic; the migrations ship in ``storage/migrations`` and are applied on open.
+The database is the ``url`` argument, a SQLAlchemy URL such as ``postgresql+psycopg://user@host/bore``,
+or else SQLite inside the store folder (``STORE/catalog.sqlite``). Nothing here reads the environment
+(``$BORE_CATALOG_URL`` is read by pipelines/settings.py). The tables are in ``storage.catalog_models``;
+the schema is managed by Alembic: the migrations ship in ``storage/migrations`` and are applied on open.
 """
 from __future__ import annotations
 
@@ -16,15 +19,21 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
-from sqlalchemy import (JSON, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint, create_engine,
-                        event, select, update)
+from sqlalchemy import create_engine, event, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import SQLAlchemyError
-from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
+from sqlalchemy.orm import Session
 
 from analytics.errors import StoreError
 
+from .catalog_models import Alert, Base, Campaign, InspectionRun, Launcher
+
+__all__ = ["Base", "CHECK_VERDICTS", "Catalog", "HEAD_REVISION", "MIGRATIONS", "STATUSES", "default_catalog_url",
+           "upgrade"]
+
 STATUSES = ("received", "processing", "ingested", "failed")
+CHECK_VERDICTS = ("pass", "warn", "fail")
+CHECK_FIELDS = ("name", "stage", "verdict", "blocking", "description")
 MIGRATIONS = Path(__file__).with_name("migrations")
 
 
@@ -39,98 +48,15 @@ def _utc(value: Optional[datetime]) -> Optional[datetime]:
     return value
 
 
-class Base(DeclarativeBase):
-    pass
-
-
-class Launcher(Base):
-    __tablename__ = "launchers"
-    launcher_id: Mapped[str] = mapped_column(String(200), primary_key=True)
-    first_seen_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
-    notes: Mapped[Optional[str]] = mapped_column(Text)
-
-
-class Campaign(Base):
-    __tablename__ = "campaigns"
-    __table_args__ = (UniqueConstraint("launcher_id", "name"),)
-    campaign_id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    launcher_id: Mapped[str] = mapped_column(ForeignKey("launchers.launcher_id"))
-    name: Mapped[str] = mapped_column(String(200))
-    first_run_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
-    last_run_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
-
-
-class InspectionRun(Base):
-    __tablename__ = "inspection_runs"
-    run_id: Mapped[str] = mapped_column(String(200), primary_key=True)
-    launcher_id: Mapped[Optional[str]] = mapped_column(ForeignKey("launchers.launcher_id"))
-    campaign_id: Mapped[Optional[int]] = mapped_column(ForeignKey("campaigns.campaign_id"))
-    shot_count: Mapped[Optional[int]] = mapped_column(Integer)
-    source_path: Mapped[str] = mapped_column(Text)
-    status: Mapped[str] = mapped_column(String(20), index=True)
-    reason: Mapped[Optional[str]] = mapped_column(Text)
-    config_hash: Mapped[Optional[str]] = mapped_column(String(64))
-    received_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
-    started_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
-    finished_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
-    duration_s: Mapped[Optional[float]] = mapped_column(Float)
-    timings_s: Mapped[Optional[dict]] = mapped_column(JSON)
-    n_frames: Mapped[Optional[int]] = mapped_column(Integer)
-    n_frames_skipped: Mapped[Optional[int]] = mapped_column(Integer)
-    rms_median_um: Mapped[Optional[float]] = mapped_column(Float)
-    store_path: Mapped[Optional[str]] = mapped_column(Text)
-    attempts: Mapped[int] = mapped_column(Integer, default=0)
-    front_end: Mapped[Optional[str]] = mapped_column(String(20))
-
-
-class Threshold(Base):
-    __tablename__ = "thresholds"
-    __table_args__ = (UniqueConstraint("launcher_id", "region", "metric", "level"),)
-    threshold_id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    launcher_id: Mapped[str] = mapped_column(String(200))  # '*' = every launcher
-    region: Mapped[str] = mapped_column(String(100))       # '*' = every region
-    metric: Mapped[str] = mapped_column(String(50))        # a region_summary column, e.g. p99_um
-    level: Mapped[str] = mapped_column(String(20))         # warning | action
-    direction: Mapped[str] = mapped_column(String(10))     # above | below
-    limit_value: Mapped[float] = mapped_column(Float)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
-
-
-class Alert(Base):
-    __tablename__ = "alerts"
-    alert_id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    launcher_id: Mapped[str] = mapped_column(String(200), index=True)
-    run_id: Mapped[Optional[str]] = mapped_column(String(200))
-    region: Mapped[str] = mapped_column(String(100))
-    metric: Mapped[str] = mapped_column(String(50))
-    level: Mapped[str] = mapped_column(String(20))
-    value: Mapped[float] = mapped_column(Float)
-    limit_value: Mapped[float] = mapped_column(Float)
-    message: Mapped[str] = mapped_column(Text)
-    raised_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
-    acknowledged_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
-    acknowledged_by: Mapped[Optional[str]] = mapped_column(String(200))
-    cleared_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
-    # migration 0002: alerts mirrored from the store's limits evaluation (pipelines/fleet.py)
-    source: Mapped[str] = mapped_column(String(20), default="thresholds", server_default="thresholds")
-    kind: Mapped[Optional[str]] = mapped_column(String(20))
-    raised_run_id: Mapped[Optional[str]] = mapped_column(String(200))
-    shot_count: Mapped[Optional[int]] = mapped_column(Integer)
-    cleared_run_id: Mapped[Optional[str]] = mapped_column(String(200))
-
-
-def default_catalog_url(store_root: str | os.PathLike | None = None) -> str:
-    """``$BORE_CATALOG_URL``, else SQLite in the store (``STORE/catalog.sqlite``)."""
-    url = os.environ.get("BORE_CATALOG_URL")
-    if url:
-        return url
-    if str(store_root or os.environ.get("BORE_STORE") or "").startswith("s3:/"):
-        raise StoreError("a store on object storage needs the catalog's URL in BORE_CATALOG_URL",
-                         field="BORE_CATALOG_URL")
+def default_catalog_url(store_root: str | os.PathLike | None) -> str:
+    """The catalog's URL when none is given: SQLite in the store folder (``STORE/catalog.sqlite``,
+    the folder is created). A store on object storage has no folder for it: the catalog then needs a
+    database URL (``$BORE_CATALOG_URL``)."""
     if store_root is None:
-        from .store import default_store
-
-        store_root = default_store()
+        raise StoreError("the catalog needs a database URL or a store folder", field="BORE_CATALOG_URL")
+    if str(store_root).startswith("s3:/"):
+        raise StoreError(f"a store on object storage ({store_root}) needs the catalog's database URL",
+                         field="BORE_CATALOG_URL")
     root = Path(store_root).absolute()
     root.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{root / 'catalog.sqlite'}"
@@ -146,7 +72,7 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
 
 #: The newest migration in storage/migrations/versions (a test checks it is Alembic's head). A
 #: catalog already there is opened without importing Alembic (a fifth of a second per CLI call).
-HEAD_REVISION = "0002"
+HEAD_REVISION = "0003"
 
 
 def _current_revision(engine: Engine) -> str | None:
@@ -184,7 +110,38 @@ def upgrade(engine: Engine) -> None:
 
 def _row(obj) -> dict:
     out = {c.key: getattr(obj, c.key) for c in obj.__table__.columns}
+    if isinstance(obj, InspectionRun) and out["checks"] is None:
+        out["checks"] = []
     return {k: _utc(v) if isinstance(v, datetime) else v for k, v in out.items()}
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` as JSON can hold it: NaN and infinities become None, NumPy scalars Python ones,
+    tuples lists, anything else unknown its ``str``."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):  # a NumPy scalar
+        return _json_safe(value.item())
+    return str(value)
+
+
+def _check(doc: Any, i: int) -> dict:
+    """One check verdict, validated (``checks[i].<field>`` named when wrong) and made JSON-safe."""
+    if not isinstance(doc, dict):
+        raise StoreError(f"expected a dict, got {type(doc).__name__}", field=f"checks[{i}]")
+    for key in CHECK_FIELDS:
+        if key not in doc:
+            raise StoreError("missing", field=f"checks[{i}].{key}")
+    if doc["verdict"] not in CHECK_VERDICTS:
+        raise StoreError(f"expected one of {', '.join(CHECK_VERDICTS)}, got {doc['verdict']!r}",
+                         field=f"checks[{i}].verdict")
+    return _json_safe(doc)
 
 
 def _finite(x) -> Optional[float]:
@@ -192,7 +149,8 @@ def _finite(x) -> Optional[float]:
 
 
 class Catalog:
-    """The run catalog at ``url`` (default: ``default_catalog_url(store_root)``)."""
+    """The run catalog at SQLAlchemy ``url``; without one, SQLite in the store folder ``store_root``
+    (``default_catalog_url``: a store on ``s3://`` needs a ``url``)."""
 
     def __init__(self, url: str | None = None, store_root: str | os.PathLike | None = None):
         self.url = url or default_catalog_url(store_root)
@@ -271,6 +229,23 @@ class Catalog:
             row.status, row.reason, row.config_hash, row.front_end = "processing", None, config_hash, front_end
             row.started_at, row.finished_at, row.duration_s = utcnow(), None, None
             row.attempts = (row.attempts or 0) + 1
+            row.checks = []  # this attempt's checks are recorded afresh
+
+    def record_checks(self, run_id: str, checks: Iterable[dict]) -> list[dict]:
+        """Merge check verdicts into the run's ``checks``, keyed by ``name``: a check recorded again
+        replaces its earlier entry, in place; new ones are appended. Each is a dict with at least
+        ``name``, ``stage``, ``verdict`` (pass, warn or fail), ``blocking`` and ``description``,
+        stored as given (made JSON-safe: NaN and infinities become None). Returns the merged list."""
+        new = [_check(doc, i) for i, doc in enumerate(checks)]
+        with self._session() as s, s.begin():
+            row = s.get(InspectionRun, run_id)
+            if row is None:
+                raise StoreError(f"run {run_id!r} is not in the catalog", field="run_id")
+            merged = {c["name"]: c for c in (row.checks or [])}
+            for c in new:
+                merged[c["name"]] = c  # dicts keep the first position of a key
+            row.checks = list(merged.values())  # a new list: SQLAlchemy's JSON type tracks assignment only
+            return row.checks
 
     def ingested(self, run_id: str, *, launcher_id: str, shot_count: int, campaign: Optional[str] = None,
                  n_frames: int, n_frames_skipped: int, rms_median_um: float, store_path: str,
@@ -319,24 +294,7 @@ class Catalog:
                 q = q.where(InspectionRun.status == status)
             return [_row(r) for r in s.scalars(q)]
 
-    # ------------------------------------------------------------------ thresholds and alerts
-    def set_threshold(self, metric: str, limit_value: float, *, direction: str = "above", level: str = "warning",
-                      launcher_id: str = "*", region: str = "*") -> None:
-        if direction not in ("above", "below"):
-            raise StoreError(f"expected 'above' or 'below', got {direction!r}", field="direction")
-        with self._session() as s, s.begin():
-            t = s.scalar(select(Threshold).where(Threshold.launcher_id == launcher_id, Threshold.region == region,
-                                                 Threshold.metric == metric, Threshold.level == level))
-            if t is None:
-                s.add(Threshold(launcher_id=launcher_id, region=region, metric=metric, level=level,
-                                direction=direction, limit_value=float(limit_value), created_at=utcnow()))
-            else:
-                t.direction, t.limit_value = direction, float(limit_value)
-
-    def thresholds(self) -> list[dict]:
-        with self._session() as s:
-            return [_row(r) for r in s.scalars(select(Threshold).order_by(Threshold.threshold_id))]
-
+    # ------------------------------------------------------------------ alerts
     def alerts(self, launcher_id: Optional[str] = None, active_only: bool = False) -> list[dict]:
         with self._session() as s:
             q = select(Alert).order_by(Alert.alert_id)
@@ -391,44 +349,3 @@ class Catalog:
                     cleared += 1
             active = sum(1 for a in known.values() if a.cleared_at is None)
         return {"raised": raised, "updated": updated, "cleared": cleared, "active": active}
-
-    def evaluate_alerts(self, latest: Iterable[dict]) -> dict:
-        """Compare each launcher's latest region summaries with the thresholds: raise an alert that is
-        not active yet, clear active alerts whose condition no longer holds. ``latest`` are rows with
-        launcher_id, run_id, region and the metric columns (e.g. the store's latest region_summary).
-        Returns counts {'raised', 'cleared', 'active'}."""
-        rows = list(latest)
-        raised = cleared = 0
-        with self._session() as s, s.begin():
-            ths = list(s.scalars(select(Threshold)))
-            active = {(a.launcher_id, a.region, a.metric, a.level): a
-                      for a in s.scalars(select(Alert).where(Alert.cleared_at.is_(None)))}
-            holding = set()
-            for r in rows:
-                for t in ths:
-                    if t.launcher_id not in ("*", r["launcher_id"]) or t.region not in ("*", r["region"]):
-                        continue
-                    v = r.get(t.metric)
-                    if v is None or not math.isfinite(float(v)):
-                        continue
-                    over = v > t.limit_value if t.direction == "above" else v < t.limit_value
-                    if not over:
-                        continue
-                    key = (r["launcher_id"], r["region"], t.metric, t.level)
-                    holding.add(key)
-                    if key not in active:
-                        a = Alert(launcher_id=r["launcher_id"], run_id=r["run_id"], region=r["region"],
-                                  metric=t.metric, level=t.level, value=float(v), limit_value=t.limit_value,
-                                  message=(f"{r['region']} {t.metric} {v:.1f} is {t.direction} the {t.level} "
-                                           f"limit {t.limit_value:g} (run {r['run_id']})"),
-                                  raised_at=utcnow())
-                        s.add(a)
-                        active[key] = a
-                        raised += 1
-            launchers = {r["launcher_id"] for r in rows}
-            for key, a in active.items():
-                if key[0] in launchers and key not in holding and a.cleared_at is None:
-                    a.cleared_at = utcnow()
-                    cleared += 1
-            n_active = sum(1 for a in active.values() if a.cleared_at is None)
-        return {"raised": raised, "cleared": cleared, "active": n_active}

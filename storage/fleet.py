@@ -5,16 +5,14 @@
     STORE/fleet/findings.parquet        changes between consecutive inspections (view ``findings``)
     STORE/fleet/wear_rate_map.parquet   wear rate per (z, s) cell of the common grid (view ``wear_rate_map``)
 
-Each file holds every launcher; :func:`replace_launcher_rows` rewrites it with one launcher's rows
-replaced, atomically (temp file + rename), under the store's lock.
+Each file holds every launcher; ``BoreStore.write_fleet`` (storage/base.py) rewrites it whole with one
+launcher's rows replaced (:func:`merge_launcher_rows`), atomically: temp file + rename under the
+folder store's lock, one PUT on S3.
 """
 from __future__ import annotations
 
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
-
-from sensors.runformat import atomic_write_bytes
 
 F64, STR, I64 = pa.float64(), pa.string(), pa.int64()
 
@@ -48,32 +46,12 @@ FLEET_SCHEMAS: dict[str, pa.Schema] = {
 }
 
 
-def fleet_file(root, name: str):
-    return root / "fleet" / f"{name}.parquet"
-
-
-def fleet_view_sql(root) -> list[str]:
-    """CREATE VIEW statements of the fleet datasets (empty typed views before the first refresh)."""
-    out = []
-    for name, schema in FLEET_SCHEMAS.items():
-        path = fleet_file(root, name)
-        src = path if path.exists() else root / "_schema" / f"fleet_{name}.parquet"
-        cols = ", ".join(f'"{f.name}"' for f in schema)
-        out.append(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM read_parquet('{src}')")
-    return out
-
-
-def replace_launcher_rows(root, name: str, launcher_id: str | None, table: pa.Table) -> None:
-    """Rewrite fleet dataset ``name`` with ``launcher_id``'s rows replaced by ``table`` (all rows when
-    ``launcher_id`` is None). Caller holds the store lock."""
+def merge_launcher_rows(name: str, old: pa.Table | None, launcher_id: str | None, table: pa.Table) -> pa.Table:
+    """Fleet dataset ``name`` with ``launcher_id``'s rows of ``old`` replaced by ``table`` (just
+    ``table`` when ``launcher_id`` is None or there is no ``old``), cast to the dataset's schema."""
     schema = FLEET_SCHEMAS[name]
     table = table.select(schema.names).cast(schema)
-    path = fleet_file(root, name)
-    if launcher_id is not None and path.exists():
-        old = pq.read_table(path).cast(schema)
-        old = old.filter(pc.not_equal(old["launcher_id"], launcher_id))
-        table = pa.concat_tables([old, table])
-    buf = pa.BufferOutputStream()
-    pq.write_table(table, buf, compression="zstd")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, buf.getvalue().to_pybytes())
+    if launcher_id is None or old is None:
+        return table
+    old = old.cast(schema)
+    return pa.concat_tables([old.filter(pc.not_equal(old["launcher_id"], launcher_id)), table])

@@ -1,4 +1,5 @@
-"""The store on S3-compatible object storage (MinIO, AWS S3, moto): ``s3://bucket/prefix``.
+"""The store on S3-compatible object storage (MinIO, AWS S3, moto): ``s3://bucket/prefix`` (a
+:class:`storage.base.BoreStore`, opened by ``storage.open_store`` for an ``s3://`` location).
 
 Same datasets, schemas and partition layout as the folder store (``storage.store``), written with
 pyarrow's S3 filesystem; DuckDB reads them as registered pyarrow datasets (the views are the same
@@ -30,33 +31,31 @@ largest version wins. What is atomic here, and what is not:
 """
 from __future__ import annotations
 
-import io
 import json
-import os
 import time
 import uuid
 from dataclasses import dataclass
-from typing import Optional
+from typing import Iterable, Optional
 from urllib.parse import urlparse
 
-import pyarrow as pa
 import pyarrow.fs as pafs
-import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
-from sensors.runformat import path_component
 
+from .base import BoreStore
+from .files import path_component
+from .fleet import FLEET_SCHEMAS
 from .tables import DATASETS, SCHEMAS
 
+__all__ = ["ObjectStore", "s3_filesystem"]
 
-def s3_filesystem(endpoint: Optional[str] = None) -> pafs.S3FileSystem:
-    """pyarrow's S3 client. ``endpoint`` (else ``$BORE_S3_ENDPOINT``), e.g. ``http://minio:9000``, for
-    S3-compatible servers; credentials and region from the usual AWS variables
-    (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_REGION``)."""
-    endpoint = endpoint if endpoint is not None else os.environ.get("BORE_S3_ENDPOINT")
-    kwargs: dict = {"allow_bucket_creation": True,
-                    "region": os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1",
-                    "connect_timeout": 10, "request_timeout": 60}
+
+def s3_filesystem(endpoint: Optional[str] = None, *, region: str = "us-east-1") -> pafs.S3FileSystem:
+    """pyarrow's S3 client. ``endpoint``, e.g. ``http://minio:9000``, for S3-compatible servers (None:
+    AWS itself); credentials from the AWS SDK's usual sources (``AWS_ACCESS_KEY_ID``,
+    ``AWS_SECRET_ACCESS_KEY``, read by the SDK, not here). Settings such as ``$BORE_S3_ENDPOINT`` are
+    read by the caller (pipelines/settings.py) and passed in."""
+    kwargs: dict = {"allow_bucket_creation": True, "region": region, "connect_timeout": 10, "request_timeout": 60}
     if endpoint:
         u = urlparse(endpoint if "://" in endpoint else f"http://{endpoint}")
         if not u.hostname:
@@ -79,10 +78,12 @@ class _Pointer:
     shot_count: Optional[int]
 
 
-class ObjectStore:
-    """A store at ``s3://bucket/prefix`` (see the module docstring). Same methods as ``Store``."""
+class ObjectStore(BoreStore):
+    """A store at ``s3://bucket/prefix`` (see the module docstring). ``endpoint`` and ``region`` go to
+    :func:`s3_filesystem` unless a ``filesystem`` is given."""
 
-    def __init__(self, url: str, filesystem: Optional[pafs.FileSystem] = None):
+    def __init__(self, url: str, *, endpoint: Optional[str] = None, region: str = "us-east-1",
+                 filesystem: Optional[pafs.FileSystem] = None):
         u = urlparse(url)
         if u.scheme != "s3" or not u.netloc:
             raise StoreError(f"expected a store URL like s3://bucket/prefix, got {url!r}", field="store")
@@ -90,7 +91,7 @@ class ObjectStore:
         self.bucket = u.netloc
         self.base = f"{u.netloc}/{u.path.strip('/')}".rstrip("/")
         self.root = self.url  # what users see as the store's location
-        self.fs = filesystem or s3_filesystem()
+        self.fs = filesystem or s3_filesystem(endpoint, region=region)
         try:
             info = self.fs.get_file_info(self.bucket)
             if info.type == pafs.FileType.NotFound:
@@ -98,10 +99,33 @@ class ObjectStore:
         except OSError as exc:
             raise StoreError(f"cannot reach the object store: {str(exc).splitlines()[0]}", file=self.url) from None
 
+    # ------------------------------------------------------------------ objects
+    def _location(self, key: str) -> str:
+        return f"{self.base}/{key}"
+
+    def _exists(self, location) -> bool:
+        return self.fs.get_file_info(location).type == pafs.FileType.File
+
+    def _open(self, location):
+        return self.fs.open_input_file(location)
+
+    def _put(self, location, data: bytes) -> None:
+        with self.fs.open_output_stream(location) as fh:
+            fh.write(data)
+
+    def _delete_dir(self, folder: str) -> None:
+        try:
+            self.fs.delete_dir(folder)
+        except (OSError, FileNotFoundError):
+            pass
+
     # ------------------------------------------------------------------ pointers
+    def _pointer_key(self, run_id: str, version: str) -> str:
+        return self._location(f"_current/run_id={path_component(run_id)}/{version}.json")
+
     def _pointers(self) -> dict[str, list[_Pointer]]:
         """Every pointer object, by run id, newest version first (one LIST, then a GET per pointer)."""
-        sel = pafs.FileSelector(f"{self.base}/_current", recursive=True, allow_not_found=True)
+        sel = pafs.FileSelector(self._location("_current"), recursive=True, allow_not_found=True)
         out: dict[str, list[_Pointer]] = {}
         for info in self.fs.get_file_info(sel):
             if info.type != pafs.FileType.File or not info.path.endswith(".json"):
@@ -124,32 +148,26 @@ class ObjectStore:
         cur = self._current().get(run_id)
         return [cur.path] if cur else []
 
-    def run_path(self, launcher_id: str, shot_count: int, run_id: str) -> str:
-        return (f"{self.base}/runs/launcher_id={path_component(launcher_id)}/shot_count={int(shot_count)}"
-                f"/run_id={path_component(run_id)}")
+    def _drop(self, pointers: list[_Pointer]) -> None:
+        for p in pointers:
+            if p.path:
+                self._delete_dir(p.path)
+            try:
+                self.fs.delete_file(p.key)
+            except (OSError, FileNotFoundError):
+                pass
 
     # ------------------------------------------------------------------ writes
-    def _put(self, key: str, data: bytes) -> None:
-        with self.fs.open_output_stream(key) as fh:
-            fh.write(data)
-
-    def write_run(self, run_id: str, launcher_id: str, shot_count: int, tables: dict[str, pa.Table],
-                  files: dict[str, bytes]) -> str:
+    def _write_run(self, run_id: str, launcher_id: str, shot_count: int,
+                   objects: Iterable[tuple[str, bytes]]) -> str:
         """Write one run under a fresh version, switch its pointer, then delete older versions."""
-        missing = set(DATASETS) - set(tables)
-        if missing:
-            raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
         version = _version()
         folder = f"{self.run_path(launcher_id, shot_count, run_id)}/v={version}"
         try:
-            for name, table in tables.items():
-                buf = io.BytesIO()
-                pq.write_table(table, buf, compression="zstd")
-                self._put(f"{folder}/{name}.parquet", buf.getvalue())
-            for name, data in files.items():
+            for name, data in objects:
                 self._put(f"{folder}/{name}", data)
             old = self._pointers().get(run_id, [])
-            self._put(f"{self.base}/_current/run_id={path_component(run_id)}/{version}.json", json.dumps(
+            self._put(self._pointer_key(run_id, version), json.dumps(
                 {"run_id": run_id, "path": folder, "launcher_id": launcher_id, "shot_count": int(shot_count)}).encode())
         except OSError as exc:
             self._delete_dir(folder)
@@ -162,25 +180,9 @@ class ObjectStore:
         old = self._pointers().get(run_id, [])
         present = bool(old and old[0].path)
         if old:
-            self._put(f"{self.base}/_current/run_id={path_component(run_id)}/{_version()}.json",
-                      json.dumps({"run_id": run_id, "path": None}).encode())
+            self._put(self._pointer_key(run_id, _version()), json.dumps({"run_id": run_id, "path": None}).encode())
             self._drop(old)
         return present
-
-    def _delete_dir(self, folder: str) -> None:
-        try:
-            self.fs.delete_dir(folder)
-        except (OSError, FileNotFoundError):
-            pass
-
-    def _drop(self, pointers: list[_Pointer]) -> None:
-        for p in pointers:
-            if p.path:
-                self._delete_dir(p.path)
-            try:
-                self.fs.delete_file(p.key)
-            except (OSError, FileNotFoundError):
-                pass
 
     def vacuum(self) -> int:
         """Delete what no pointer references: versions older than the current one and leftovers of
@@ -192,7 +194,7 @@ class ObjectStore:
             self._drop(ps[1:])
         cutoff = time.time_ns() - 3600 * 10**9
         removed = 0
-        sel = pafs.FileSelector(f"{self.base}/runs", recursive=True, allow_not_found=True)
+        sel = pafs.FileSelector(self._location("runs"), recursive=True, allow_not_found=True)
         for info in self.fs.get_file_info(sel):
             last = info.path.rsplit("/", 1)[-1]
             if info.type == pafs.FileType.Directory and last.startswith("v=") and info.path not in keep:
@@ -201,98 +203,22 @@ class ObjectStore:
                     removed += 1
         return removed
 
-    def read_run_table(self, run_id: str, name: str, columns: list[str] | None = None) -> pa.Table:
-        """One dataset of a stored run (its current version)."""
-        import pyarrow.parquet as pq
-
-        paths = self.run_paths(run_id)
-        if not paths:
-            raise StoreError(f"run {run_id!r} is not in the store", file=self.url)
-        with self.fs.open_input_file(f"{paths[0]}/{name}.parquet") as fh:
-            return pq.read_table(fh, columns=columns)
-
-    def read_run_bytes(self, run_id: str, name: str) -> bytes:
-        """One file of a stored run (its current version)."""
-        paths = self.run_paths(run_id)
-        if not paths:
-            raise StoreError(f"run {run_id!r} is not in the store", file=self.url)
-        with self.fs.open_input_stream(f"{paths[0]}/{name}") as fh:
-            return fh.read()
-
-    # ------------------------------------------------------------------ fleet datasets (issue 5)
-    def _fleet_key(self, name: str) -> str:
-        return f"{self.base}/fleet/{name}.parquet"
-
-    def _read_fleet(self, name: str) -> pa.Table | None:
-        import pyarrow.parquet as pq
-
-        from .fleet import FLEET_SCHEMAS
-
-        key = self._fleet_key(name)
-        if self.fs.get_file_info(key).type != pafs.FileType.File:
-            return None
-        with self.fs.open_input_file(key) as fh:
-            return pq.read_table(fh).cast(FLEET_SCHEMAS[name])
-
-    def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
-        """Replace ``launcher_id``'s rows (or all rows) of the fleet datasets: one object per dataset,
-        rewritten whole (an S3 PUT is atomic per object). Unlike the folder store there is no lock:
-        one fleet refresh at a time per store (the Dagster fleet job is a single run)."""
-        import pyarrow.compute as pc
-        import pyarrow.parquet as pq
-
-        from .fleet import FLEET_SCHEMAS
-
-        for name, table in tables.items():
-            schema = FLEET_SCHEMAS[name]
-            table = table.select(schema.names).cast(schema)
-            old = self._read_fleet(name) if launcher_id is not None else None
-            if old is not None:
-                table = pa.concat_tables([old.filter(pc.not_equal(old["launcher_id"], launcher_id)), table])
-            buf = pa.BufferOutputStream()
-            pq.write_table(table, buf, compression="zstd")
-            self._put(self._fleet_key(name), buf.getvalue().to_pybytes())
-
     # ------------------------------------------------------------------ views
-    def connect(self):
-        """An in-memory DuckDB connection with the store's views, over pyarrow datasets of the current
-        version of every run (DuckDB pushes projections and filters down into the scan)."""
-        import duckdb
+    def _view_sources(self, con) -> dict[str, str]:
+        """pyarrow datasets of the current version of every run, and the fleet tables, registered on
+        ``con`` (DuckDB pushes projections and filters down into the dataset scans)."""
         import pyarrow.dataset as ds
 
-        from .store import VIEW_SQL
-
         current = self._current()
-        con = duckdb.connect(":memory:")
+        out = {}
         for name in DATASETS:
             files = [f"{p.path}/{name}.parquet" for p in current.values()]
             dset = ds.dataset(files, schema=SCHEMAS[name], format="parquet", filesystem=self.fs) if files \
                 else ds.dataset(SCHEMAS[name].empty_table())
             con.register(f"_ds_{name}", dset)
-            cols = ", ".join(f'"{f.name}"' for f in SCHEMAS[name])
-            con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM _ds_{name}")
-        from .fleet import FLEET_SCHEMAS
-
+            out[name] = f"_ds_{name}"
         for name, schema in FLEET_SCHEMAS.items():
             table = self._read_fleet(name)
             con.register(f"_fleet_{name}", table if table is not None else schema.empty_table())
-            cols = ", ".join(f'"{f.name}"' for f in schema)
-            con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM _fleet_{name}")
-        for name, sql in VIEW_SQL.items():
-            con.execute(f"CREATE OR REPLACE VIEW {name} AS {sql}")
-        return con
-
-    def query(self, sql: str) -> pa.Table:
-        import duckdb
-
-        con = self.connect()
-        try:
-            rel = con.sql(sql)
-            if rel is None:
-                return pa.table({})
-            fetch = getattr(rel, "to_arrow_table", None) or rel.arrow
-            return fetch()
-        except duckdb.Error as exc:
-            raise StoreError(f"query failed: {str(exc).splitlines()[0]}") from None
-        finally:
-            con.close()
+            out[name] = f"_fleet_{name}"
+        return out

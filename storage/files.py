@@ -1,0 +1,51 @@
+"""Small file helpers shared by the store and the run formats: atomic writes and safe path components.
+
+``sensors.runformat`` (run directories), ``sensors.raw``, ``sensors.camera`` and the folder store
+(``storage.store``, ``storage.base``) all write through :func:`atomic_write_bytes`; ``storage`` does
+not import ``sensors``.
+"""
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from pathlib import Path
+
+__all__ = ["SAFE_ID", "atomic_write_bytes", "path_component"]
+
+
+def _umask() -> int:
+    """The process umask, read without changing it (os.umask would race with other threads)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    return 0o022
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a file atomically: a temporary file in the same folder, then rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; readers of a shared store need the usual mode
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+SAFE_ID = re.compile(r"[^A-Za-z0-9._-]")
+
+
+def path_component(value: str) -> str:
+    """A run or launcher id made safe as one path component (percent-encoding other characters)."""
+    out = SAFE_ID.sub(lambda m: "%%%02X" % ord(m.group(0)) if ord(m.group(0)) < 256 else "_", value)
+    return out if out not in (".", "..") else out.replace(".", "%2E")
