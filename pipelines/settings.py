@@ -12,6 +12,8 @@ variable               default                         what it sets
 ``BORE_S3_ENDPOINT``   AWS                             S3-compatible endpoint, e.g. ``http://minio:9000``
 ``BORE_DEBUG``         off                             show tracebacks of unexpected errors
 ``BORE_TEST_PG_URL``   a throw-away server             PostgreSQL for the tests (``tests/pg.py``)
+``AWS_REGION``         ``us-east-1``                   the S3 region (also ``AWS_DEFAULT_REGION``); the
+                                                       credentials pyarrow reads itself (``AWS_*``)
 =====================  ==============================  ==============================================
 
 Front ends take a :class:`Settings` (``get_settings()`` reads the environment) and pass explicit
@@ -36,6 +38,7 @@ VARIABLES = {
     "BORE_STORE": "store", "BORE_INBOX": "inbox", "BORE_CATALOG_URL": "catalog_url",
     "BORE_CONFIG": "config_path", "BORE_LIMITS": "limits_path", "BORE_S3_ENDPOINT": "s3_endpoint",
     "BORE_DEBUG": "debug", "BORE_TEST_PG_URL": "test_pg_url",
+    "AWS_DEFAULT_REGION": "s3_region", "AWS_REGION": "s3_region",   # the later one wins
 }
 _FALSE = {"", "0", "false", "no", "off"}
 
@@ -50,6 +53,7 @@ class Settings:
     config_path: str | None = None
     limits_path: str | None = None
     s3_endpoint: str | None = None
+    s3_region: str = "us-east-1"
     debug: bool = False
     test_pg_url: str | None = None
 
@@ -90,7 +94,7 @@ def store_location(location: str | os.PathLike | None, settings: Settings | None
 def open_store(location: str | os.PathLike | None = None, settings: Settings | None = None) -> "BoreStore":
     """The store at ``location`` (default: the settings' ``store``)."""
     s = settings or get_settings()
-    return _open_store(store_location(location, s), s3_endpoint=s.s3_endpoint)
+    return _open_store(store_location(location, s), s3_endpoint=s.s3_endpoint, s3_region=s.s3_region)
 
 
 def open_catalog(store: "BoreStore | str | os.PathLike", settings: Settings | None = None) -> "Catalog":
