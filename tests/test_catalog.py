@@ -16,11 +16,6 @@ from storage.store import Store
 
 from .pg import fresh_database, local_server
 
-# pipelines/cli.py still imports storage.store.default_store / open_store, which storage no longer
-# has (settings move to pipelines/settings.py, open_store to storage.open): the CLI worktree's change.
-NEEDS_CLI_UPDATE = pytest.mark.xfail(reason="pipelines/cli.py not yet on storage.open_store / pipelines.settings",
-                                     strict=False)
-
 
 @pytest.fixture(scope="session")
 def pg_server():
@@ -253,7 +248,6 @@ def test_unreachable_catalog_is_one_line_error(tmp_path):
         Catalog("sqlite:///" + str(tmp_path / "no" / "such" / "dir" / "c.db"))
 
 
-@NEEDS_CLI_UPDATE
 def test_bore_runs_lists_the_catalog(small_run, tmp_path, monkeypatch):
     from typer.testing import CliRunner
 

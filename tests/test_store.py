@@ -14,11 +14,6 @@ from storage import open_store
 from storage.base import BoreStore, sql_string
 from storage.store import Store
 
-# pipelines/cli.py still imports storage.store.open_store / default_store, which storage no longer
-# has (settings move to pipelines/settings.py, open_store to storage.open): the CLI worktree's change.
-NEEDS_CLI_UPDATE = pytest.mark.xfail(reason="pipelines/cli.py not yet on storage.open_store / pipelines.settings",
-                                     strict=False)
-
 CONTRACT = {
     "runs": ["run_id", "launcher_id", "shot_count", "started_at", "n_frames", "profile_name"],
     "poses": ["run_id", "frame", "z_mm", "roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations"],
@@ -180,7 +175,6 @@ def test_vacuum_removes_leftovers_of_interrupted_writes(tmp_path, small_run):
     assert store.query("SELECT count(*) AS n FROM runs").column("n")[0].as_py() == 1
 
 
-@NEEDS_CLI_UPDATE
 def test_query_formats_and_errors(tmp_path, small_run):
     store = tmp_path / "s"
     ingest_run(small_run, Store(store))
@@ -197,7 +191,6 @@ def test_query_formats_and_errors(tmp_path, small_run):
     assert r.exit_code == 2 and "no_such_view" in r.stderr and "Traceback" not in r.stderr
 
 
-@NEEDS_CLI_UPDATE
 def test_store_env_default(tmp_path, small_run, monkeypatch):
     monkeypatch.setenv("BORE_STORE", str(tmp_path / "env-store"))
     r = CliRunner().invoke(app, ["ingest", str(small_run)])
