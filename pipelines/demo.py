@@ -103,4 +103,4 @@ def _where_to_look(store, runs_dir: Path, home: Path, dagster: bool, echo) -> No
     if dagster:
         dg = Path(sys.executable).with_name("dagster")
         echo(f"  DAGSTER_HOME={home} BORE_STORE={store.root} BORE_INBOX={runs_dir} "
-             f"{dg if dg.exists() else 'dagster'} dev -m pipelines.definitions -h 127.0.0.1   (lineage, checks, metadata)")
+             f"{dg if dg.exists() else 'dagster'} dev -m pipelines.dagster.definitions -h 127.0.0.1   (lineage, checks, metadata)")

@@ -29,18 +29,34 @@ def test_help_is_there_for_every_command():
     assert "--ingest" in cli("acquire", "--help").stdout and "--shots" in cli("demo", "--help").stdout
 
 
-def test_python_m_pipelines_cli_and_fast_help():
-    """``python -m pipelines.cli`` is the same CLI, and ``--help`` imports no heavy library."""
+def _bore(*args, **kw):
+    """``python -m pipelines.cli ARGS`` in a fresh process, on this checkout."""
+    import os
     import subprocess
     import sys
+    from pathlib import Path
 
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), **kw.pop("env", {})}
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=root, env=env, **kw)
+
+
+def test_python_m_pipelines_cli_and_fast_help():
+    """``python -m pipelines.cli`` is the same CLI, and ``--help`` imports no heavy library."""
     code = ("import sys; from pipelines.cli import app; "
             "heavy = sorted(m for m in ('numpy', 'pyarrow', 'duckdb', 'numba', 'sqlalchemy', 'dagster') if m in sys.modules); "
             "print(heavy)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert r.stdout.strip() == "[]", r.stdout
-    r = subprocess.run([sys.executable, "-m", "pipelines.cli", "--help"], capture_output=True, text=True)
+    r = _bore("-c", code)
+    assert r.stdout.strip() == "[]", r.stdout + r.stderr
+    r = _bore("-m", "pipelines.cli", "--help")
     assert r.returncode == 0 and "bench" in r.stdout
+
+
+def test_errors_are_one_line_with_exit_codes(tmp_path):
+    """main(): a BoreError is exit 2, never a traceback."""
+    r = _bore("-m", "pipelines.cli", "query", "--store", str(tmp_path / "s"), "SELECT * FROM no_such_view")
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "no_such_view" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_simulate_ingest_query(tmp_path):
