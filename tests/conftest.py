@@ -53,7 +53,6 @@ def convex_profile() -> BoreProfile:
                                                         apex_height_mm=36, convex=True, fillet_mm=1.5))
 
 
-# TODO use analytics.metrics.pose_errors (being added on branch i10-analytics)
 def pose_errors(reg, truth):
     """(offset error um, roll error mrad, pose error um = offset + 40 mm x roll) per frame."""
     off = 1000 * np.hypot(reg.tx_mm - truth.tx_mm, reg.ty_mm - truth.ty_mm)
