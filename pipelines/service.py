@@ -57,7 +57,7 @@ class RunReport:
     n_frames: int = 0
     n_skipped: int = 0
     rms_median_um: float = float("nan")
-    store_path: str | None = None
+    store_path: Path | str | None = None  # a folder (folder store) or an s3:// URL
     warnings: tuple[str, ...] = ()
     seconds: float = 0.0
     traceback: str | None = None      # of an unexpected error (a bug), for BORE_DEBUG
@@ -142,7 +142,7 @@ def _versions() -> dict:
     return out
 
 
-def _write(store: BoreStore, results: processing.RunResults, source: Path) -> str:
+def _write(store: BoreStore, results: processing.RunResults, source: Path) -> Path | str:
     """One run's tables, effective config and copies of run.json and the profile, into the store."""
     run = results.run
     config_doc = {
@@ -154,7 +154,7 @@ def _write(store: BoreStore, results: processing.RunResults, source: Path) -> st
              "run.json": (json.dumps(run.meta.raw, indent=2) + "\n").encode(),
              "profile.json": (json.dumps(run.profile.to_dict(), indent=2) + "\n").encode()}
     tables = results_to_tables(results, str(source))
-    return str(store.write_run(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, tables, files))
+    return store.write_run(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, tables, files)
 
 
 def store_run(store: BoreStore, catalog: Catalog, results: processing.RunResults, source: Path,
@@ -168,7 +168,7 @@ def store_run(store: BoreStore, catalog: Catalog, results: processing.RunResults
     seconds = time.perf_counter() - started
     catalog.ingested(run.meta.run_id, launcher_id=run.meta.launcher_id, shot_count=run.meta.shot_count,
                      campaign=run.meta.raw.get("campaign"), n_frames=run.n_frames, n_frames_skipped=len(run.skipped),
-                     rms_median_um=rms, store_path=where, timings_s=results.timings_s, config_hash=results.config.hash())
+                     rms_median_um=rms, store_path=str(where), timings_s=results.timings_s, config_hash=results.config.hash())
     return RunReport(source, run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, "ingested", None,
                      tuple(checks), run.n_frames, len(run.skipped), rms, where, results.warnings, seconds)
 

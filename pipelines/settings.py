@@ -97,11 +97,11 @@ def open_store(location: str | os.PathLike | None = None, settings: Settings | N
     return _open_store(store_location(location, s), s3_endpoint=s.s3_endpoint, s3_region=s.s3_region)
 
 
-def open_catalog(store: "BoreStore | str | os.PathLike", settings: Settings | None = None) -> "Catalog":
+def open_catalog(store: "BoreStore | str | os.PathLike | None", settings: Settings | None = None) -> "Catalog":
     """The run catalog: the settings' ``catalog_url``, else SQLite in the store folder."""
     # deferred: SQLAlchemy costs ~0.2 s to import, and commands without a catalog (query) need not pay it
     from storage.catalog import Catalog
 
     s = settings or get_settings()
-    root = getattr(store, "root", None) or store_location(store, s)
+    root = store_location(store, s) if store is None or isinstance(store, (str, os.PathLike)) else store.root
     return Catalog(s.catalog_url, store_root=root)

@@ -3,7 +3,7 @@ alerts at the level the simulator's truth puts them at."""
 import numpy as np
 
 from analytics.limits import MaintenanceLimits
-from pipelines.ingest import ingest_run
+from tests.helpers import ingest, ingest_ok
 from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
 from storage.store import Store
 
@@ -35,7 +35,7 @@ metrics = []
     store = Store(tmp_path / "store")
     seen = []
     for sh, sim in zip(shots, sims):
-        ingest_run(save_run(sim, tmp_path / "runs" / str(sh)), store, limits=limits)
+        ingest_ok(save_run(sim, tmp_path / "runs" / str(sh)), store, limits=limits)
         rows = store.query("SELECT level FROM alerts WHERE metric = 'max_abs_side_um' AND status = 'open'").to_pylist()
         seen.append(rows[0]["level"] if rows else None)
     assert seen == [_level(v, watch, warning, limit) for v in truth]
@@ -66,7 +66,7 @@ fleet = { watch = 2.0, warning = 3.0, limit = 5.0 }
                                     rail_wear_um_per_shot=rate, ablation_bands=())
         for sh in (0, 500, 1000):
             sim = simulate_run(model, sh, np.random.default_rng([9, sh, len(lid)]), SCAN)
-            ingest_run(save_run(sim, tmp_path / lid / str(sh)), store, limits=limits, refresh=False)
+            ingest_ok(save_run(sim, tmp_path / lid / str(sh)), store, limits=limits, refresh=False)
     from pipelines.fleet import refresh_launcher
 
     for lid in ("F01", "F02"):

@@ -10,7 +10,7 @@ import pytest
 from sqlalchemy import create_engine, inspect, text
 
 from analytics.errors import BoreError, StoreError
-from pipelines.ingest import ingest_run
+from tests.helpers import ingest, ingest_ok
 from storage.catalog import MIGRATIONS, Catalog, default_catalog_url
 from storage.store import Store
 
@@ -206,7 +206,7 @@ def test_store_alerts_are_mirrored_raised_updated_cleared(catalog_url):
 def test_ingest_records_into_catalog_and_broken_run_is_failed(catalog_url, small_run, tmp_path):
     store = Store(tmp_path / "store")
     cat = Catalog(catalog_url)
-    rep = ingest_run(small_run, store, catalog=cat)
+    rep = ingest_ok(small_run, store, catalog=cat)
     row = cat.run(rep.run_id)
     assert row["status"] == "ingested" and row["front_end"] == "cli" and row["n_frames"] == rep.n_frames
     assert row["store_path"] == str(rep.store_path)
@@ -222,8 +222,7 @@ def test_ingest_records_into_catalog_and_broken_run_is_failed(catalog_url, small
     (broken / "run.json").write_text(json.dumps(doc))
     data = (broken / "frames.parquet").read_bytes()
     (broken / "frames.parquet").write_bytes(data[: len(data) // 2])
-    with pytest.raises(BoreError):
-        ingest_run(broken, store, catalog=cat)
+    assert not ingest(broken, store, catalog=cat).ok
     bad = cat.run("L01-000300-b")
     assert bad["status"] == "failed" and "frames.parquet" in bad["reason"]
     assert store.query("SELECT run_id FROM runs").column("run_id").to_pylist() == [rep.run_id]

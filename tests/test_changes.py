@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from analytics.zgrid import ZGrid, rate_map, resample_z
-from pipelines.ingest import ingest_run
+from tests.helpers import ingest, ingest_ok
 from sensors.simulator import Pit, ScanConfig, save_run, simulate_run
 from storage.store import Store
 
@@ -27,7 +27,7 @@ def inspections(tmp_path_factory, launcher, profile):
             simulate_run(launcher, 600, np.random.default_rng(62), scan, repeat=1),
             simulate_run(launcher, 700, np.random.default_rng(71), scan, extra_pits=(pit,))]
     for i, sim in enumerate(sims):
-        ingest_run(save_run(sim, root / "runs" / sim.meta["run_id"]), store, refresh=i == len(sims) - 1)
+        ingest_ok(save_run(sim, root / "runs" / sim.meta["run_id"]), store, refresh=i == len(sims) - 1)
     return store, pit, sims
 
 
@@ -62,7 +62,7 @@ def repeats(tmp_path_factory, launcher):
     store = Store(root / "store")
     for r in range(3):
         sim = simulate_run(launcher, 900, np.random.default_rng([90, r]), scan, repeat=r)
-        ingest_run(save_run(sim, root / sim.meta["run_id"]), store, refresh=False)
+        ingest_ok(save_run(sim, root / sim.meta["run_id"]), store, refresh=False)
     return store
 
 

@@ -127,7 +127,7 @@ def _acquire(tmp_path, trolley="sim://?time_scale=50", rangefinder="sim://", fra
 
 
 def test_acquisition_against_virtual_devices_ingests(tmp_path):
-    from pipelines.ingest import ingest_run
+    from tests.helpers import ingest, ingest_ok
     from sensors.raw import read_raw_run
     from storage.store import Store
 
@@ -136,7 +136,7 @@ def test_acquisition_against_virtual_devices_ingests(tmp_path):
     raw = read_raw_run(path)
     z = raw.range_mm + 12.0 + 85.0
     np.testing.assert_allclose(np.diff(z), STEP_MM, atol=1e-3)
-    rep = ingest_run(path, Store(tmp_path / "store"))
+    rep = ingest_ok(path, Store(tmp_path / "store"))
     assert rep.n_frames == 6 and rep.n_skipped == 0
     poses = Store(tmp_path / "store").query("SELECT z_mm, rms_um FROM poses ORDER BY frame").to_pydict()
     np.testing.assert_allclose(poses["z_mm"], 150.0 + STEP_MM * np.arange(6), atol=1e-3)
@@ -151,7 +151,7 @@ def test_fault_in_the_middle_is_retried_then_recovers(tmp_path):
 
 
 def test_dead_device_in_the_middle_leaves_no_done(tmp_path):
-    from pipelines.ingest import ingest_run
+    from tests.helpers import ingest, ingest_ok
     from storage.store import Store
 
     path, exc, seen = _acquire(tmp_path, trolley="sim://?time_scale=50&silent_after=10", frames=8)
@@ -161,8 +161,8 @@ def test_dead_device_in_the_middle_leaves_no_done(tmp_path):
     assert 0 < len(seen) < 8
     assert not (run_dir / "DONE").exists()
     assert len(list((run_dir / "images").iterdir())) == len(seen)
-    with pytest.raises(RunFormatError, match="DONE marker is missing"):
-        ingest_run(run_dir, Store(tmp_path / "store"))
+    rep = ingest(run_dir, Store(tmp_path / "store"))
+    assert not rep.ok and "DONE marker is missing" in rep.reason
 
 
 def test_bad_checksum_every_time_in_the_middle_leaves_no_done(tmp_path):

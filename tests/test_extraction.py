@@ -133,12 +133,12 @@ def test_raw_run_format(rendered, tmp_path):
 
 
 def test_ingest_accepts_a_raw_run(rendered, tmp_path):
-    from pipelines.ingest import ingest_run
+    from tests.helpers import ingest, ingest_ok
     from storage.store import Store
 
     _, _, raw, _ = rendered
     st = Store(tmp_path / "store")
-    rep = ingest_run(raw, st)
+    rep = ingest_ok(raw, st)
     assert rep.n_frames == SCAN6.n_frames
     n = st.query("SELECT count(*) AS n FROM deviation").to_pylist()[0]["n"]
     assert n > 0.8 * SCAN6.n_frames * 200

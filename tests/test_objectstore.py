@@ -14,7 +14,7 @@ import pyarrow.fs as pafs
 import pytest
 
 from analytics.errors import StoreError
-from pipelines.ingest import ingest_run
+from tests.helpers import ingest, ingest_ok
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage import open_store
 from storage.base import BoreStore
@@ -83,8 +83,8 @@ def test_ingest_through_s3_equals_the_folder_store(s3_env, tmp_path, launcher):
     s3 = _open(s3_env, "equal")
     assert isinstance(s3, ObjectStore) and isinstance(s3, BoreStore)
     local = Store(tmp_path / "store")
-    rep = ingest_run(path, s3)
-    ingest_run(path, local)
+    rep = ingest_ok(path, s3)
+    ingest_ok(path, local)
     assert str(rep.store_path).startswith("s3://bore-test-equal/fleet/runs/launcher_id=L01/shot_count=300/")
     for name, keys in [("deviation", ["frame", "bin"]), ("poses", ["frame"]), ("region_summary", ["region"])]:
         a = _sorted(s3.query(f"SELECT * EXCLUDE (run_id) FROM {name}"), keys)
@@ -103,8 +103,8 @@ def test_ingest_through_s3_equals_the_folder_store(s3_env, tmp_path, launcher):
 def test_reingest_replaces_and_old_objects_go(s3_env, tmp_path, launcher):
     store = _open(s3_env, "replace")
     path = _run(tmp_path, launcher, 600)
-    first = ingest_run(path, store).store_path
-    second = ingest_run(path, store).store_path
+    first = ingest_ok(path, store).store_path
+    second = ingest_ok(path, store).store_path
     assert first != second
     assert store.query("SELECT count(*) AS n FROM runs").column("n")[0].as_py() == 1
     n = store.query("SELECT count(*) AS n FROM deviation").column("n")[0].as_py()
@@ -119,7 +119,7 @@ def test_reingest_replaces_and_old_objects_go(s3_env, tmp_path, launcher):
 def test_write_that_dies_before_its_pointer_is_invisible(s3_env, tmp_path, launcher, monkeypatch):
     store = _open(s3_env, "crash")
     path = _run(tmp_path, launcher, 900)
-    ingest_run(path, store)
+    ingest_ok(path, store)
     before = _sorted(store.query("SELECT * FROM deviation"), ["frame", "bin"])
     real_put = store._put
 
@@ -129,8 +129,8 @@ def test_write_that_dies_before_its_pointer_is_invisible(s3_env, tmp_path, launc
         real_put(key, data)
 
     monkeypatch.setattr(store, "_put", dying_put)
-    with pytest.raises(StoreError, match="writing run L01-000900-a failed"):
-        ingest_run(_run(tmp_path / "b", launcher, 900, seed=1), store)
+    rep = ingest(_run(tmp_path / "b", launcher, 900, seed=1), store)
+    assert not rep.ok and "writing run L01-000900-a failed" in rep.reason
     monkeypatch.setattr(store, "_put", real_put)
     after = _sorted(_open(s3_env, "crash").query("SELECT * FROM deviation"), ["frame", "bin"])
     assert after.equals(before)  # readers still see the old version, whole
@@ -138,7 +138,7 @@ def test_write_that_dies_before_its_pointer_is_invisible(s3_env, tmp_path, launc
 
 def test_leftover_of_a_crashed_write_is_vacuumed(s3_env, tmp_path, launcher):
     store = _open(s3_env, "vacuum")
-    ingest_run(_run(tmp_path, launcher, 300), store)
+    ingest_ok(_run(tmp_path, launcher, 300), store)
     orphan = f"{store.run_path('L01', 300, 'L01-000300-a')}/v={1:020d}-deadbeef0000"
     store._put(f"{orphan}/deviation.parquet", b"half a file")
     assert store.query("SELECT count(DISTINCT run_id) AS n FROM deviation").column("n")[0].as_py() == 1
@@ -149,7 +149,7 @@ def test_leftover_of_a_crashed_write_is_vacuumed(s3_env, tmp_path, launcher):
 
 def test_delete_run(s3_env, tmp_path, launcher):
     store = _open(s3_env, "delete")
-    ingest_run(_run(tmp_path, launcher, 300), store)
+    ingest_ok(_run(tmp_path, launcher, 300), store)
     assert store.delete_run("L01-000300-a") is True
     assert store.query("SELECT count(*) AS n FROM deviation").column("n")[0].as_py() == 0
     assert store.delete_run("L01-000300-a") is False
@@ -157,7 +157,7 @@ def test_delete_run(s3_env, tmp_path, launcher):
 
 def test_query_binds_parameters_on_s3(s3_env, tmp_path, launcher):
     store = _open(s3_env, "params")
-    ingest_run(_run(tmp_path, launcher, 300), store)
+    ingest_ok(_run(tmp_path, launcher, 300), store)
     q = "SELECT count(*) AS n FROM region_summary WHERE launcher_id = ? AND shot_count = ?"
     assert store.query(q, ["L01", 300]).column("n")[0].as_py() > 0
     assert store.query(q, ["L01' OR '1'='1", 300]).column("n")[0].as_py() == 0

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from analytics.errors import StoreError
 from pipelines.cli import app
-from pipelines.ingest import ingest_run
+from tests.helpers import ingest, ingest_ok
 from storage import open_store
 from storage.base import BoreStore, sql_string
 from storage.store import Store
@@ -35,7 +35,7 @@ def counts(store):
 def test_contract_views_exist_with_their_columns(tmp_path, small_run, empty):
     store = Store(tmp_path / "s")
     if not empty:
-        ingest_run(small_run, store)
+        ingest_ok(small_run, store)
     for view, cols in CONTRACT.items():
         got = store.query(f"SELECT * FROM {view} LIMIT 0").column_names
         assert set(cols) <= set(got), (view, set(cols) - set(got))
@@ -43,16 +43,16 @@ def test_contract_views_exist_with_their_columns(tmp_path, small_run, empty):
 
 def test_reingest_replaces_and_never_duplicates(tmp_path, small_run):
     store = Store(tmp_path / "s")
-    ingest_run(small_run, store)
+    ingest_ok(small_run, store)
     first = counts(store)
     assert first["runs"] == 1 and first["poses"] == 60 and first["deviation"] > 60 * 100
-    ingest_run(small_run, store)
+    ingest_ok(small_run, store)
     assert counts(store) == first
     # the run's shot count corrected upstream: it moves partition, still once
     meta = json.loads((small_run / "run.json").read_text())
     meta["shot_count"] = 301
     (small_run / "run.json").write_text(json.dumps(meta))
-    ingest_run(small_run, store)
+    ingest_ok(small_run, store)
     assert counts(store) == first
     assert store.query("SELECT shot_count FROM runs").column(0).to_pylist() == [301]
     assert len(store.run_paths(meta["run_id"])) == 1
@@ -60,7 +60,7 @@ def test_reingest_replaces_and_never_duplicates(tmp_path, small_run):
 
 def test_partitioned_by_launcher_and_shot_count(tmp_path, small_run):
     store = Store(tmp_path / "s")
-    rep = ingest_run(small_run, store)
+    rep = ingest_ok(small_run, store)
     rel = rep.store_path.relative_to(store.root)
     assert rel.parts[:3] == ("runs", "launcher_id=L01", "shot_count=300")
     cfg = json.loads((rep.store_path / "config.json").read_text())
@@ -72,7 +72,7 @@ def test_partitioned_by_launcher_and_shot_count(tmp_path, small_run):
 
 def test_failed_write_leaves_the_store_as_it_was(tmp_path, small_run, monkeypatch):
     store = Store(tmp_path / "s")
-    ingest_run(small_run, store)
+    ingest_ok(small_run, store)
     before = counts(store)
     files_before = sorted(p.name for p in store.run_paths("L01-000300-a")[0].iterdir())
     calls = {"n": 0}
@@ -84,8 +84,8 @@ def test_failed_write_leaves_the_store_as_it_was(tmp_path, small_run, monkeypatc
             raise OSError(28, "No space left on device")
         return real(table, where, **kw)
     monkeypatch.setattr(pq, "write_table", failing)
-    with pytest.raises(OSError):
-        ingest_run(small_run, store)
+    rep = ingest(small_run, store)
+    assert not rep.ok and "No space left on device" in rep.reason  # one line, the catalog says failed
     monkeypatch.setattr(pq, "write_table", real)
     assert counts(store) == before
     assert sorted(p.name for p in store.run_paths("L01-000300-a")[0].iterdir()) == files_before
@@ -94,7 +94,7 @@ def test_failed_write_leaves_the_store_as_it_was(tmp_path, small_run, monkeypatc
 
 def test_interrupted_swap_is_undone_on_open(tmp_path, small_run):
     store = Store(tmp_path / "s")
-    rep = ingest_run(small_run, store)
+    rep = ingest_ok(small_run, store)
     before = counts(store)
     # crash after the old version was moved aside and before the new one was renamed in
     entry = store.root / ".trash" / "crashed"
@@ -125,7 +125,7 @@ def _with_launcher(small_run, launcher_id):
 def test_query_binds_parameters_a_quote_round_trips(tmp_path, small_run):
     # a quote in the store's own path too: the views' DDL builds that literal through sql_string
     store = Store(tmp_path / "O'Brien's store")
-    rep = ingest_run(_with_launcher(small_run, "O'Brien"), store)
+    rep = ingest_ok(_with_launcher(small_run, "O'Brien"), store)
     assert rep.store_path.relative_to(store.root).parts[1] == "launcher_id=O%27Brien"
     got = store.query("SELECT launcher_id, count(*) AS n FROM runs WHERE launcher_id = ? GROUP BY 1",
                       ["O'Brien"]).to_pylist()
@@ -167,7 +167,7 @@ def test_write_run_requires_every_table(tmp_path):
 
 def test_vacuum_removes_leftovers_of_interrupted_writes(tmp_path, small_run):
     store = Store(tmp_path / "s")
-    ingest_run(small_run, store)
+    ingest_ok(small_run, store)
     (store.root / ".staging" / "half-written").mkdir()
     (store.root / ".staging" / "tmpx.duckdb").write_bytes(b"")
     assert store.vacuum() == 2
@@ -177,7 +177,7 @@ def test_vacuum_removes_leftovers_of_interrupted_writes(tmp_path, small_run):
 
 def test_query_formats_and_errors(tmp_path, small_run):
     store = tmp_path / "s"
-    ingest_run(small_run, Store(store))
+    ingest_ok(small_run, Store(store))
     run = CliRunner().invoke
     r = run(app, ["query", "--store", str(store), "--format", "csv",
                   "SELECT region, n_cells FROM region_summary ORDER BY region"])

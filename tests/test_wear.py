@@ -10,7 +10,7 @@ from analytics.deviation import ContourBins
 from analytics.limits import MaintenanceLimits
 from analytics.profile import RAIL_REGIONS
 from analytics.wear import fit_trend
-from pipelines.ingest import ingest_run
+from tests.helpers import ingest, ingest_ok
 from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
 from storage.store import Store
 
@@ -44,7 +44,7 @@ def campaign(tmp_path_factory, profile):
         sim = simulate_run(model, sh, np.random.default_rng([5, sh]), scan)
         g = sim.truth_grid_um(bins.centres_mm)
         truth_p99.append([np.percentile(g[:, bins.region == profile.regions.index(r)], 99) for r in RAIL_REGIONS])
-        ingest_run(save_run(sim, root / "runs" / f"{sh}"), store, limits=limits)
+        ingest_ok(save_run(sim, root / "runs" / f"{sh}"), store, limits=limits)
         rows = store.query("SELECT level, status FROM alerts WHERE region = 'upper_rail' AND metric = 'p99_um' "
                            "AND status = 'open'").to_pylist()
         levels_after.append(rows[0]["level"] if rows else None)

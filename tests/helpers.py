@@ -1,0 +1,34 @@
+"""Small helpers the tests share (the accuracy ones, pose errors and padding, live in the package:
+``analytics.metrics``, ``SimulatedRun.padded`` and ``pipelines.bench.targets.ACCEPTANCE``)."""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from pipelines import service
+from pipelines.config import PipelineConfig
+from storage.catalog import Catalog
+
+
+def catalog_for(store) -> Catalog:
+    """SQLite in the store folder; for an object store, SQLite in a temporary folder."""
+    root = str(store.root)
+    if root.startswith("s3://"):
+        return Catalog("sqlite:///" + str(Path(tempfile.mkdtemp(prefix="bore-cat-")) / "catalog.sqlite"))
+    return Catalog(store_root=store.root)
+
+
+def ingest(path, store, *, catalog: Catalog | None = None, config: PipelineConfig = PipelineConfig(),
+           limits=None, refresh: bool = True, front_end: str = "cli") -> service.RunReport:
+    """One run through the service, as ``bore ingest`` does it (refresh and alert sync included)."""
+    batch = service.ingest_runs([path], store, catalog or catalog_for(store), config, limits,
+                                front_end=front_end, refresh=refresh)
+    [report] = batch.runs
+    return report
+
+
+def ingest_ok(path, store, **kw) -> service.RunReport:
+    """``ingest``, asserting that the run was stored."""
+    report = ingest(path, store, **kw)
+    assert report.ok, f"{path}: {report.reason}"
+    return report
