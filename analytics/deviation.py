@@ -9,6 +9,10 @@ reflection away from a false reading, and such cells occur only at the edge of a
 and is otherwise left empty. Bins are
 ``[k * bin_mm, (k + 1) * bin_mm)``; the last one ends at the perimeter and may be shorter. A bin's
 ``s_mm`` is its centre and its region is the region at that centre.
+
+:func:`deviation_grid` dispatches on ``config.engine`` between :func:`deviation_grid_compiled`
+(:mod:`analytics._kernels.grid`, parallel over frames) and the NumPy reference
+:func:`deviation_grid_reference`: same signature, same :class:`DeviationGrid`.
 """
 from __future__ import annotations
 
@@ -16,10 +20,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ._kernels import ENGINES, by_engine, load
 from .errors import ConfigError
 from .frames import PaddedFrames, apply_pose
 from .profile import BoreProfile
-from .registration import RegistrationResult
+from .registration_types import RegistrationResult
+
+__all__ = ["DeviationConfig", "ContourBins", "DeviationGrid", "RegionSummary", "deviation_grid",
+           "deviation_grid_compiled", "deviation_grid_reference", "point_deviation", "group_median", "region_summary"]
 
 
 @dataclass(frozen=True)
@@ -34,7 +42,7 @@ class DeviationConfig:
     def __post_init__(self):
         if not self.bin_mm > 0:
             raise ConfigError(f"expected a positive bin width in mm, got {self.bin_mm}", field="deviation.bin_mm")
-        if self.engine not in ("numba", "numpy"):
+        if self.engine not in ENGINES:
             raise ConfigError(f"expected 'numba' or 'numpy', got {self.engine!r}", field="deviation.engine")
         if self.min_points_per_bin < 1:
             raise ConfigError(f"expected at least 1, got {self.min_points_per_bin}",
@@ -117,9 +125,9 @@ def group_median(key: np.ndarray, values: np.ndarray):
     return uniq, 0.5 * (v[lo] + v[hi]), count
 
 
-def point_deviation(profile: BoreProfile, xy_bore: np.ndarray):
+def point_deviation(profile: BoreProfile, xy_bore: np.ndarray, engine: str = "numba"):
     """Signed deviation (um) and contour coordinate (mm) of registered points (N, 2)."""
-    c = profile.closest(xy_bore)
+    c = profile.closest(xy_bore, engine)
     return 1000.0 * c.distance_mm, c.s_mm
 
 
@@ -132,23 +140,35 @@ def deviation_grid(frames: PaddedFrames, registration: RegistrationResult, profi
     reference (processed in chunks of ``config.chunk_frames``)."""
     if registration.n_frames != frames.n_frames:
         raise ValueError(f"registration has {registration.n_frames} frames, the points {frames.n_frames}")
-    bins = ContourBins.for_profile(profile, config.bin_mm)
-    if config.engine == "numba":
-        from ._regkernels import grid_batch
+    run = by_engine(config.engine, deviation_grid_compiled, deviation_grid_reference, "deviation.engine")
+    return run(frames, registration, profile, config)
 
-        med, cnt = grid_batch(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
-                              np.asarray(registration.roll_rad, float), np.ascontiguousarray(registration.t_mm),
-                              profile._table, profile.perimeter_mm, float(config.bin_mm), bins.n_bins)
-        fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
-        return DeviationGrid(fpos.astype(np.int64), b.astype(np.int64), med[fpos, b], cnt[fpos, b], bins,
-                             frames.n_frames)
+
+def deviation_grid_compiled(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+                            config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
+    """:func:`deviation_grid` by the compiled kernel (:func:`analytics._kernels.grid.grid_batch`)."""
+    bins = ContourBins.for_profile(profile, config.bin_mm)
+    med, cnt = load("grid").grid_batch(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
+                                       np.asarray(registration.roll_rad, float),
+                                       np.ascontiguousarray(registration.t_mm), profile.segment_table,
+                                       profile.perimeter_mm, float(config.bin_mm), bins.n_bins)
+    fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
+    return DeviationGrid(fpos.astype(np.int64), b.astype(np.int64), med[fpos, b], cnt[fpos, b], bins,
+                         frames.n_frames)
+
+
+def deviation_grid_reference(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+                             config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
+    """NumPy reference of :func:`deviation_grid`: points of ``config.chunk_frames`` frames at a time,
+    closest points by :meth:`BoreProfile.closest_reference`, medians by :func:`group_median`."""
+    bins = ContourBins.for_profile(profile, config.bin_mm)
     parts = []
     ok_rows = np.flatnonzero(registration.registered)
     for start in range(0, ok_rows.size, config.chunk_frames):
         rows = ok_rows[start:start + config.chunk_frames]
         sub = frames.subset(rows)
         cur = apply_pose(sub.xy, registration.roll_rad[rows], registration.t_mm[rows])
-        dev_um, s = point_deviation(profile, cur[sub.mask])
+        dev_um, s = point_deviation(profile, cur[sub.mask], engine="numpy")
         fpos = np.broadcast_to(rows[:, None], sub.mask.shape)[sub.mask]
         key = fpos.astype(np.int64) * bins.n_bins + bins.index(s)
         parts.append(group_median(key, dev_um))

@@ -15,8 +15,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ._kernels import by_engine, load
+from ._kernels.layout import segment_table
 from .errors import ProfileError
 from .tolerances import CONTINUITY_MM, MIN_CONTOUR_AREA_MM2
+
+__all__ = ["FORMAT", "RAIL_REGIONS", "Segment", "RailGeometry", "Closest", "BoreProfile"]
 
 FORMAT = "bore-profile/1"
 RAIL_REGIONS = ("upper_rail", "lower_rail")
@@ -128,7 +132,8 @@ class BoreProfile:
         self.segment_region = np.array([self.regions.index(s.region) for s in self.segments])
         self.junctions_s_mm = np.array([s.s0_mm for s in self.segments])
         self._vertex_normals = self._pseudo_normals()
-        self._table = self._segment_table()
+        #: the segments as the kernels' table (columns named in :mod:`analytics._kernels.layout`)
+        self.segment_table = segment_table(self.segments, self._vertex_normals)
         #: per-profile memo of derived data (rail models, bounds) used by the registration
         self.cache: dict = {}
         self.rails: dict[str, RailGeometry] = {r: self._rail(r) for r in RAIL_REGIONS}
@@ -294,41 +299,21 @@ class BoreProfile:
         j = np.concatenate([self.junctions_s_mm, [self.perimeter_mm]])
         return np.abs(s - j).min(axis=-1)
 
-    def _segment_table(self) -> np.ndarray:
-        """The segments as the compiled kernels' table (layout in :mod:`analytics._kernels`)."""
-        from ._kernels import TABLE_WIDTH
-
-        table = np.zeros((len(self.segments), TABLE_WIDTH))
-        n = len(self.segments)
-        for i, sg in enumerate(self.segments):
-            row = table[i]
-            row[1], row[2] = sg.s0_mm, sg.length_mm
-            if sg.kind == "line":
-                d = (np.asarray(sg.end) - np.asarray(sg.start)) / sg.length_mm
-                row[3:7] = (*sg.start, *d)
-            else:
-                row[0] = 1.0
-                row[3:9] = (*sg.centre, sg.radius_mm, sg.theta0_rad, np.sign(sg.sweep_rad), abs(sg.sweep_rad))
-                mid = sg.theta0_rad + 0.5 * sg.sweep_rad
-                row[17:20] = (np.cos(mid), np.sin(mid), np.cos(0.5 * abs(sg.sweep_rad)))
-            row[9:13] = (*sg.start, *sg.end)
-            row[13:15] = self._vertex_normals[i]
-            row[15:17] = self._vertex_normals[(i + 1) % n]
-        return table
-
-    def closest(self, points: np.ndarray) -> Closest:
-        """Closest contour point for each of N points (shape (N, 2), mm); compiled, parallel.
+    def closest(self, points: np.ndarray, engine: str = "numba") -> Closest:
+        """Closest contour point for each of N points (shape (N, 2), mm).
 
         The signed deviation is ``(p - q) . n`` at a segment interior and ``|p - q|`` signed by the
-        vertex pseudo-normal at a segment end, positive outside the contour. Same result as
-        :meth:`closest_reference`.
+        vertex pseudo-normal at a segment end, positive outside the contour. ``engine`` picks
+        :meth:`closest_compiled` (parallel) or the NumPy reference :meth:`closest_reference`.
         """
-        from ._kernels import closest_points
+        return by_engine(engine, self.closest_compiled, self.closest_reference)(points)
 
+    def closest_compiled(self, points: np.ndarray) -> Closest:
+        """:meth:`closest` by the compiled kernel (:func:`analytics._kernels.contour.closest_points`)."""
         p = np.ascontiguousarray(points, dtype=float)
         if p.ndim != 2 or p.shape[1] != 2:
             raise ValueError(f"points must have shape (N, 2), got {p.shape}")
-        q, s, d, seg, nrm = closest_points(p, self._table, self.perimeter_mm)
+        q, s, d, seg, nrm = load("contour").closest_points(p, self.segment_table, self.perimeter_mm)
         return Closest(q, s, d, seg, nrm)
 
     def closest_reference(self, points: np.ndarray) -> Closest:

@@ -1,0 +1,141 @@
+"""The registration's settings and results (shared by :mod:`analytics.coarse`, :mod:`analytics.fine`
+and :mod:`analytics.registration`, which re-exports them; kept apart so that none of them imports
+another's kernels, and :mod:`analytics.deviation` can name a result without loading any)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ._kernels import ENGINES
+from ._kernels.layout import COARSE_MODES
+from .errors import ConfigError
+
+__all__ = ["METHODS", "COARSE_METHODS", "STATUS_OK", "STATUS_NOT_CONVERGED", "RegistrationConfig", "CoarseResult",
+           "RegistrationResult"]
+
+STATUS_OK = "ok"
+STATUS_NOT_CONVERGED = "not_converged"
+
+METHODS = ("p2l", "tricp", "icp")
+#: coarse method names and the kernels' mode codes (the method's Table 2)
+COARSE_METHODS = COARSE_MODES
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Registration settings; defaults are the method's, except the fine-stage solver.
+
+    ``method`` (fine stage, all trimmed at ``overlap`` except ``icp``):
+
+    * ``"p2l"`` (default): trimmed point-to-line ICP, Gauss-Newton on the residuals along the design
+      normal, ``r_i = (R p_i + t - q_i) . n_i``. Same trimming and stopping rule as TrICP; it converges
+      in 2-4 iterations instead of 20-30, at equal or better accuracy (``bore bench registration``).
+    * ``"tricp"``: the method's trimmed point-to-point ICP (eq. 22-28).
+    * ``"icp"``: plain point-to-point ICP, nothing trimmed (for comparison).
+
+    ``coarse``: ``"ls"`` (LS circle roll + LS parabola offset, the method's choice), ``"none"`` (start
+    from the identity pose), or the other rows of the method's Table 2: ``"ls-circle"`` (roll and
+    offset from LS circles), ``"ransac-circle"``, ``"ransac-circle+ls-parabola"``,
+    ``"ransac-circle+ransac-parabola"`` (compiled engine only; RANSAC draws from the ``rng`` passed to
+    :func:`register_frames`).
+    """
+
+    method: str = "p2l"
+    coarse: str = "ls"
+    arc_window_mm: float = 20.0
+    coarse_band_mm: float = 5.0
+    refine_band_mm: float = 1.0
+    overlap: float = 0.75
+    tol_um: float = 0.1
+    step_rule: str = "auto"
+    step_tol_um: float = 0.1
+    max_iterations: int = 100
+    chunk_frames: int = 1024
+    engine: str = "numba"
+    ransac_iterations: int = 100
+    ransac_threshold_mm: float = 0.05
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ConfigError(f"expected one of {', '.join(METHODS)}, got {self.method!r}", field="registration.method")
+        if self.coarse not in COARSE_METHODS:
+            raise ConfigError(f"expected one of {', '.join(COARSE_METHODS)}, got {self.coarse!r}",
+                              field="registration.coarse")
+        if self.step_rule not in ("auto", "on", "off"):
+            raise ConfigError(f"expected 'auto', 'on' or 'off', got {self.step_rule!r}", field="registration.step_rule")
+        if self.engine == "numpy" and self.coarse not in ("ls", "none"):
+            raise ConfigError("the numpy reference implements coarse 'ls' and 'none' only", field="registration.coarse")
+        if not 0.1 <= self.overlap <= 1.0:
+            raise ConfigError(f"expected 0.1 <= overlap <= 1, got {self.overlap}", field="registration.overlap")
+        for name in ("arc_window_mm", "coarse_band_mm", "refine_band_mm", "tol_um", "step_tol_um",
+                     "ransac_threshold_mm"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"expected a positive value, got {getattr(self, name)}",
+                                  field=f"registration.{name}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"expected 'numba' or 'numpy', got {self.engine!r}", field="registration.engine")
+        if self.max_iterations < 1 or self.chunk_frames < 1:
+            raise ConfigError("expected max_iterations >= 1 and chunk_frames >= 1", field="registration")
+
+    @property
+    def effective_step_tol_um(self) -> float:
+        """The step rule's threshold in force (inf when the rule is off)."""
+        on = self.step_rule == "on" or (self.step_rule == "auto" and self.method != "p2l")
+        return self.step_tol_um if on else float("inf")
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["step_rule_effective"] = "on" if np.isfinite(self.effective_step_tol_um) else "off"
+        return d
+
+
+@dataclass(frozen=True)
+class CoarseResult:
+    """Coarse poses of F frames: ``roll_rad``, ``tx_mm``, ``ty_mm`` (F,), ``ok`` (F,) bool and a
+    ``status`` string per frame (``"ok"`` or why the fit was degenerate)."""
+
+    roll_rad: np.ndarray
+    tx_mm: np.ndarray
+    ty_mm: np.ndarray
+    ok: np.ndarray
+    status: np.ndarray
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """Per-frame registration of F frames (all arrays shape (F,)).
+
+    ``roll_rad``, ``tx_mm``, ``ty_mm``: final pose; ``rms_um``: trimmed RMS residual J at the final
+    pose; ``iterations``: fine iterations applied; ``converged``: J stopped decreasing by ``tol_um``
+    within ``max_iterations``; ``coarse_*``: the coarse pose the fine stage started from;
+    ``coarse_ok``: the coarse fits were well-conditioned (else the fine stage started from the
+    identity pose); ``status``: ``"ok"``, ``"not_converged"`` or the reason the frame could not be registered
+    (its pose is then NaN).
+    """
+
+    roll_rad: np.ndarray
+    tx_mm: np.ndarray
+    ty_mm: np.ndarray
+    rms_um: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    coarse_roll_rad: np.ndarray
+    coarse_tx_mm: np.ndarray
+    coarse_ty_mm: np.ndarray
+    coarse_ok: np.ndarray
+    status: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.roll_rad.size)
+
+    @property
+    def t_mm(self) -> np.ndarray:
+        """Offsets as (F, 2)."""
+        return np.stack([self.tx_mm, self.ty_mm], axis=1)
+
+    @property
+    def registered(self) -> np.ndarray:
+        """Frames with a finite pose (F,) bool."""
+        return np.isfinite(self.roll_rad)
