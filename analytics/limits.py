@@ -18,6 +18,7 @@ inspection, and **clears** at the first later inspection back within all levels 
 """
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,8 +114,6 @@ class Limits:
 
     @classmethod
     def from_toml(cls, text: str, source: str = "") -> "Limits":
-        import tomllib
-
         try:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

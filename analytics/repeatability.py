@@ -9,13 +9,14 @@ interval to two decimals switched off). Targets missing in any repeat are left o
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import DegenerateFitError
+
+__all__ = ["ICCResult", "icc"]
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,7 @@ class ICCResult:
 
 def icc(values) -> ICCResult:
     """ICC(2,1) of ``values`` (T targets, R repeats); rows with a NaN are dropped."""
+    # deferred: pingouin (with pandas, scipy.stats) takes ~3.8 s to import; only `bore repeatability` needs it
     import pandas as pd
     import pingouin as pg
 

@@ -4,11 +4,11 @@ For one launcher, region and metric (``p99_um`` of the upper rail, say) the valu
 ``y_i`` at shot counts ``x_i`` are fitted by a straight line ``y = a + r x``:
 
 - the **rate** ``r`` (um/shot) and its confidence interval are the Theil-Sen estimate
-  (``scipy.stats.theilslopes``: the median of the pairwise slopes, robust to one bad inspection)
-  and its interval at ``confidence`` (default 0.90);
+  (:func:`theil_sen`: the median of the pairwise slopes, robust to one bad inspection) and Sen's
+  interval at ``confidence`` (default 0.90), Sen (1968) eq. 2.6;
 - the fit is **significant** when there are at least ``min_runs`` (3) runs at two or more shot counts
   and the least-squares slope differs from zero by the two-sided t-test at ``alpha`` (0.05)
-  (``scipy.stats.linregress``; its p-value is reported as ``p_value``);
+  (:func:`least_squares_slope`; its p-value is reported as ``p_value``);
 - the **forecast** shot count for a threshold ``L`` is where the line reaches it,
   ``x* = (L - a) / r`` (only when the line moves towards ``L`` and ``x*`` lies beyond the last run),
   and its **prediction interval** is the inverse prediction (calibration) interval: the shot counts
@@ -19,14 +19,116 @@ For one launcher, region and metric (``p99_um`` of the upper rail, say) the valu
 
 Too little data (fewer than ``min_runs`` runs, one shot count only) or a non-significant slope
 gives no forecast, and ``status`` says why.
+
+The statistics are written here in NumPy over ``scipy.special`` (normal quantile ``ndtri``, Student
+t ``stdtr``/``stdtrit``), the same functions ``scipy.stats`` calls, and tested against
+``scipy.stats.theilslopes``, ``linregress`` and ``t.ppf`` to 1e-10 (``scipy.stats`` itself takes
+0.6-1.3 s to import, a third of a whole ``bore ingest``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import ndtri, stdtr, stdtrit
 
 from .errors import ConfigError
+
+__all__ = ["TrendConfig", "Forecast", "Trend", "fit_trend", "TheilSen", "theil_sen", "LeastSquaresSlope",
+           "least_squares_slope", "t_quantile"]
+
+
+@dataclass(frozen=True)
+class TheilSen:
+    """Theil-Sen line ``y = intercept + slope x`` and Sen's interval ``low_slope``..``high_slope``."""
+
+    slope: float
+    intercept: float
+    low_slope: float
+    high_slope: float
+
+
+def _tie_term(v: np.ndarray) -> float:
+    """sum over groups of t tied values of t (t - 1) (2 t + 5) (Sen 1968, eq. 2.6)."""
+    _, t = np.unique(v, return_counts=True)
+    t = t[t > 1].astype(float)
+    return float((t * (t - 1) * (2 * t + 5)).sum())
+
+
+def theil_sen(x, y, confidence: float = 0.95) -> TheilSen:
+    """Theil-Sen slope (median of the slopes of all pairs with distinct x), intercept
+    ``median(y) - slope median(x)``, and the slope's interval at ``confidence`` by Sen (1968)
+    eq. 2.6: with N pairwise slopes sorted, z the normal quantile of (1 - confidence)/2 and
+    ``sigma^2 = (n (n-1) (2n+5) - ties_x - ties_y) / 18``, the interval is the slopes of ranks
+    ``round((N + z sigma)/2)`` and ``round((N - z sigma)/2) + 1``. Same as
+    ``scipy.stats.theilslopes(y, x, confidence)``. x, y (n,), n >= 2."""
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    if x.shape != y.shape or x.size < 2:
+        raise ValueError(f"x and y must both have shape (n,) with n >= 2, got {x.shape} and {y.shape}")
+    dx = x[:, None] - x
+    pos = dx > 0
+    slopes = np.sort((y[:, None] - y)[pos] / dx[pos])
+    nan = float("nan")
+    if slopes.size == 0:
+        return TheilSen(nan, nan, nan, nan)
+    slope = float(np.median(slopes))
+    intercept = float(np.median(y) - slope * np.median(x))
+    alpha = 1.0 - confidence if confidence > 0.5 else confidence
+    z = ndtri(alpha / 2.0)
+    n, nt = y.size, slopes.size
+    sigma = np.sqrt((n * (n - 1) * (2 * n + 5) - _tie_term(x) - _tie_term(y)) / 18.0)
+    if not np.isfinite(z * sigma):
+        return TheilSen(slope, intercept, nan, nan)
+    hi = min(int(np.round((nt - z * sigma) / 2.0)), nt - 1)
+    lo = max(int(np.round((nt + z * sigma) / 2.0)) - 1, 0)
+    if not (0 <= lo < nt and 0 <= hi < nt):
+        return TheilSen(slope, intercept, nan, nan)
+    return TheilSen(slope, intercept, float(slopes[lo]), float(slopes[hi]))
+
+
+@dataclass(frozen=True)
+class LeastSquaresSlope:
+    """Least-squares line ``y = intercept + slope x``, correlation ``r`` and the two-sided p-value of
+    the t-test of slope = 0 (n - 2 degrees of freedom)."""
+
+    slope: float
+    intercept: float
+    r: float
+    p_value: float
+
+
+def least_squares_slope(x, y) -> LeastSquaresSlope:
+    """Least-squares slope and its t-test: ``t = r sqrt((n - 2) / (1 - r^2))``,
+    ``p = 2 P(T_{n-2} > |t|)``. Same as ``scipy.stats.linregress(x, y)`` (its formulas, including its
+    1e-20 guard at |r| = 1). x, y (n,), n >= 2, x not all equal."""
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    if x.shape != y.shape or x.size < 2:
+        raise ValueError(f"x and y must both have shape (n,) with n >= 2, got {x.shape} and {y.shape}")
+    if x.max() == x.min():
+        raise ValueError("the least-squares slope needs at least two distinct x")
+    n = x.size
+    ssxm, ssxym, _, ssym = np.cov(x, y, bias=True).flat
+    if ssxm == 0.0 or ssym == 0.0:
+        r = float("nan") if ssxym == 0 else 0.0
+    else:
+        r = float(np.clip(ssxym / np.sqrt(ssxm * ssym), -1.0, 1.0))
+    slope = float(ssxym / ssxm)
+    intercept = float(y.mean() - slope * x.mean())
+    if n == 2:
+        p = 1.0 if y[0] == y[1] else 0.0
+    else:
+        df = n - 2
+        tiny = 1.0e-20
+        t = r * np.sqrt(df / ((1.0 - r + tiny) * (1.0 + r + tiny)))
+        p = float(2.0 * stdtr(df, -abs(t)))
+    return LeastSquaresSlope(slope, intercept, r, p)
+
+
+def t_quantile(q: float, df: int) -> float:
+    """Quantile of Student's t with ``df`` degrees of freedom (``scipy.stats.t.ppf(q, df)``)."""
+    return float(stdtrit(df, q))
 
 
 @dataclass(frozen=True)
@@ -88,15 +190,13 @@ class Trend:
 
     def prediction_band_um(self, shots) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper prediction bound (um) of a new inspection at ``shots`` (same confidence)."""
-        from scipy import stats
-
         x = np.asarray(self._x, float)
         n = x.size
         xs = np.asarray(shots, float)
         if n < 3 or not np.isfinite(self.rate_um_per_shot):
             nan = np.full(xs.shape, np.nan)
             return nan, nan
-        t = stats.t.ppf(0.5 * (1 + self.confidence), n - 2)
+        t = t_quantile(0.5 * (1 + self.confidence), n - 2)
         sxx = float(((x - x.mean()) ** 2).sum())
         half = t * self.residual_sd_um * np.sqrt(1 + 1 / n + (xs - x.mean()) ** 2 / sxx)
         y = self.predict_um(xs)
@@ -113,13 +213,11 @@ class Trend:
             if (r > 0 and last >= threshold) or (r < 0 and last <= threshold):
                 return Forecast(threshold, nan, nan, nan, "already reached")
             return Forecast(threshold, nan, nan, nan, "not approaching the threshold")
-        from scipy import stats
-
         x = np.asarray(self._x, float)
         n = x.size
         xbar = x.mean()
         sxx = float(((x - xbar) ** 2).sum())
-        t = stats.t.ppf(0.5 * (1 + self.confidence), n - 2)
+        t = t_quantile(0.5 * (1 + self.confidence), n - 2)
         k = (t * self.residual_sd_um) ** 2
         d = a - threshold
         # (d + r x)^2 = k (1 + 1/n + (x - xbar)^2 / Sxx), a quadratic A x^2 + B x + C = 0
@@ -143,8 +241,6 @@ class Trend:
 def fit_trend(shots, values, config: TrendConfig = TrendConfig()) -> Trend:
     """Trend of ``values`` (N,) um against ``shots`` (N,) (one entry per run; repeats at one shot
     count are separate entries). Non-finite values are ignored."""
-    from scipy import stats
-
     x = np.asarray(shots, dtype=float)
     y = np.asarray(values, dtype=float)
     if x.shape != y.shape or x.ndim != 1:
@@ -159,7 +255,7 @@ def fit_trend(shots, values, config: TrendConfig = TrendConfig()) -> Trend:
         return Trend(nan, nan, nan, nan, nan, nan, n, first, last, config.confidence, False,
                      f"too little data: {n} run(s) at {np.unique(x).size} shot count(s); a rate needs 2 shot counts",
                      tuple(x), tuple(y))
-    ts = stats.theilslopes(y, x, alpha=config.confidence)
+    ts = theil_sen(x, y, config.confidence)
     rate, icpt = float(ts.slope), float(ts.intercept)
     resid = y - (icpt + rate * x)
     sd = float(np.sqrt((resid ** 2).sum() / (n - 2))) if n > 2 else nan
@@ -167,8 +263,7 @@ def fit_trend(shots, values, config: TrendConfig = TrendConfig()) -> Trend:
         return Trend(rate, float(ts.low_slope), float(ts.high_slope), icpt, sd, nan, n, first, last,
                      config.confidence, False,
                      f"too little data: {n} run(s); a forecast needs at least {config.min_runs}", tuple(x), tuple(y))
-    lr = stats.linregress(x, y)
-    p = float(lr.pvalue)
+    p = least_squares_slope(x, y).p_value
     sig = bool(p < config.alpha)
     status = "ok" if sig else f"rate not significant (t-test p = {p:.3g} >= {config.alpha})"
     return Trend(rate, float(ts.low_slope), float(ts.high_slope), icpt, sd, p, n, first, last,

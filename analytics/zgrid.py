@@ -22,11 +22,15 @@ as two findings).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage  # ~35 ms once scipy.special (analytics.wear) is loaded, ~0.17 s alone
 
 from .errors import ConfigError, DegenerateFitError
+
+__all__ = ["ZGrid", "resample_z", "RateMap", "rate_map", "ChangeConfig", "Finding", "detect_changes"]
 
 
 @dataclass(frozen=True)
@@ -175,8 +179,6 @@ def _gauss_peak(vm: float, v0: float, vp: float) -> tuple[float, float]:
 def detect_changes(a: ZGrid, b: ZGrid, bin_region: np.ndarray, config: ChangeConfig = ChangeConfig()) -> list[Finding]:
     """Findings between inspection ``a`` (earlier) and ``b`` (later) on the same grid.
     ``bin_region`` (B,) region index of each contour bin."""
-    from scipy import ndimage
-
     if a.step_mm != b.step_mm or a.deviation_um.shape[1] != b.deviation_um.shape[1]:
         raise ValueError("the two grids must share the z step and the contour bins")
     k0, k1 = max(a.k0, b.k0), min(a.k0 + a.deviation_um.shape[0], b.k0 + b.deviation_um.shape[0])
@@ -185,8 +187,6 @@ def detect_changes(a: ZGrid, b: ZGrid, bin_region: np.ndarray, config: ChangeCon
     diff = b.window(k0, k1) - a.window(k0, k1)
     if config.remove_general:
         with np.errstate(all="ignore"):
-            import warnings
-
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 general = np.nanmedian(diff, axis=0)
