@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from analytics import metrics
 from analytics.profile import BoreProfile
 from sensors.profiles import rail_insulator_profile
 from sensors.runformat import default_profile_path, load_profile
@@ -71,9 +72,7 @@ def padded(sim):
 
 def pose_errors(reg, truth):
     """(offset error um, roll error mrad, pose error um = offset + 40 mm x roll) per frame."""
-    off = 1000 * np.hypot(reg.tx_mm - truth.tx_mm, reg.ty_mm - truth.ty_mm)
-    roll = 1000 * np.abs(reg.roll_rad - truth.roll_rad)
-    return off, roll, off + 40.0 * roll
+    return metrics.pose_errors(reg.roll_rad, reg.tx_mm, reg.ty_mm, truth.roll_rad, truth.tx_mm, truth.ty_mm)
 
 
 @pytest.fixture()
