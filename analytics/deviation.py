@@ -149,7 +149,7 @@ def deviation_grid_compiled(frames: PaddedFrames, registration: RegistrationResu
     """:func:`deviation_grid` by the compiled kernel (:func:`analytics._kernels.grid.grid_batch`)."""
     bins = ContourBins.for_profile(profile, config.bin_mm)
     med, cnt = load("grid").grid_batch(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
-                                       np.asarray(registration.roll_rad, float),
+                                       np.ascontiguousarray(registration.roll_rad, float),
                                        np.ascontiguousarray(registration.t_mm), profile.segment_table,
                                        profile.perimeter_mm, float(config.bin_mm), bins.n_bins)
     fpos, b = np.nonzero(cnt >= config.min_points_per_bin)

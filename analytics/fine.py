@@ -2,8 +2,9 @@
 
 Each iteration pairs every point with its closest design-contour point (analytic, on lines and
 arcs), keeps the ``overlap`` fraction with the smallest distances (default 0.75: pairs beyond the
-third quartile are trimmed, found by selection, not a sort), evaluates the trimmed RMS ``J = sqrt(sum_kept d_i^2 / N_kept)`` (eq. 25), stops when
-``J_prev - J < tol_um`` (default 0.1 um, the method's threshold), and otherwise moves the frame:
+third quartile are trimmed, found by selection, not a sort), evaluates the trimmed RMS
+``J = sqrt(sum_kept d_i^2 / N_kept)`` (eq. 25), stops when ``J_prev - J < tol_um`` (default 0.1 um,
+the method's threshold), and otherwise moves the frame:
 
 - ``method="p2l"`` (the default): one Gauss-Newton step on the point-to-line residuals
   ``r_i = (R p_i + t - q_i) . n_i`` of the kept pairs (n_i the design normal);
@@ -96,10 +97,11 @@ def fine_register_compiled(frames: PaddedFrames, profile: BoreProfile, roll0: np
     overlap = 1.0 if config.method == "icp" else config.overlap
     mode = FINE_P2L if config.method == "p2l" else FINE_P2P
     kernel = batch_kernel("fine", "fine_batch", frames.n_frames)
-    return kernel(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64), np.asarray(roll0, float),
-                  np.ascontiguousarray(t0, dtype=float).reshape(-1, 2), profile.segment_table, mode, float(overlap),
-                  float(config.tol_um), float(config.effective_step_tol_um), int(config.max_iterations),
-                  r_max_mm(profile))
+    # contiguous float64 inputs, so that every call matches the one cached signature
+    return kernel(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
+                  np.ascontiguousarray(roll0, dtype=float), np.ascontiguousarray(t0, dtype=float).reshape(-1, 2),
+                  profile.segment_table, mode, float(overlap), float(config.tol_um),
+                  float(config.effective_step_tol_um), int(config.max_iterations), r_max_mm(profile))
 
 
 def fine_register_reference(frames: PaddedFrames, profile: BoreProfile, roll0: np.ndarray,
