@@ -27,6 +27,13 @@ class PaddedFrames:
         m = int(counts.max()) if counts.size else 0
         return PaddedFrames(self.xy[rows, :m], self.mask[rows, :m], counts)
 
+    def chunk(self, start: int, stop: int) -> "PaddedFrames":
+        """The frames at positions ``start`` to ``stop - 1`` as views, not copies (trimmed to their own
+        longest frame): a run registered in one chunk is handed to the kernels without a copy."""
+        counts = self.counts[start:stop]
+        m = int(counts.max()) if counts.size else 0
+        return PaddedFrames(self.xy[start:stop, :m], self.mask[start:stop, :m], counts)
+
 
 def pad_frames(frame_index: np.ndarray, xy: np.ndarray, n_frames: int) -> PaddedFrames:
     """Scatter long-format points into padded per-frame arrays.

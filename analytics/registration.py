@@ -49,8 +49,9 @@ def register_frames(frames: PaddedFrames, profile: BoreProfile,
     status = np.full(f, STATUS_OK, dtype=object)
     coarse_ok = np.zeros(f, dtype=bool)
     for start in range(0, f, config.chunk_frames):
-        rows = np.arange(start, min(f, start + config.chunk_frames))
-        sub = frames.subset(rows)
+        stop = min(f, start + config.chunk_frames)
+        rows = np.arange(start, stop)
+        sub = frames.chunk(start, stop)
         if config.coarse != "none":
             co = coarse_register(sub, profile, config, rng)
             roll0, t0 = co.roll_rad, np.stack([co.tx_mm, co.ty_mm], axis=1)
