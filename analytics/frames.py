@@ -5,6 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["PaddedFrames", "pad_frames", "pad_frames_xy", "rotate", "apply_pose"]
+
 
 @dataclass(frozen=True)
 class PaddedFrames:

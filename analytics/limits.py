@@ -25,6 +25,9 @@ import numpy as np
 
 from .errors import ConfigError
 
+__all__ = ["LEVELS", "STRAIGHTNESS_METRICS", "Levels", "RateLimits", "Limits", "Alert", "alert_episodes",
+           "inter_inspection_rates", "message"]
+
 LEVELS = ("watch", "warning", "limit")
 STRAIGHTNESS_METRICS = ("max_abs_side_um", "max_abs_arch_um")
 

@@ -13,9 +13,9 @@
 same signature and the same result type: ``f_compiled`` (calls a kernel of this package) and
 ``f_reference`` (NumPy, the one the tests compare the kernel with, to 0.1 um). ``f`` picks one with
 :func:`by_engine` from its config's ``engine`` (``"numba"`` or ``"numpy"``). ``f_compiled`` gets its
-kernels through :func:`load`, so a process that never registers never imports numba (~0.15 s) nor
-loads a cached kernel (the first load in a process costs ~0.3 s: numba's registries and its BLAS
-check, which imports ``scipy.linalg``; each further kernel ~10 ms).
+kernels through :func:`load`, so a process that never registers never imports numba (0.15 s) nor
+loads a cached kernel (measured: the first load in a process costs 0.2-0.4 s, numba's registries
+and its BLAS check, which imports ``scipy.linalg``; each further kernel 10-70 ms).
 
 Caching: kernels are compiled on first call and cached beside these sources (``cache=True``).
 Numba invalidates a cached kernel when *its own* file changes, not when a module it calls into
