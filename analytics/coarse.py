@@ -30,8 +30,8 @@ from .profile import RAIL_REGIONS, BoreProfile, RailGeometry
 from .registration_types import COARSE_METHODS, CoarseResult, RegistrationConfig
 from .tolerances import MAX_CONDITION, MIN_CENTRE_SEPARATION_MM, MIN_FIT_POINTS, MIN_PARABOLA_CURVATURE_PER_MM
 
-__all__ = ["fit_circles", "fit_parabolas", "rail_models", "rail_table", "coarse_register", "coarse_register_compiled",
-           "coarse_register_reference", "CoarseResult"]
+__all__ = ["fit_circles", "fit_parabolas", "RailModel", "rail_models", "rail_table", "coarse_register",
+           "coarse_register_compiled", "coarse_register_reference", "CoarseResult"]
 
 
 def _solve_batched(m: np.ndarray, rhs: np.ndarray, n: np.ndarray):
@@ -98,13 +98,16 @@ def fit_parabolas(xi: np.ndarray, eta: np.ndarray, w: np.ndarray):
 
 
 @dataclass(frozen=True)
-class _RailModel:
+class RailModel:
+    """A rail as the coarse fits see it: its geometry, the window half-width along the apex tangent
+    and the vertex (xi, eta) of the LS parabola fitted to the design arc in that window (eq. 19-21)."""
+
     rail: RailGeometry
     window_mm: float
     design_vertex: tuple[float, float]  # (xi, eta) of the LS parabola fitted to the design arc
 
 
-def rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[_RailModel, ...]:
+def rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[RailModel, ...]:
     """The rails' windows and design vertices (cached on the profile per window setting)."""
     key = ("rail_models", cfg.arc_window_mm)
     if key not in profile.cache:
@@ -112,7 +115,7 @@ def rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[_RailMod
     return profile.cache[key]
 
 
-def _build_rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[_RailModel, ...]:
+def _build_rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[RailModel, ...]:
     models = []
     for name in RAIL_REGIONS:
         rail = profile.rails[name]
@@ -128,7 +131,7 @@ def _build_rail_models(profile: BoreProfile, cfg: RegistrationConfig) -> tuple[_
         if not ok[0]:
             raise DegenerateFitError(f"cannot fit a parabola to the design arc of '{name}' within "
                                      f"|xi| <= {window:.3g} mm", field="registration.arc_window_mm")
-        models.append(_RailModel(rail, float(window), (float(vxi[0]), float(veta[0]))))
+        models.append(RailModel(rail, float(window), (float(vxi[0]), float(veta[0]))))
     return tuple(models)
 
 
@@ -138,7 +141,7 @@ def _local(xy: np.ndarray, rail: RailGeometry):
     return d @ np.asarray(rail.tangent), d @ np.asarray(rail.normal)
 
 
-def _window(xy_bore: np.ndarray, mask: np.ndarray, model: _RailModel, band_mm: float) -> np.ndarray:
+def _window(xy_bore: np.ndarray, mask: np.ndarray, model: RailModel, band_mm: float) -> np.ndarray:
     rail = model.rail
     xi, _ = _local(xy_bore, rail)
     rho = np.linalg.norm(xy_bore - np.asarray(rail.centre), axis=-1) - rail.radius_mm

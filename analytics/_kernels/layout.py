@@ -39,11 +39,12 @@ WINDOW, VERTEX_XI, VERTEX_ETA = 9, 10, 11
 RAIL_WIDTH = 12
 
 # ---------------------------------------------------------------- mode codes
-#: coarse modes (the method's Table 2); the names are ``RegistrationConfig.coarse``'s values
-COARSE_MODES = {"none": 0, "ls-circle": 1, "ransac-circle": 2, "ransac-circle+ls-parabola": 3,
-                "ransac-circle+ransac-parabola": 4, "ls": 5}
 COARSE_NONE, LS_CIRCLE, RANSAC_CIRCLE = 0, 1, 2
 RANSAC_CIRCLE_LS_PARABOLA, RANSAC_CIRCLE_RANSAC_PARABOLA, LS_CIRCLE_LS_PARABOLA = 3, 4, 5
+#: coarse modes (the method's Table 2) by ``RegistrationConfig.coarse`` name
+COARSE_MODES = {"none": COARSE_NONE, "ls-circle": LS_CIRCLE, "ransac-circle": RANSAC_CIRCLE,
+                "ransac-circle+ls-parabola": RANSAC_CIRCLE_LS_PARABOLA,
+                "ransac-circle+ransac-parabola": RANSAC_CIRCLE_RANSAC_PARABOLA, "ls": LS_CIRCLE_LS_PARABOLA}
 #: fine modes
 FINE_P2P, FINE_P2L = 0, 1
 
