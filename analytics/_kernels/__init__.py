@@ -28,6 +28,8 @@ from types import ModuleType
 
 from ..errors import ConfigError
 
+__all__ = ["ENGINES", "PARALLEL_MIN_FRAMES", "load", "batch_kernel", "by_engine"]
+
 ENGINES = ("numba", "numpy")
 #: Below this many frames the batch kernels run on the calling thread (waking the pool costs more).
 PARALLEL_MIN_FRAMES = 64

@@ -5,6 +5,8 @@ import types
 
 import numba as nb
 
+__all__ = ["FASTMATH", "parallel_and_serial"]
+
 #: fast-math flags that keep inf/NaN semantics (the ICP stopping rule compares with inf)
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 

@@ -22,6 +22,13 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["KIND", "S0", "LENGTH", "AX", "AY", "DX", "DY", "CX", "CY", "RADIUS", "THETA0", "SIGN", "SPAN", "START_X",
+           "START_Y", "END_X", "END_Y", "START_NX", "START_NY", "END_NX", "END_NY", "MID_X", "MID_Y", "COS_HALF_SPAN",
+           "TABLE_WIDTH", "KIND_LINE", "KIND_ARC", "RAIL_CX", "RAIL_CY", "RAIL_R", "APEX_X", "APEX_Y", "TANGENT_X",
+           "TANGENT_Y", "NORMAL_X", "NORMAL_Y", "WINDOW", "VERTEX_XI", "VERTEX_ETA", "RAIL_WIDTH", "COARSE_NONE",
+           "LS_CIRCLE", "RANSAC_CIRCLE", "RANSAC_CIRCLE_LS_PARABOLA", "RANSAC_CIRCLE_RANSAC_PARABOLA",
+           "LS_CIRCLE_LS_PARABOLA", "COARSE_MODES", "FINE_P2P", "FINE_P2L", "segment_table", "rail_row"]
+
 # ---------------------------------------------------------------- segment table columns
 KIND, S0, LENGTH = 0, 1, 2
 AX, AY, DX, DY = 3, 4, 5, 6

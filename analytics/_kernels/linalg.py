@@ -4,6 +4,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+__all__ = ["solve3"]
+
 
 @nb.njit(cache=True, nogil=True)
 def solve3(m, b):
