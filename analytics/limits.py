@@ -18,11 +18,15 @@ inspection, and **clears** at the first later inspection back within all levels 
 """
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import ConfigError
+
+__all__ = ["LEVELS", "STRAIGHTNESS_METRICS", "Levels", "RateLimits", "MaintenanceLimits", "Alert", "alert_episodes",
+           "inter_inspection_rates", "message"]
 
 LEVELS = ("watch", "warning", "limit")
 STRAIGHTNESS_METRICS = ("max_abs_side_um", "max_abs_arch_um")
@@ -113,8 +117,6 @@ class MaintenanceLimits:
 
     @classmethod
     def from_toml(cls, text: str, source: str = "") -> "MaintenanceLimits":
-        import tomllib
-
         try:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
