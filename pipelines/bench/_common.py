@@ -1,4 +1,4 @@
-"""Helpers shared by the benchmarks: pose errors against the truth, best-of-N timing, simulated runs."""
+"""Helpers shared by the benchmarks: best-of-N timing, simulated runs (pose errors: ``analytics.metrics``)."""
 from __future__ import annotations
 
 import time
@@ -7,14 +7,6 @@ import numpy as np
 
 from sensors.runformat import default_profile_path, load_profile
 from sensors.simulator import LauncherModel, ScanConfig, SimulatedRun, simulate_run
-
-
-# TODO use analytics.metrics.pose_errors (being added on branch i10-analytics); same signature and formula
-def pose_errors(roll_rad, tx_mm, ty_mm, true_roll_rad, true_tx_mm, true_ty_mm, lever_mm: float = 40.0):
-    """Per frame: (offset error um, roll error mrad, pose error um = offset + lever_mm x roll)."""
-    offset_um = 1000 * np.hypot(np.asarray(tx_mm) - true_tx_mm, np.asarray(ty_mm) - true_ty_mm)
-    roll_mrad = 1000 * np.abs(np.asarray(roll_rad) - true_roll_rad)
-    return offset_um, roll_mrad, offset_um + lever_mm * roll_mrad
 
 
 def timed(fn, repeats: int):

@@ -9,12 +9,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from analytics.deviation import deviation_grid
+from analytics.metrics import pose_errors
 from analytics.registration import RegistrationConfig, register_frames
 from analytics.straightness import axial_z_mm, straightness
 from sensors.runformat import default_profile_path, load_profile
 from sensors.simulator import LauncherModel, ScanConfig, default_foreign_body, simulate_run
 
-from ._common import pose_errors
 from .targets import ACCEPTANCE
 
 

@@ -12,10 +12,11 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from analytics.frames import PaddedFrames
+from analytics.metrics import pose_errors
 from analytics.registration import RegistrationConfig, coarse_register, fine_register, register_stream
 from sensors.runformat import read_run
 
-from ._common import pose_errors, simulated, timed
+from ._common import simulated, timed
 from .targets import ACCEPTANCE, BENCH_TARGETS
 
 TABLE2_COARSE = [("none", "none"), ("LS-circle (roll and offset)", "ls-circle"),

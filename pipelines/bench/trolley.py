@@ -13,6 +13,7 @@ import numpy as np
 
 from analytics.deviation import deviation_grid
 from analytics.frames import pad_frames
+from analytics.metrics import pose_errors
 from analytics.registration import register_frames
 from sensors.camera import Board, calibrate
 from sensors.extraction import ExtractionConfig, extract_frame
@@ -21,7 +22,6 @@ from sensors.render import (RenderConfig, calibration_views, default_camera, pla
 from sensors.runformat import default_profile_path, load_profile
 from sensors.simulator import LauncherModel, ScanConfig, simulate_run
 
-from ._common import pose_errors
 from .targets import ACCEPTANCE, BENCH_TARGETS
 
 def bench_extraction(frames: int = 120, distinct: int = 12, seed: int = 0) -> list[dict]:
