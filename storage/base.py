@@ -179,13 +179,19 @@ class BoreStore(abc.ABC):
                           parquet_bytes(merge_launcher_rows(name, old, launcher_id, table)))
 
     # ------------------------------------------------------------------ views and queries
-    def _create_views(self, con) -> None:
+    def _view_statements(self, con) -> list[str]:
+        """The CREATE VIEW statements of every view (``con`` is where sources get registered, if any)."""
         sources = self._view_sources(con)
+        out = []
         for name, schema in VIEW_SCHEMAS.items():
             cols = ", ".join(f'"{f.name}"' for f in schema)
-            con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM {sources[name]}")
-        for name, sql in VIEW_SQL.items():
-            con.execute(f"CREATE OR REPLACE VIEW {name} AS {sql}")
+            out.append(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM {sources[name]}")
+        out.extend(f"CREATE OR REPLACE VIEW {name} AS {sql}" for name, sql in VIEW_SQL.items())
+        return out
+
+    def _create_views(self, con) -> None:
+        for stmt in self._view_statements(con):
+            con.execute(stmt)
 
     def connect(self):
         """An in-memory DuckDB connection with the store's views."""

@@ -20,6 +20,7 @@ Every write holds the lock and ends by rewriting ``bore.duckdb``.
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import shutil
@@ -186,18 +187,27 @@ class Store(BoreStore):
         return out
 
     def _write_database(self) -> None:
-        """(Re)write ``bore.duckdb`` with the views, atomically."""
+        """(Re)write ``bore.duckdb`` with the views, atomically. The views read globs, so their text
+        changes only when a dataset gets its first file: when it is unchanged (``bore.duckdb.views``
+        holds its hash, written after the database) the file is left as it is (saves ~0.1 s a write)."""
         import duckdb
 
         target = self.root / "bore.duckdb"
+        stmts = self._view_statements(None)
+        digest = hashlib.sha256("\n".join(stmts).encode()).hexdigest()
+        stamp = self.root / "bore.duckdb.views"
+        if target.exists() and stamp.exists() and stamp.read_text().strip() == digest:
+            return
         fd, tmp = tempfile.mkstemp(dir=self.root / ".staging", suffix=".duckdb")
         os.close(fd)
         os.unlink(tmp)
         try:
             con = duckdb.connect(tmp)
-            self._create_views(con)
+            for stmt in stmts:
+                con.execute(stmt)
             con.close()
             os.replace(tmp, target)
+            atomic_write_bytes(stamp, (digest + "\n").encode())
         finally:
             for p in (tmp, tmp + ".wal"):
                 if os.path.exists(p):

@@ -197,8 +197,9 @@ def time_queries(store, launcher: str, run: str, repeat: int = 3) -> list[dict]:
     return rows
 
 
-def run_fleet_bench(store_dir, scale: float, repeat: int, echo=print, print_table=None) -> dict:
-    """What ``bore bench fleet`` does; returns the figures (also printed)."""
+def run_fleet_bench(store_dir, scale: float, repeat: int, echo, print_table) -> dict:
+    """What ``bore bench fleet`` does; returns the figures (also printed: ``echo`` lines, ``print_table``
+    Arrow tables)."""
     spec = FleetSpec().scaled(scale)
     tmp = None
     if store_dir is None:
@@ -229,7 +230,7 @@ def run_fleet_bench(store_dir, scale: float, repeat: int, echo=print, print_tabl
                                ).column("run_id")[0].as_py()
         rows = time_queries(store, "L01", last_run, repeat)
         per_run = storage_per_run(store)
-        out = print_table or (lambda t: echo(t.to_pandas().to_string()))
+        out = print_table
         echo(f"fleet: {spec.launchers} launchers, {spec.launchers * spec.inspections} inspections, "
              f"{cells:,} deviation cells")
         out(pa.table({"query": [r["query"] for r in rows], "rows": [r["rows"] for r in rows],

@@ -71,7 +71,7 @@ def repeatability(
         fail(f"launcher {launcher}: no shot count has two or more inspections to compare", code=1)
     cols = ["shot_count", "quantity", "n_runs", "n_targets", "icc", "ci_low", "ci_high"]
     print_table(rows_table([{c: round(r[c], 4) if isinstance(r[c], float) else r[c] for c in cols} for r in rows]))
-    typer.echo(f"ICC: {rows[0]['icc_type']}, 95 % interval (pingouin.intraclass_corr)")
+    typer.echo(f"ICC: {rows[0]['icc_type']}, 95 % interval (F test, McGraw & Wong 1996)")
 
 
 def attitude(
