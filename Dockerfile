@@ -14,4 +14,4 @@ COPY deploy/workspace.yaml /opt/dagster/app/workspace.yaml
 COPY deploy/dagster.yaml /opt/dagster/home/dagster.yaml
 ENV DAGSTER_HOME=/opt/dagster/home
 EXPOSE 3000 4000
-CMD ["dagster", "code-server", "start", "-h", "0.0.0.0", "-p", "4000", "-m", "pipelines.definitions"]
+CMD ["dagster", "code-server", "start", "-h", "0.0.0.0", "-p", "4000", "-m", "pipelines.dagster.definitions"]

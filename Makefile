@@ -18,7 +18,7 @@ test: install
 dagster: install
 	mkdir -p dagster-local/inbox dagster-local/home
 	DAGSTER_HOME=$(CURDIR)/dagster-local/home BORE_STORE=$(CURDIR)/dagster-local/store \
-	BORE_INBOX=$(CURDIR)/dagster-local/inbox $(BIN)/dagster dev -m pipelines.definitions -h 127.0.0.1 -p 3000
+	BORE_INBOX=$(CURDIR)/dagster-local/inbox $(BIN)/dagster dev -m pipelines.dagster.definitions -h 127.0.0.1 -p 3000
 
 install: $(STAMP)
 

@@ -58,7 +58,7 @@ services:
   code:
     build: .
     image: bore-health:latest
-    command: ["dagster", "code-server", "start", "-h", "0.0.0.0", "-p", "4000", "-m", "pipelines.definitions"]
+    command: ["dagster", "code-server", "start", "-h", "0.0.0.0", "-p", "4000", "-m", "pipelines.dagster.definitions"]
     environment: *bore-env
     volumes:
       - ./inbox:/inbox

@@ -1,10 +1,14 @@
-"""The Dagster front-end: definitions load, every per-run asset materialised in-process on a temporary
-instance for a simulated run (and equal to what ``bore ingest`` stores), blocking checks, retries,
-re-materialisation, the inbox sensor by its cursor, the sweep and the config-change sensor."""
+"""The Dagster front end (``pipelines/dagster/``): definitions load with the checks of
+``pipelines.checks``; every per-run asset materialised in-process on a temporary instance for a
+simulated run, with the verdicts, reasons, catalog row and stored tables of ``service.ingest_run``;
+blocking and warning checks; retries; re-materialisation; the fleet asset sensor and the inbox sensor
+by their cursors; the sweep; the config-change sensor; the in-process run of ``bore demo``."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import time
 from collections import Counter
 from datetime import datetime, timezone
 
@@ -13,13 +17,21 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines import definitions as d
-from pipelines.ingest import ingest_run
-from sensors.simulator import ScanConfig, run_id_for, save_run, simulate_run
-from storage.catalog import Catalog
+from pipelines import checks, service
+from pipelines.config import load_pipeline_config
+from pipelines.dagster import definitions as dd
+from pipelines.dagster import run_assets as ra
+from pipelines.dagster import sensors as ds
+from pipelines.dagster.fleet_assets import FLEET
+from pipelines.dagster.resources import BoreResource
+from pipelines.settings import Settings, open_catalog
+from sensors.runformat import run_id_for
+from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.store import Store
 
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
+CHECK_NAMES = {"z_strictly_increasing", "frames_skipped", "registration_rms", "registration_converged",
+               "contour_coverage", "spot_visibility"}
 
 
 def write_run(launcher, inbox, shots, repeat=0, done=True):
@@ -35,15 +47,23 @@ def env(tmp_path, monkeypatch):
     monkeypatch.delenv("BORE_CATALOG_URL", raising=False)
     inbox = tmp_path / "inbox"
     inbox.mkdir()
-    bore = d.BoreResource(store_dir=str(tmp_path / "store"), inbox_dir=str(inbox))
+    bore = BoreResource(store_dir=str(tmp_path / "store"), inbox_dir=str(inbox))
     with dg.instance_for_test() as instance:  # a temporary on-disk instance
         yield bore, inbox, instance
 
 
 def materialize_run(bore, instance, run_id, **kw):
-    instance.add_dynamic_partitions(d.RUNS.name, [run_id])
-    return dg.materialize(d.PER_RUN, partition_key=run_id, instance=instance, resources={"bore": bore},
+    instance.add_dynamic_partitions(ra.RUNS.name, [run_id])
+    return dg.materialize(ra.PER_RUN, partition_key=run_id, instance=instance, resources={"bore": bore},
                           raise_on_error=False, **kw)
+
+
+def cli_ingest(path, store_dir, thresholds=checks.CheckThresholds()):
+    """The CLI's path over the same run: ``service.ingest_run`` into its own store and catalog."""
+    store = Store(store_dir)
+    catalog = open_catalog(store, Settings(store=str(store_dir)))
+    return service.ingest_run(path, store, catalog, load_pipeline_config(None), front_end="cli",
+                              thresholds=thresholds), store, catalog
 
 
 def meta(result, key):
@@ -55,63 +75,114 @@ def steps(result, kind):
     return Counter(e.step_key for e in result.all_events if e.event_type_value == kind)
 
 
+def materialised(result):
+    return {e.asset_key.to_user_string() for e in result.get_asset_materialization_events()}
+
+
+def verdicts(result):
+    """check name -> pass / warn / fail, as Dagster recorded them."""
+    out = {}
+    for c in result.get_asset_check_evaluations():
+        out[c.check_name] = "pass" if c.passed else ("fail" if c.severity == dg.AssetCheckSeverity.ERROR else "warn")
+    return out
+
+
+SAME_ROW = ("status", "reason", "launcher_id", "shot_count", "n_frames", "n_frames_skipped", "rms_median_um",
+            "config_hash")
+
+
+def assert_same_row(a: dict, b: dict):
+    assert {k: a[k] for k in SAME_ROW} == {k: b[k] for k in SAME_ROW}
+    if "checks" in a:  # the verdicts the catalog keeps (Catalog.record_checks)
+        assert sorted(json.dumps(c, sort_keys=True) for c in a["checks"] or []) == \
+            sorted(json.dumps(c, sort_keys=True) for c in b["checks"] or [])
+
+
 def test_definitions_load():
-    dg.Definitions.validate_loadable(d.defs)
-    repo = d.defs.get_repository_def()
+    dg.Definitions.validate_loadable(dd.defs)
+    repo = dd.defs.get_repository_def()
     keys = {k.to_user_string() for k in repo.asset_graph.get_all_asset_keys()}
     assert keys == {"validated_run", "registered_poses", "deviation_grid", "straightness", "region_summary",
                     "stored_run", "wear_trends", "maintenance_alerts"}
-    for job in ("ingest_run_job", "reprocess_launcher_job", "fleet_job"):
-        assert d.defs.resolve_job_def(job) is not None
+    for job in ("ingest_run_job", "reprocess_launcher_job", "fleet_job", "ingest_run_multiprocess_job"):
+        assert dd.defs.resolve_job_def(job) is not None
     assert {s.name for s in repo.sensor_defs} == {"inbox_sensor", "fleet_sensor", "config_change_sensor"}
+    assert isinstance(repo.get_sensor_def("fleet_sensor"), dg.MultiAssetSensorDefinition)
     assert [s.name for s in repo.schedule_defs] == ["after_campaign_sweep"]
-    checks = {k.name for k in repo.asset_graph.asset_check_keys}
-    assert checks == {"z_strictly_increasing", "frames_skipped", "registration_rms", "registration_converged",
-                      "contour_coverage", "spot_visibility"}
+    # the checks are pipelines.checks.CHECKS, with their stages, descriptions and blocking flags
+    specs = {(s.name, s.asset_key.to_user_string(), s.description, s.blocking)
+             for a in ra.PER_RUN for s in a.check_specs}
+    assert specs == {(c.name, c.stage, c.description, c.blocking) for c in checks.CHECKS}
+    assert {s[0] for s in specs} == CHECK_NAMES
+    assert not next(c for c in checks.CHECKS if c.name == "registration_rms").blocking  # a warning (issue 12)
 
 
-def test_every_asset_materialises_and_equals_bore_ingest(env, launcher, tmp_path):
+def test_every_asset_materialises_and_equals_service_ingest(env, launcher, tmp_path):
     bore, inbox, instance = env
     path = write_run(launcher, inbox, 300)
     res = materialize_run(bore, instance, path.name)
     assert res.success
-    assert {e.asset_key.to_user_string() for e in res.get_asset_materialization_events()} == {
-        "validated_run", "registered_poses", "deviation_grid", "straightness", "region_summary", "stored_run"}
-    checks = {c.check_name: c.passed for c in res.get_asset_check_evaluations()}
-    assert len(checks) == 6 and all(checks.values()), checks
+    assert materialised(res) == {"validated_run", "registered_poses", "deviation_grid", "straightness",
+                                 "region_summary", "stored_run"}
+    got = verdicts(res)
+    assert set(got) == CHECK_NAMES and set(got.values()) == {"pass"}, got
     v = meta(res, "validated_run")
     assert v["frames"] == 60 and v["frames_skipped"] == 0 and v["points"] > 30000
     r = meta(res, "registered_poses")
     assert 5.0 < r["rms_median_um"] < 15.0 and r["converged_fraction"] == 1.0  # 10 um noise
     s = meta(res, "stored_run")
-    assert s["frames"] == 60 and s["frames_skipped"] == 0
+    assert s["frames"] == 60 and s["frames_skipped"] == 0 and s["launcher_id"] == "L01"
     assert s["worst_deviation_um"] == pytest.approx(meta(res, "deviation_grid")["worst_deviation_um"])
     row = bore.catalog().run(path.name)
     assert row["status"] == "ingested" and row["front_end"] == "dagster" and row["n_frames"] == 60
-    # one code path, two front-ends: `bore ingest` of the same run stores the same numbers
-    other = Store(tmp_path / "cli-store")
-    ingest_run(path, other)
+    # one service, two front ends: the CLI's path gives the same verdicts, catalog row and tables
+    rep, other, other_cat = cli_ingest(path, tmp_path / "cli-store")
+    assert rep.ok and {c.name: c.verdict for c in rep.checks} == got
+    assert_same_row(row, other_cat.run(path.name))
     for table in ("poses", "deviation", "straightness", "region_summary"):
         a = pq.read_table(Store(bore.store_dir).run_paths(path.name)[0] / f"{table}.parquet")
         b = pq.read_table(other.run_paths(path.name)[0] / f"{table}.parquet")
         assert a.equals(b), table
-    # the fleet sensor, by its cursor: one refresh per new stored run
-    with dg.build_sensor_context(instance=instance) as ctx:
-        f1 = d.fleet_sensor(ctx)
-    assert [r.run_key for r in f1.run_requests] == [f"fleet:{f1.cursor}"]
-    with dg.build_sensor_context(instance=instance, cursor=f1.cursor) as ctx:
-        assert not d.fleet_sensor(ctx).run_requests
-    # the fleet assets over the stored run; a threshold raises a maintenance alert
-    bore.catalog().set_threshold("max_um", 1.0, level="warning")
-    fleet = dg.materialize(d.PER_RUN + d.FLEET, selection=d.FLEET, instance=instance, resources={"bore": bore})
+    # the fleet assets over the stored run: the store's alerts (limits file) mirrored into the catalog
+    fleet = dg.materialize(ra.PER_RUN + FLEET, selection=FLEET, instance=instance, resources={"bore": bore})
     assert fleet.success
-    assert meta(fleet, "wear_trends")["runs_in_store"] == 1
-    assert meta(fleet, "maintenance_alerts")["thresholds_raised"] == 4  # every region's max is above 1 um
+    assert meta(fleet, "wear_trends")["runs_in_store"] == 1 and meta(fleet, "wear_trends")["launcher_ids"] == "L01"
     active = bore.catalog().alerts(active_only=True)
-    assert sum(a["source"] == "thresholds" for a in active) == 4
-    # the store's alerts (limits file) are mirrored into the catalog, one per open episode
     open_in_store = Store(bore.store_dir).query("SELECT count(*) AS n FROM alerts WHERE status = 'open'").column(0)[0].as_py()
-    assert sum(a["source"] == "limits" for a in active) == open_in_store == meta(fleet, "maintenance_alerts")["limits_active"]
+    assert len(active) == open_in_store == meta(fleet, "maintenance_alerts")["limits_active"]
+    assert all(a["source"] == "limits" for a in active)  # the one alert engine
+
+
+def test_fleet_sensor_by_cursor(env, launcher):
+    bore, inbox, instance = env
+    defs = dd.build_definitions(bore)
+    for shots in (0, 300):
+        assert materialize_run(bore, instance, write_run(launcher, inbox, shots).name).success
+
+    def tick(cursor=None):
+        ctx = dg.build_multi_asset_sensor_context(monitored_assets=[ds.STORED_RUN], instance=instance,
+                                                  definitions=defs, cursor=cursor)
+        return ds.fleet_sensor(ctx), ctx.cursor
+
+    # an ingest run still running: wait, consuming nothing
+    busy = instance.add_run(dg.DagsterRun(job_name="ingest_run_job", run_id="busy-ingest",
+                                          status=dg.DagsterRunStatus.STARTED))
+    waiting, cursor = tick()
+    assert isinstance(waiting, dg.SkipReason) and "waiting for 1 ingest run" in waiting.skip_message
+    instance.delete_run(busy.run_id)
+    # the two stored runs give ONE request, naming their launcher
+    req, cursor = tick(cursor)
+    assert isinstance(req, dg.RunRequest), req
+    assert req.run_config["ops"]["wear_trends"]["config"]["launchers"] == ["L01"]
+    assert req.run_config["ops"]["maintenance_alerts"]["config"]["launchers"] == ["L01"]
+    assert req.run_key.startswith("fleet:")
+    # evaluated again from its cursor: nothing new, no request
+    again, cursor2 = tick(cursor)
+    assert isinstance(again, dg.SkipReason) and cursor2 == cursor
+    # the request runs: the fleet assets of L01
+    res = defs.resolve_job_def("fleet_job").execute_in_process(instance=instance, run_config=req.run_config)
+    assert res.success and meta(res, "wear_trends")["launcher_ids"] == "L01"
+    assert meta(res, "wear_trends")["runs_in_store"] == 2
 
 
 def test_rematerialising_replaces_never_duplicates(env, launcher):
@@ -128,7 +199,7 @@ def test_rematerialising_replaces_never_duplicates(env, launcher):
     assert len(bore.catalog().runs()) == 1
 
 
-def test_broken_run_fails_in_catalog_and_store_untouched(env, launcher):
+def test_broken_run_fails_in_catalog_and_store_untouched(env, launcher, tmp_path):
     bore, inbox, instance = env
     path = write_run(launcher, inbox, 300)
     data = (path / "points.parquet").read_bytes()
@@ -140,54 +211,77 @@ def test_broken_run_fails_in_catalog_and_store_untouched(env, launcher):
     row = bore.catalog().run(path.name)
     assert row["status"] == "failed" and "points.parquet" in row["reason"]
     assert Store(bore.store_dir).query("SELECT count(*) AS n FROM runs").column("n").to_pylist() == [0]
+    rep, _, other_cat = cli_ingest(path, tmp_path / "cli-store")  # the same reason from the CLI's path
+    assert not rep.ok and other_cat.run(path.name)["reason"] == row["reason"]
 
 
-def test_failed_blocking_check_stops_downstream(env, launcher):
+def test_failed_blocking_check_stops_downstream(env, launcher, tmp_path):
     bore, inbox, instance = env
+    strict = {"min_coverage_median": 0.99}  # contour coverage (blocking): ~0.5 with 600 points a frame
+    bore = BoreResource(store_dir=bore.store_dir, inbox_dir=bore.inbox_dir, check_thresholds=strict)
     path = write_run(launcher, inbox, 300)
-    frames = pq.read_table(path / "frames.parquet")
-    rng = frames.column("range_mm").to_numpy().copy()
-    rng[[10, 11]] = rng[[11, 10]]  # the trolley "went back": z not strictly increasing
-    cols = {n: frames.column(n) for n in frames.column_names}
-    cols["range_mm"] = rng
-    import pyarrow as pa
-
-    pq.write_table(pa.table(cols), path / "frames.parquet")
     res = materialize_run(bore, instance, path.name)
     assert not res.success
-    checks = {c.check_name: c.passed for c in res.get_asset_check_evaluations()}
-    assert checks["z_strictly_increasing"] is False
-    assert {e.asset_key.to_user_string() for e in res.get_asset_materialization_events()} == {"validated_run"}
-    assert "registered_poses" not in steps(res, "STEP_START") and "stored_run" not in steps(res, "STEP_START")
+    assert verdicts(res)["contour_coverage"] == "fail"
+    assert materialised(res) == {"validated_run", "registered_poses", "deviation_grid", "straightness"}
+    started = steps(res, "STEP_START")
+    assert "region_summary" not in started and "stored_run" not in started
     row = bore.catalog().run(path.name)
-    assert row["status"] == "failed" and "z_strictly_increasing" in row["reason"]
+    assert row["status"] == "failed" and row["reason"].startswith("check deviation_grid.contour_coverage failed")
     assert Store(bore.store_dir).run_paths(path.name) == []
+    # the CLI's path refuses the run for the same check, with the same reason
+    rep, _, other_cat = cli_ingest(path, tmp_path / "cli-store", checks.CheckThresholds(**strict))
+    assert not rep.ok and rep.reason == row["reason"]
+    assert_same_row(row, other_cat.run(path.name))
+
+
+def test_registration_rms_is_a_warning(env, launcher):
+    bore, inbox, instance = env
+    bore = BoreResource(store_dir=bore.store_dir, inbox_dir=bore.inbox_dir,
+                        check_thresholds={"max_rms_median_um": 0.1})  # every run "worn"
+    path = write_run(launcher, inbox, 0)
+    res = materialize_run(bore, instance, path.name)
+    assert res.success and verdicts(res)["registration_rms"] == "warn"
+    assert bore.catalog().run(path.name)["status"] == "ingested"
 
 
 def test_transient_failure_is_retried(env, launcher, monkeypatch):
     bore, inbox, instance = env
     path = write_run(launcher, inbox, 0)
-    import pipelines.processing as proc
+    real, calls = service.register, []
 
-    real, calls = proc.register_run, []
-
-    def flaky(run, cfg):
+    def flaky(run, config):
         calls.append(1)
         if len(calls) == 1:
             raise OSError("NFS hiccup")
-        return real(run, cfg)
+        return real(run, config)
 
-    monkeypatch.setattr(proc, "register_run", flaky)
+    monkeypatch.setattr(service, "register", flaky)
     res = materialize_run(bore, instance, path.name)
     assert res.success and len(calls) == 2
     assert steps(res, "STEP_UP_FOR_RETRY") == Counter({"registered_poses": 1})
     assert bore.catalog().run(path.name)["status"] == "ingested"
 
 
+def test_unexpected_failure_recorded_after_the_last_retry(env, launcher, monkeypatch):
+    bore, inbox, instance = env
+    path = write_run(launcher, inbox, 0)
+
+    def broken(run, config):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(service, "register", broken)
+    res = materialize_run(bore, instance, path.name)
+    assert not res.success
+    assert steps(res, "STEP_UP_FOR_RETRY") == Counter({"registered_poses": ra.MAX_RETRIES})
+    row = bore.catalog().run(path.name)
+    assert row["status"] == "failed" and "OSError" in row["reason"] and "disk gone" in row["reason"]
+
+
 # ---------------------------------------------------------------------------- the inbox sensor
 def tick(bore, instance, cursor):
     with dg.build_sensor_context(instance=instance, cursor=cursor, resources={"bore": bore}) as ctx:
-        return d.inbox_sensor(ctx)
+        return ds.inbox_sensor(ctx)
 
 
 def requested(result):
@@ -235,12 +329,10 @@ def test_inbox_sensor_cursor(env, launcher):
 def test_inbox_sensor_skips_runs_already_ingested(env, launcher):
     bore, inbox, instance = env
     a = write_run(launcher, inbox, 0)
-    ingest_run(a, Store(bore.store_dir), catalog=bore.catalog())
+    store = bore.store()
+    assert service.ingest_run(a, store, bore.catalog(store), load_pipeline_config(None)).ok
     r = tick(bore, instance, None)  # a fresh cursor over a run `bore ingest` already took
     assert requested(r) == [] and json.loads(r.cursor)["seen"] == [a.name]
-    import os
-    import time
-
     later = time.time() + 5  # the trolley re-delivers the run (a new DONE): it is ingested again
     os.utime(a / "DONE", (later, later))
     assert requested(tick(bore, instance, None)) == [("ingest:L01-000000-a", "L01-000000-a")]
@@ -250,48 +342,58 @@ def test_sweep_schedule_requests_only_pending(env, launcher):
     bore, inbox, instance = env
     write_run(launcher, inbox, 0)
     write_run(launcher, inbox, 300)
-    cat = bore.catalog()
-    cat.failed("L01-000300-a", "already tried: bad data")
+    bore.catalog().failed("L01-000300-a", "already tried: bad data")
     when = datetime(2026, 12, 15, 2, 0, tzinfo=timezone.utc)
     with dg.build_schedule_context(instance=instance, scheduled_execution_time=when,
                                    resources={"bore": bore}) as ctx:
-        out = d.after_campaign_sweep(ctx)
+        out = ds.after_campaign_sweep(ctx)
     assert [(r.run_key, r.partition_key) for r in out] == [("sweep:2026-12-15:L01-000000-a", "L01-000000-a")]
-    assert "L01-000000-a" in instance.get_dynamic_partitions(d.RUNS.name)
+    assert "L01-000000-a" in instance.get_dynamic_partitions(ra.RUNS.name)
 
 
 def test_config_change_sensor_reprocesses_stale_runs(env, small_run, tmp_path):
     bore, inbox, instance = env
-    ingest_run(small_run, Store(bore.store_dir), catalog=bore.catalog())
+    store = bore.store()
+    assert service.ingest_run(small_run, store, bore.catalog(store), load_pipeline_config(None)).ok
     with dg.build_sensor_context(instance=instance, resources={"bore": bore}) as ctx:
-        assert not d.config_change_sensor(ctx).run_requests
+        assert not ds.config_change_sensor(ctx).run_requests
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps({"deviation": {"bin_mm": 2.0}}))
-    changed = d.BoreResource(store_dir=bore.store_dir, inbox_dir=bore.inbox_dir, config_path=str(cfg))
+    changed = BoreResource(store_dir=bore.store_dir, inbox_dir=bore.inbox_dir, config_path=str(cfg))
     with dg.build_sensor_context(instance=instance, resources={"bore": changed}) as ctx:
-        out = d.config_change_sensor(ctx)
-    h = changed.pipeline_config().hash()
+        out = ds.config_change_sensor(ctx)
+    h = load_pipeline_config(cfg).hash()
     assert [(r.run_key, r.partition_key) for r in out.run_requests] == [(f"reprocess:L01-000300-a:{h}", "L01-000300-a")]
     assert out.run_requests[0].tags["bore/launcher"] == "L01"
 
 
-def test_catalog_default_is_in_the_store(env):
+def test_resource_from_settings_and_catalog_in_the_store(env, monkeypatch, tmp_path):
     bore, _, _ = env
-    assert Catalog(store_root=bore.store_dir).url.endswith("store/catalog.sqlite")
+    assert bore.catalog().url.endswith("store/catalog.sqlite")  # default: SQLite inside the store
+    monkeypatch.setenv("BORE_STORE", str(tmp_path / "s"))
+    monkeypatch.setenv("BORE_INBOX", str(tmp_path / "i"))
+    monkeypatch.setenv("BORE_LIMITS", str(tmp_path / "limits.toml"))
+    r = BoreResource.from_settings()
+    assert (r.store_dir, r.inbox_dir, r.limits_path) == (str(tmp_path / "s"), str(tmp_path / "i"),
+                                                         str(tmp_path / "limits.toml"))
 
 
-def test_demo_runs_through_dagster(tmp_path, monkeypatch):
-    from typer.testing import CliRunner
-
-    from pipelines.cli import app
+def test_in_process_run_of_an_inbox(tmp_path, launcher, monkeypatch):
+    """What `bore demo` calls: inbox sensor -> ingest_run_job per run -> fleet sensor -> fleet_job."""
+    from pipelines.dagster.in_process import run_inbox_in_process
 
     monkeypatch.delenv("BORE_CATALOG_URL", raising=False)
-    r = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--frames", "30"])
-    assert r.exit_code == 0, r.output
-    assert r.stdout.count("ingested, checks 6/6 passed") == 3 and "fleet_job (wear_trends, maintenance_alerts): ok" in r.stdout
-    assert "Region summary" in r.stdout and "dagster dev -m pipelines.definitions" in r.stdout
-    with dg.DagsterInstance.from_config(str(tmp_path / "demo" / "dagster_home")) as inst:
+    inbox, home = tmp_path / "inbox", tmp_path / "dagster_home"
+    for shots in (0, 300, 600):
+        write_run(launcher, inbox, shots)
+    lines = list(run_inbox_in_process(inbox, tmp_path / "store", home))
+    assert sum("ingested, checks 6/6 passed" in x for x in lines) == 3, lines
+    assert lines[-1] == "fleet_job (wear_trends, maintenance_alerts): ok"
+    with dg.DagsterInstance.from_config(str(home)) as inst:
         assert inst.get_runs_count(dg.RunsFilter(job_name="ingest_run_job", statuses=[dg.DagsterRunStatus.SUCCESS])) == 3
+        [fleet] = inst.get_run_records(dg.RunsFilter(job_name="fleet_job"))
+        assert fleet.dagster_run.run_config["ops"]["wear_trends"]["config"]["launchers"] == ["L01"]
         assert sorted(inst.get_dynamic_partitions("bore_runs")) == ["L01-000000-a", "L01-000300-a", "L01-000600-a"]
-    rows = Catalog(store_root=tmp_path / "demo" / "store").runs()
+    store = Store(tmp_path / "store")
+    rows = open_catalog(store, Settings(store=str(store.root))).runs()
     assert [(x["status"], x["front_end"]) for x in rows] == [("ingested", "dagster")] * 3

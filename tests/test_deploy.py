@@ -4,6 +4,7 @@ paths the services use, and ``deploy/dagster.yaml`` through Dagster's own config
 opening a real Dagster instance from it on a throw-away PostgreSQL server."""
 from __future__ import annotations
 
+import ast
 import importlib
 import re
 import shutil
@@ -42,11 +43,15 @@ def host_ports(name: str) -> dict[int, int]:
     return out
 
 
+SETTINGS = ROOT / "pipelines" / "settings.py"  # every BORE_* variable is read there, once
+
+
 def env_vars_read_by_code() -> set[str]:
-    names = set()
-    for f in list((ROOT / "pipelines").glob("*.py")) + list((ROOT / "storage").glob("*.py")):
-        names |= set(re.findall(r"""environ(?:\.get)?[\(\[]\s*["'](BORE_[A-Z0-9_]+)["']""", f.read_text()))
-    return names
+    """The BORE_* names ``pipelines/settings.py`` names as string literals (comments and docstrings
+    do not count: a variable only mentioned there is not read)."""
+    tree = ast.parse(SETTINGS.read_text())
+    return {n.value for n in ast.walk(tree)
+            if isinstance(n, ast.Constant) and isinstance(n.value, str) and re.fullmatch(r"BORE_[A-Z0-9_]+", n.value)}
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +99,8 @@ def test_webserver_and_daemon_commands():
 
 
 def test_environment_matches_the_code():
+    from pipelines.settings import Settings
+
     read = env_vars_read_by_code()
     assert {"BORE_STORE", "BORE_CATALOG_URL", "BORE_INBOX", "BORE_S3_ENDPOINT"} <= read
     pg = env_of("postgres")
@@ -102,6 +109,9 @@ def test_environment_matches_the_code():
     for name in ("code", "webserver", "daemon"):
         env = env_of(name)
         assert {k for k in env if k.startswith("BORE_")} <= read, "a BORE_ variable the code never reads"
+        for k, v in env.items():  # and each really changes the settings the code runs with
+            if k.startswith("BORE_"):
+                assert Settings.from_env({k: v}) != Settings.from_env({}), f"{k}={v} is not read by Settings"
         assert env["BORE_STORE"].startswith("s3://")
         # the catalog: the compose PostgreSQL, its user and password, the database the init script creates
         cat = urlparse(env["BORE_CATALOG_URL"])

@@ -2,7 +2,7 @@
 its own process (as a deployment's run launcher does), on one persistent instance (every step in its own process, so up to five processes want the store at the
 same moment), sharing one store and one catalog (PostgreSQL when a server can be started, else
 SQLite). Afterwards the store and the catalog must be exactly what five sequential ingests give:
-five runs, each complete and equal to a `bore ingest` of the same run, no staging leftovers, and
+five runs, each complete and equal to a `service.ingest_run` (`bore ingest`) of the same run, no staging leftovers, and
 every catalog row ``ingested`` pointing at its folder."""
 from __future__ import annotations
 
@@ -18,9 +18,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines import definitions as d
-from pipelines.ingest import ingest_run
-from sensors.simulator import ScanConfig, run_id_for, save_run, simulate_run
+from pipelines import service
+from pipelines.config import load_pipeline_config
+from pipelines.dagster import jobs
+from pipelines.dagster import run_assets as ra
+from pipelines.settings import Settings, open_catalog
+from sensors.runformat import run_id_for
+from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.catalog import Catalog
 from storage.store import Store
 
@@ -62,22 +66,22 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
         (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
     env = {**os.environ, "DAGSTER_HOME": str(home)}
     instance = dg.DagsterInstance.from_config(str(home))
-    instance.add_dynamic_partitions(d.RUNS.name, [p.name for p in paths])
+    instance.add_dynamic_partitions(ra.RUNS.name, [p.name for p in paths])
     # each run in its own process, as a deployment's run launcher starts them; all five at once
     exe = str(Path(sys.executable).parent / "dagster")
-    procs = [subprocess.Popen([exe, "job", "execute", "-m", "pipelines.definitions", "-j", d.parallel_ingest_job.name,
+    procs = [subprocess.Popen([exe, "job", "execute", "-m", "pipelines.dagster.definitions", "-j", jobs.parallel_ingest_job.name,
                                "--tags", json.dumps({"dagster/partition": p.name})], env=env, cwd=tmp_path,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for p in paths]
     errors = [pr.communicate(timeout=900)[1] for pr in procs]
     assert all(pr.returncode == 0 for pr in procs), [e[-3000:] for e, pr in zip(errors, procs) if pr.returncode]
-    records = instance.get_run_records(dg.RunsFilter(job_name=d.parallel_ingest_job.name))
+    records = instance.get_run_records(dg.RunsFilter(job_name=jobs.parallel_ingest_job.name))
     assert len(records) == N_RUNS and all(r.dagster_run.status == dg.DagsterRunStatus.SUCCESS for r in records)
     if N_RUNS > 1:  # they really overlapped in time
         assert max(r.start_time for r in records) < min(r.end_time for r in records)
     for r in records:  # each step in its own process (the multiprocess executor)
         pids = [e.dagster_event.pid for e in instance.all_logs(r.dagster_run.run_id)
                 if e.dagster_event and e.dagster_event.event_type_value == "STEP_START"]
-        assert len(pids) == len(d.PER_RUN) and len(set(pids)) == len(pids)
+        assert len(pids) == len(ra.PER_RUN) and len(set(pids)) == len(pids)
     instance.dispose()
     store = Store(store_dir)
     got = store.query("SELECT run_id, shot_count FROM runs ORDER BY shot_count").to_pylist()
@@ -87,8 +91,9 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
     assert len(list(store_dir.glob("runs/*/*/run_id=*"))) == N_RUNS
     # each run complete and equal to a sequential ingest of the same folder
     ref = Store(tmp_path / "reference")
+    ref_catalog = open_catalog(ref, Settings(store=str(ref.root)))  # SQLite in the reference store
     for p in paths:
-        ingest_run(p, ref)
+        assert service.ingest_run(p, ref, ref_catalog, load_pipeline_config(None)).ok
     for name, keys in [("deviation", ["run_id", "frame", "bin"]), ("region_summary", ["run_id", "region"]),
                        ("straightness", ["run_id", "frame"])]:
         cols = "* EXCLUDE (ingested_at, source_path)" if name == "runs" else "*"

@@ -50,7 +50,7 @@ def main() -> int:
     env.pop("BORE_CATALOG_URL", None)
     bin_dir = Path(sys.executable).parent
     log = open(work / "dagster-dev.log", "w")
-    proc = subprocess.Popen([str(bin_dir / "dagster"), "dev", "-m", "pipelines.definitions", "-h", "127.0.0.1",
+    proc = subprocess.Popen([str(bin_dir / "dagster"), "dev", "-m", "pipelines.dagster.definitions", "-h", "127.0.0.1",
                              "-p", str(port)], cwd=Path(__file__).resolve().parents[1], env=env, stdout=log,
                             stderr=subprocess.STDOUT, start_new_session=True)
     t_start = time.time()

@@ -1,0 +1,64 @@
+"""Fleet assets over the stored runs: each launcher's wear trends, forecasts, findings, wear-rate map
+and alerts recomputed against the maintenance limits file (``service.refresh_fleet``), then the
+store's alerts mirrored into the catalog (``service.sync_alerts``): the limits file is the one alert
+engine. Both take an optional ``launchers`` config (what the fleet sensor sets to the launchers whose
+runs were just stored); empty means every launcher in the store."""
+# no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
+import dagster as dg
+
+from pipelines import service
+
+from .resources import BoreResource
+from .run_assets import RETRY, stored_run
+
+GROUP = "fleet"
+
+
+class FleetScope(dg.Config):
+    launchers: list[str] = []  # empty: every launcher in the store
+
+
+def _launchers(store, scope: FleetScope) -> list[str]:
+    if scope.launchers:
+        return sorted(set(scope.launchers))
+    return store.query("SELECT DISTINCT launcher_id FROM runs ORDER BY 1").column(0).to_pylist()
+
+
+def fleet_run_config(launchers: list[str]) -> dict:
+    """Run config of ``fleet_job`` restricted to ``launchers`` (empty: every launcher)."""
+    scope = {"config": {"launchers": sorted(set(launchers))}}
+    return {"ops": {"wear_trends": scope, "maintenance_alerts": scope}}
+
+
+@dg.asset(deps=[stored_run], group_name=GROUP, retry_policy=RETRY)
+def wear_trends(context: dg.AssetExecutionContext, config: FleetScope, bore: BoreResource) -> dg.MaterializeResult:
+    """Trends, forecasts, findings, wear-rate map and alerts of the launchers, recomputed from their
+    stored runs against the limits file (``service.refresh_fleet``, as ``bore ingest`` does)."""
+    store = bore.store()
+    limits = service.load_limits(store, bore.limits_path)
+    launchers = _launchers(store, config)
+    counts = service.refresh_fleet(store, launchers, limits)
+    rows = store.query("SELECT launcher_id, region, rate_um_per_shot, n_runs, forecast_shot_count FROM wear_trends "
+                       "WHERE metric = 'p99_um' ORDER BY launcher_id, region").to_pylist()
+    md = "\n".join(["| launcher | region | p99 rate_um_per_shot | n_runs | forecast_shot_count |", "|---|---|---|---|---|"] +
+                   [f"| {r['launcher_id']} | {r['region']} | {(r['rate_um_per_shot'] or float('nan')):.4f} | "
+                    f"{r['n_runs']} | {r['forecast_shot_count']} |" for r in rows if r["launcher_id"] in counts])
+    n_runs = store.query("SELECT count(*) AS n FROM runs").to_pylist()[0]["n"]
+    return dg.MaterializeResult(metadata={
+        "runs_in_store": int(n_runs), "launchers": len(launchers), "launcher_ids": ", ".join(launchers),
+        **{k: sum(c.get(k, 0) for c in counts.values()) for k in ("trends", "findings", "alerts", "open_alerts")},
+        "limits": str(getattr(limits, "source", "")), "p99_rates": dg.MetadataValue.md(md)})
+
+
+@dg.asset(deps=[wear_trends], group_name=GROUP, retry_policy=RETRY)
+def maintenance_alerts(context: dg.AssetExecutionContext, config: FleetScope,
+                       bore: BoreResource) -> dg.MaterializeResult:
+    """The store's alerts (the limits file over each launcher's history) mirrored into the catalog:
+    new episodes raised, open ones updated, cleared ones cleared; acknowledgements kept."""
+    store = bore.store()
+    launchers = _launchers(store, config)
+    counts = service.sync_alerts(store, bore.catalog(store), launchers)
+    return dg.MaterializeResult(metadata={"launchers": len(launchers), **{f"limits_{k}": v for k, v in counts.items()}})
+
+
+FLEET = [wear_trends, maintenance_alerts]

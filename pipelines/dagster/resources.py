@@ -1,0 +1,66 @@
+"""The one resource: where the store, the inbox and the catalog are, and the settings files.
+Built from ``pipelines.settings`` (every ``BORE_*`` variable is read there, once); the store and the
+catalog are opened through ``pipelines.settings.open_store`` / ``open_catalog``."""
+# no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
+import dataclasses
+from pathlib import Path
+from typing import Optional
+
+import dagster as dg
+
+
+class BoreResource(dg.ConfigurableResource):
+    """Store (folder or ``s3://bucket/prefix``), inbox, catalog URL (None: SQLite in the store), the
+    JSON stage settings, the maintenance limits TOML, and optional overrides of the run-check
+    thresholds (``pipelines.checks.CheckThresholds`` field -> value)."""
+
+    store_dir: str = "bore-store"
+    inbox_dir: str = "inbox"
+    catalog_url: Optional[str] = None
+    config_path: Optional[str] = None
+    limits_path: Optional[str] = None
+    check_thresholds: dict[str, float] = {}
+
+    @classmethod
+    def from_settings(cls, settings=None) -> "BoreResource":
+        from pipelines.settings import get_settings
+
+        s = settings or get_settings()
+        return cls(store_dir=str(s.store), inbox_dir=str(s.inbox), catalog_url=s.catalog_url,
+                   config_path=s.config_path, limits_path=s.limits_path)
+
+    def settings(self):
+        """The process settings with this resource's locations in place of the environment's."""
+        from pipelines.settings import get_settings
+
+        return dataclasses.replace(get_settings(), store=self.store_dir, inbox=self.inbox_dir,
+                                   catalog_url=self.catalog_url, config_path=self.config_path,
+                                   limits_path=self.limits_path)
+
+    def store(self):
+        from pipelines.settings import open_store
+
+        return open_store(self.store_dir, settings=self.settings())
+
+    def catalog(self, store=None):
+        from pipelines.settings import open_catalog
+
+        return open_catalog(store if store is not None else self.store(), settings=self.settings())
+
+    def pipeline_config(self):
+        """The stage settings (``BORE_CONFIG``); ConfigError naming the file when unreadable."""
+        from pipelines.config import load_pipeline_config
+
+        return load_pipeline_config(self.config_path)
+
+    def thresholds(self):
+        from pipelines.checks import CheckThresholds
+
+        return CheckThresholds(**self.check_thresholds)
+
+    def run_path(self, run_id: str, catalog=None) -> Path:
+        """The run's folder: where the catalog saw it, else ``INBOX/run_id``."""
+        row = (catalog or self.catalog()).run(run_id)
+        if row and row.get("source_path") and Path(row["source_path"]).is_dir():
+            return Path(row["source_path"])
+        return Path(self.inbox_dir).absolute() / run_id

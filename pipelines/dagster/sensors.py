@@ -1,0 +1,154 @@
+"""What starts runs: the inbox sensor (a complete run lands), the fleet sensor (an asset sensor on
+``stored_run``), the config-change sensor (the stage settings changed) and the nightly sweep."""
+# no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
+import json
+import warnings
+from pathlib import Path
+
+import dagster as dg
+
+from .fleet_assets import fleet_run_config
+from .jobs import INGEST_JOBS, fleet_job, ingest_job, reprocess_job
+from .resources import BoreResource
+from .run_assets import RUNS
+
+STORED_RUN = dg.AssetKey("stored_run")
+IN_PROGRESS = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
+               dg.DagsterRunStatus.STARTED]
+MAX_EVENTS_PER_TICK = 1000
+
+
+def complete_runs(inbox: Path) -> list[tuple[str, Path, dict]]:
+    """(run_id, folder, run.json) of every complete run (``DONE`` present) in the inbox, by name. The
+    run_id follows ``sensors.runformat.peek_run_id`` (run.json's, else the folder name)."""
+    from sensors.runformat import peek_run_id
+
+    if not inbox.is_dir():
+        return []
+    out = []
+    for d in sorted(p for p in inbox.iterdir() if p.is_dir()):
+        if not (d / "DONE").exists():
+            continue
+        try:
+            doc = json.loads((d / "run.json").read_text())
+            doc = doc if isinstance(doc, dict) else {}
+        except (OSError, ValueError):
+            doc = {}
+        out.append((peek_run_id(d), d.absolute(), doc))
+    return out
+
+
+def _record_received(cat, rid: str, path: Path, doc: dict) -> None:
+    def typed(key, kind):
+        v = doc.get(key)
+        return v if isinstance(v, kind) and not isinstance(v, bool) else None
+
+    cat.received(rid, str(path), typed("launcher_id", str), typed("shot_count", int), typed("campaign", str))
+
+
+@dg.sensor(job=ingest_job, minimum_interval_seconds=5, default_status=dg.DefaultSensorStatus.RUNNING)
+def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
+    """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
+    ingestion once (run_key ingest:<run_id>). The cursor is the set of run ids already handled, so a
+    run is never requested twice, and one that lands while a tick runs is picked up by the next tick
+    (nothing is skipped by time). A run the catalog shows ingested after its DONE was written is not
+    requested again (e.g. when the cursor starts empty over runs `bore ingest` or the demo took)."""
+    seen = set(json.loads(context.cursor)["seen"]) if context.cursor else set()
+    new, done_before, cat = [], [], None
+    for rid, path, doc in complete_runs(Path(bore.inbox_dir)):
+        if rid in seen or rid in {n for n, _ in new} or rid in done_before:
+            continue
+        cat = cat or bore.catalog()
+        row = cat.run(rid)
+        if row and row["status"] == "ingested" and row["finished_at"] and \
+                row["finished_at"].timestamp() > (path / "DONE").stat().st_mtime:
+            done_before.append(rid)  # already ingested (by `bore ingest`, the demo, or a lost cursor)
+            continue
+        _record_received(cat, rid, path, doc)
+        new.append((rid, path))
+    cursor = json.dumps({"seen": sorted(seen | {r for r, _ in new} | set(done_before))})
+    if not new:
+        return dg.SensorResult(skip_reason="no new complete runs in the inbox", cursor=cursor)
+    return dg.SensorResult(
+        run_requests=[dg.RunRequest(run_key=f"ingest:{rid}", partition_key=rid, tags={"bore/source": str(p)})
+                      for rid, p in new],
+        dynamic_partitions_requests=[RUNS.build_add_request([rid for rid, _ in new])],
+        cursor=cursor)
+
+
+def _launcher_of(record) -> str | None:
+    entry = record.asset_materialization.metadata.get("launcher_id") if record.asset_materialization else None
+    value = getattr(entry, "value", entry)
+    return value if isinstance(value, str) and value else None
+
+
+# A multi-asset sensor, not ``dg.asset_sensor``: the latter sees only the latest materialisation and
+# advances its cursor on every tick (a skip included), so it could neither collect a burst's launchers
+# nor wait for the burst to finish. Dagster 1.13 marks multi_asset_sensor "superseded" by Declarative
+# Automation except where "a specific job must be targeted" (here: fleet_job with run config).
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", dg.SupersessionWarning)
+
+    @dg.multi_asset_sensor(monitored_assets=[STORED_RUN], job=fleet_job, minimum_interval_seconds=10,
+                           default_status=dg.DefaultSensorStatus.RUNNING)
+    def fleet_sensor(context: dg.MultiAssetSensorEvaluationContext):
+        """After runs are stored, refresh the wear trends and maintenance alerts of their launchers: reads
+        the ``stored_run`` materialisations since its cursor, collects their ``launcher_id`` metadata and
+        requests one ``fleet_job`` naming those launchers (every launcher when one is unknown). While
+        ingest runs are still queued or running it waits without consuming, so that a campaign's burst of
+        runs gives one refresh, not one per run."""
+        return _fleet_tick(context)
+
+
+def _fleet_tick(context: dg.MultiAssetSensorEvaluationContext):
+    """One tick of fleet_sensor."""
+    records = list(context.materialization_records_for_key(STORED_RUN, limit=MAX_EVENTS_PER_TICK))
+    if not records:
+        return dg.SkipReason("no run stored since the last refresh")
+    busy = sum(context.instance.get_runs_count(dg.RunsFilter(job_name=j.name, statuses=IN_PROGRESS))
+               for j in INGEST_JOBS)
+    if busy:
+        return dg.SkipReason(f"{len(records)} run(s) stored; waiting for {busy} ingest run(s) to finish")
+    found = [_launcher_of(r) for r in records]
+    launchers = [] if None in found else sorted(set(found))
+    for r in records:  # every record consumed (none left as a trailing unconsumed partition event)
+        context.advance_cursor({STORED_RUN: r})
+    return dg.RunRequest(run_key=f"fleet:{records[-1].storage_id}", run_config=fleet_run_config(launchers),
+                         tags={"bore/launchers": ",".join(launchers) or "*"})
+
+
+@dg.sensor(job=reprocess_job, minimum_interval_seconds=60, default_status=dg.DefaultSensorStatus.RUNNING)
+def config_change_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
+    """When the effective configuration changes (BORE_CONFIG), re-process every ingested run whose stored
+    config hash differs, launcher by launcher (run_key reprocess:<run_id>:<hash>, so once per change)."""
+    current = bore.pipeline_config().hash()
+    stale = [r for r in bore.catalog().runs(status="ingested") if r["config_hash"] != current]
+    if not stale:
+        return dg.SensorResult(skip_reason=f"every ingested run has config {current}")
+    return dg.SensorResult(
+        run_requests=[dg.RunRequest(run_key=f"reprocess:{r['run_id']}:{current}", partition_key=r["run_id"],
+                                    tags={"bore/launcher": str(r["launcher_id"]), "bore/config_hash": current})
+                      for r in stale],
+        dynamic_partitions_requests=[RUNS.build_add_request([r["run_id"] for r in stale])])
+
+
+@dg.schedule(job=ingest_job, cron_schedule="0 2 * * *", execution_timezone="UTC",
+             default_status=dg.DefaultScheduleStatus.STOPPED)
+def after_campaign_sweep(context: dg.ScheduleEvaluationContext, bore: BoreResource):
+    """Nightly sweep after a campaign: any complete run in the inbox that the catalog does not show as
+    ingested or failed (missed, interrupted or stuck) is (re)requested, once per night."""
+    cat, day = bore.catalog(), context.scheduled_execution_time.strftime("%Y-%m-%d")
+    pending = []
+    for rid, path, doc in complete_runs(Path(bore.inbox_dir)):
+        row = cat.run(rid)
+        if row is None or row["status"] in ("received", "processing"):
+            _record_received(cat, rid, path, doc)
+            pending.append(rid)
+    if not pending:
+        return dg.SkipReason("nothing pending in the inbox")
+    context.instance.add_dynamic_partitions(RUNS.name, pending)
+    return [dg.RunRequest(run_key=f"sweep:{day}:{rid}", partition_key=rid) for rid in pending]
+
+
+SENSORS = [inbox_sensor, fleet_sensor, config_change_sensor]
+SCHEDULES = [after_campaign_sweep]
