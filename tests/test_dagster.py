@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines import checks, service
+from pipelines import checks, processing, service
 from pipelines.config import load_pipeline_config
 from pipelines.dagster import definitions as dd
 from pipelines.dagster import run_assets as ra
@@ -248,7 +248,7 @@ def test_registration_rms_is_a_warning(env, launcher):
 def test_transient_failure_is_retried(env, launcher, monkeypatch):
     bore, inbox, instance = env
     path = write_run(launcher, inbox, 0)
-    real, calls = service.register, []
+    real, calls = processing.register_run, []
 
     def flaky(run, config):
         calls.append(1)
@@ -256,7 +256,7 @@ def test_transient_failure_is_retried(env, launcher, monkeypatch):
             raise OSError("NFS hiccup")
         return real(run, config)
 
-    monkeypatch.setattr(service, "register", flaky)
+    monkeypatch.setattr(processing, "register_run", flaky)
     res = materialize_run(bore, instance, path.name)
     assert res.success and len(calls) == 2
     assert steps(res, "STEP_UP_FOR_RETRY") == Counter({"registered_poses": 1})
@@ -270,7 +270,7 @@ def test_unexpected_failure_recorded_after_the_last_retry(env, launcher, monkeyp
     def broken(run, config):
         raise OSError("disk gone")
 
-    monkeypatch.setattr(service, "register", broken)
+    monkeypatch.setattr(processing, "register_run", broken)
     res = materialize_run(bore, instance, path.name)
     assert not res.success
     assert steps(res, "STEP_UP_FOR_RETRY") == Counter({"registered_poses": ra.MAX_RETRIES})

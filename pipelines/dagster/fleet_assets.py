@@ -19,9 +19,7 @@ class FleetScope(dg.Config):
 
 
 def _launchers(store, scope: FleetScope) -> list[str]:
-    if scope.launchers:
-        return sorted(set(scope.launchers))
-    return store.query("SELECT DISTINCT launcher_id FROM runs ORDER BY 1").column(0).to_pylist()
+    return sorted(set(scope.launchers)) if scope.launchers else service.all_launchers(store)
 
 
 def fleet_run_config(launchers: list[str]) -> dict:
@@ -35,7 +33,7 @@ def wear_trends(context: dg.AssetExecutionContext, config: FleetScope, bore: Bor
     """Trends, forecasts, findings, wear-rate map and alerts of the launchers, recomputed from their
     stored runs against the limits file (``service.refresh_fleet``, as ``bore ingest`` does)."""
     store = bore.store()
-    limits = service.load_limits(store, bore.limits_path)
+    limits = service.load_limits(store.root, bore.limits_path)
     launchers = _launchers(store, config)
     counts = service.refresh_fleet(store, launchers, limits)
     rows = store.query("SELECT launcher_id, region, rate_um_per_shot, n_runs, forecast_shot_count FROM wear_trends "

@@ -2,7 +2,9 @@
 
     validated_run -> registered_poses -> deviation_grid -> straightness -> region_summary -> stored_run
 
-Each loads its inputs, calls ONE ``pipelines.service`` stage function, applies that stage's checks
+Each loads its inputs, calls ONE stage function of the service (``service.begin`` + ``validate``,
+``processing.register_run`` / ``grid_run`` / ``straightness_run`` / ``summarise_run``,
+``service.store_run``: the stages ``service.ingest_run`` runs in order), applies that stage's checks
 (``pipelines.checks.run_checks`` -> ``service.apply_checks``, which records the verdicts in the
 catalog and, on a blocking failure, marks the run failed) and returns metadata. A blocking check that
 fails stops the downstream assets. The stage settings are parsed once per run, by ``validated_run``,
@@ -19,7 +21,7 @@ import dagster as dg
 import numpy as np
 
 from analytics.errors import BoreError, RunFormatError
-from pipelines import checks, service
+from pipelines import checks, processing, service
 
 from .checks import check_results, check_specs
 from .resources import BoreResource
@@ -109,7 +111,7 @@ def registered_poses(context: dg.AssetExecutionContext, bore: BoreResource, vali
     """Pose of every frame: coarse LS circle/parabola fits, then trimmed ICP."""
     run_id, cat = context.partition_key, bore.catalog()
     t0 = time.perf_counter()
-    reg = _guard(context, cat, run_id, lambda: service.register(validated_run.run, validated_run.config))
+    reg = _guard(context, cat, run_id, lambda: processing.register_run(validated_run.run, validated_run.config))
     rms = _f(np.nanmedian(reg.rms_um)) if reg.registered.any() else float("nan")
     yield dg.Output(reg, metadata={"frames": reg.n_frames, "rms_median_um": rms,
                                    "converged_fraction": float(reg.converged.mean()) if reg.n_frames else 0.0,
@@ -124,7 +126,7 @@ def deviation_grid(context: dg.AssetExecutionContext, bore: BoreResource, valida
     """Signed deviation from the design contour per frame and contour bin (+ wear, - deposit)."""
     run_id, cat = context.partition_key, bore.catalog()
     grid = _guard(context, cat, run_id,
-                  lambda: service.grid(validated_run.run, registered_poses, validated_run.config))
+                  lambda: processing.grid_run(validated_run.run, registered_poses, validated_run.config))
     cov = grid.coverage()
     yield dg.Output(grid, metadata={"cells": int(grid.deviation_um.size),
                                     "coverage_median": _f(np.median(cov)) if cov.size else 0.0,
@@ -138,7 +140,7 @@ def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validate
     """Straightness of the bore (eq. 8): side and arch deviation from the chord, per frame; the
     warnings say why when it cannot be computed."""
     run_id, cat = context.partition_key, bore.catalog()
-    st, warnings = _guard(context, cat, run_id, lambda: service.straightness(validated_run.run, registered_poses))
+    st, warnings = _guard(context, cat, run_id, lambda: processing.straightness_run(validated_run.run, registered_poses))
     finite = np.isfinite(st.side_um).any()
     yield dg.Output((st, warnings), metadata={
         "max_abs_side_um": _f(np.nanmax(np.abs(st.side_um))) if finite else float("nan"),
@@ -150,7 +152,7 @@ def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validate
 @_asset()
 def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, deviation_grid):
     """Per contour region: mean, 1st/99th percentile, min and max deviation (um)."""
-    s = _guard(context, bore.catalog(), context.partition_key, lambda: service.summarise(deviation_grid))
+    s = _guard(context, bore.catalog(), context.partition_key, lambda: processing.summarise_run(deviation_grid))
     table = "\n".join(["| region | mean_um | p99_um | min_um |", "|---|---|---|---|"] +
                       [f"| {r} | {m:.1f} | {p:.1f} | {lo:.1f} |"
                        for r, m, p, lo in zip(s.region, s.mean_um, s.p99_um, s.min_um)])
@@ -162,18 +164,15 @@ def stored_run(context: dg.AssetExecutionContext, bore: BoreResource, validated_
                registered_poses, deviation_grid, straightness, region_summary) -> dg.MaterializeResult:
     """The run written to the store (atomic; replaces any earlier version) and marked ingested.
     Its metadata names the launcher, which the fleet sensor refreshes."""
-    from pipelines.processing import finish_results
-
-    run_id, cat = context.partition_key, bore.catalog()
     t0 = time.perf_counter()
+    run_id, store = context.partition_key, bore.store()
+    cat = bore.catalog(store)
     run, config = validated_run.run, validated_run.config
     st, st_warnings = straightness
-    results = finish_results(run, config, registered_poses, deviation_grid, st, st_warnings, region_summary, {})
-    verdicts = [r for stage in checks.STAGES for r in checks.run_checks(
-        stage, run=run, registration=registered_poses, grid=deviation_grid, thresholds=bore.thresholds())]
-    store = bore.store()
-    rep = _guard(context, cat, run_id, lambda: service.store_run(store, cat, results, validated_run.source,
-                                                                time.perf_counter() - t0, verdicts))
+    results = processing.finish_results(run, config, registered_poses, deviation_grid, st, st_warnings,
+                                        region_summary, {})
+    # the verdicts are in the catalog already (service.apply_checks, stage by stage)
+    rep = _guard(context, cat, run_id, lambda: service.store_run(store, cat, results, validated_run.source, t0))
     return dg.MaterializeResult(metadata={
         "launcher_id": rep.launcher_id, "shot_count": rep.shot_count, "store_path": str(rep.store_path),
         "frames": rep.n_frames, "frames_skipped": rep.n_skipped, "points": run.n_points_total,

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import dagster as dg
 
+from sensors.runformat import peek_meta, peek_run_id
+
 from .fleet_assets import fleet_run_config
 from .jobs import INGEST_JOBS, fleet_job, ingest_job, reprocess_job
 from .resources import BoreResource
@@ -21,21 +23,10 @@ MAX_EVENTS_PER_TICK = 1000
 def complete_runs(inbox: Path) -> list[tuple[str, Path, dict]]:
     """(run_id, folder, run.json) of every complete run (``DONE`` present) in the inbox, by name. The
     run_id follows ``sensors.runformat.peek_run_id`` (run.json's, else the folder name)."""
-    from sensors.runformat import peek_run_id
-
     if not inbox.is_dir():
         return []
-    out = []
-    for d in sorted(p for p in inbox.iterdir() if p.is_dir()):
-        if not (d / "DONE").exists():
-            continue
-        try:
-            doc = json.loads((d / "run.json").read_text())
-            doc = doc if isinstance(doc, dict) else {}
-        except (OSError, ValueError):
-            doc = {}
-        out.append((peek_run_id(d), d.absolute(), doc))
-    return out
+    return [(peek_run_id(d), d.absolute(), peek_meta(d))
+            for d in sorted(p for p in inbox.iterdir() if p.is_dir()) if (d / "DONE").exists()]
 
 
 def _record_received(cat, rid: str, path: Path, doc: dict) -> None:
