@@ -30,6 +30,7 @@ from storage.store import Store
 
 from .pg import fresh_database, local_server
 
+ROOT = Path(__file__).resolve().parents[1]
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 N_RUNS = int(__import__("os").environ.get("BORE_TEST_N_PAR", "5"))
 
@@ -64,7 +65,10 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
                                            "telemetry:\n  enabled: false\n")
     else:
         (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
-    env = {**os.environ, "DAGSTER_HOME": str(home)}
+    # the code under test (this checkout) first on the path of the run and step processes, whatever
+    # checkout the virtualenv's editable install points at
+    env = {**os.environ, "DAGSTER_HOME": str(home),
+           "PYTHONPATH": os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
     instance = dg.DagsterInstance.from_config(str(home))
     instance.add_dynamic_partitions(ra.RUNS.name, [p.name for p in paths])
     # each run in its own process, as a deployment's run launcher starts them; all five at once
