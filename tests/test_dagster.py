@@ -117,6 +117,13 @@ def test_definitions_load():
     assert not next(c for c in checks.CHECKS if c.name == "registration_rms").blocking  # a warning (issue 12)
 
 
+def test_parallel_job_is_rebuilt_from_its_module():
+    """What the multiprocess executor's step processes load: the job rebuilt from the settings."""
+    job = dg.reconstructable(dd.reconstruct_parallel_ingest_job)
+    assert job.get_definition().name == "ingest_run_multiprocess_job"
+    assert job.get_definition().executor_def.name == "multiprocess"
+
+
 def test_every_asset_materialises_and_equals_service_ingest(env, launcher, tmp_path):
     bore, inbox, instance = env
     path = write_run(launcher, inbox, 300)

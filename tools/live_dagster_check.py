@@ -69,7 +69,8 @@ def main() -> int:
         import numpy as np
 
         from sensors.runformat import default_profile_path, load_profile
-        from sensors.simulator import LauncherModel, ScanConfig, run_id_for, save_run, simulate_run
+        from sensors.runformat import run_id_for
+        from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
 
         model = LauncherModel.build("L07", load_profile(default_profile_path()), seed=7)
         scan = ScanConfig(n_frames=args.frames)
@@ -79,9 +80,10 @@ def main() -> int:
             save_run(simulate_run(model, sh, np.random.default_rng(sh), scan), inbox / run_id_for("L07", sh))
         ids = [run_id_for("L07", sh) for sh in shots]
         print(f"dropped {len(ids)} runs ({args.frames} frames each) in {time.time() - t_drop:.0f} s")
-        from storage.catalog import Catalog
+        from pipelines.settings import Settings, open_catalog, open_store
 
-        cat = Catalog(store_root=store)
+        settings = Settings(store=str(store), inbox=str(inbox))
+        cat = open_catalog(store, settings)
         while True:
             rows = {r["run_id"]: r["status"] for r in cat.runs()}
             done = [i for i in ids if rows.get(i) in ("ingested", "failed")]
@@ -116,6 +118,9 @@ def main() -> int:
         keys = Counter(next((t["value"] for t in r["tags"] if t["key"] == "dagster/run_key"), None)
                        for r in ingest_runs)
         fleet_runs = [r for r in res if r["jobName"] == "fleet_job"]
+        # the fleet asset sensor names the launchers whose runs were stored (here only L07)
+        fleet_launchers = {next((t["value"] for t in r["tags"] if t["key"] == "bore/launchers"), None)
+                           for r in fleet_runs}
         import dagster as dg
 
         with dg.DagsterInstance.from_config(str(home)) as inst:
@@ -125,9 +130,7 @@ def main() -> int:
                     evals.append(ev.dagster_event.event_specific_data)
         passed = Counter(e.check_name for e in evals if e.passed)
         failed = [e.check_name for e in evals if not e.passed]
-        from storage.store import Store
-
-        st = Store(store)
+        st = open_store(store, settings)
         n_store = st.query("SELECT count(*) AS n, count(DISTINCT run_id) AS d FROM runs").to_pylist()[0]
         trends = st.query("SELECT max(n_runs) AS n FROM wear_trends").to_pylist()[0]["n"]
         print("catalog:", {i: status[i]["status"] for i in ids})
@@ -135,13 +138,13 @@ def main() -> int:
               dict(Counter(r["status"] for r in ingest_runs)))
         print("run keys:", dict(keys))
         print("fleet_job runs:", len(fleet_runs), dict(Counter(r["status"] for r in fleet_runs)),
-              "| wear_trends materialised after the last stored run:", fleet_after)
+              "| wear_trends materialised after the last stored run:", fleet_after, "| launchers:", fleet_launchers)
         print("checks passed:", dict(passed), "failed:", failed)
         print(f"store: {n_store['n']} runs rows, {n_store['d']} distinct; wear_trends n_runs {trends}")
         ok = (all(status[i]["status"] == "ingested" for i in ids) and all(parts[i] == 1 for i in ids)
               and len(parts) == len(ids) and all(v == 1 for v in keys.values()) and not failed
               and sum(passed.values()) == 6 * len(ids) and n_store["n"] == n_store["d"] == len(ids)
-              and trends == len(ids) and fleet_after)
+              and trends == len(ids) and fleet_after and fleet_launchers == {"L07"})
         print("RESULT:", "OK" if ok else "NOT OK")
         return 0 if ok else 1
     finally:
