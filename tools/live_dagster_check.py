@@ -21,6 +21,9 @@ import urllib.request
 from collections import Counter
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's code, here and in dagster dev (PYTHONPATH below), not the editable install's
+
 
 def gql(port: int, query: str) -> dict:
     req = urllib.request.Request(f"http://127.0.0.1:{port}/graphql", data=json.dumps({"query": query}).encode(),
@@ -46,12 +49,13 @@ def main() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, DAGSTER_HOME=str(home), BORE_STORE=str(store), BORE_INBOX=str(inbox))
+    env = dict(os.environ, DAGSTER_HOME=str(home), BORE_STORE=str(store), BORE_INBOX=str(inbox),
+               PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
     env.pop("BORE_CATALOG_URL", None)
     bin_dir = Path(sys.executable).parent
     log = open(work / "dagster-dev.log", "w")
     proc = subprocess.Popen([str(bin_dir / "dagster"), "dev", "-m", "pipelines.dagster.definitions", "-h", "127.0.0.1",
-                             "-p", str(port)], cwd=Path(__file__).resolve().parents[1], env=env, stdout=log,
+                             "-p", str(port)], cwd=ROOT, env=env, stdout=log,
                             stderr=subprocess.STDOUT, start_new_session=True)
     t_start = time.time()
     try:
@@ -83,7 +87,7 @@ def main() -> int:
         from pipelines.settings import Settings, open_catalog, open_store
 
         settings = Settings(store=str(store), inbox=str(inbox))
-        cat = open_catalog(store, settings)
+        cat = open_catalog(str(store), settings)  # a str: open_catalog takes a Path's .root ("/") for a store's
         while True:
             rows = {r["run_id"]: r["status"] for r in cat.runs()}
             done = [i for i in ids if rows.get(i) in ("ingested", "failed")]

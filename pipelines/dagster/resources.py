@@ -45,7 +45,8 @@ class BoreResource(dg.ConfigurableResource):
     def catalog(self, store=None):
         from pipelines.settings import open_catalog
 
-        return open_catalog(store if store is not None else self.store(), settings=self.settings())
+        # the store's location is enough (SQLite in a store folder): no need to open an S3 store for it
+        return open_catalog(store if store is not None else self.store_dir, settings=self.settings())
 
     def pipeline_config(self):
         """The stage settings (``BORE_CONFIG``); ConfigError naming the file when unreadable."""
