@@ -22,7 +22,8 @@ from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # this checkout's code, here and in dagster dev (PYTHONPATH below), not the editable install's
+# this checkout's code, here and in dagster dev (PYTHONPATH below), not the editable install's
+sys.path.insert(0, str(ROOT))
 
 
 def gql(port: int, query: str) -> dict:

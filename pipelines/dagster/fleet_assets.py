@@ -38,7 +38,8 @@ def wear_trends(context: dg.AssetExecutionContext, config: FleetScope, bore: Bor
     counts = service.refresh_fleet(store, launchers, limits)
     rows = store.query("SELECT launcher_id, region, rate_um_per_shot, n_runs, forecast_shot_count FROM wear_trends "
                        "WHERE metric = 'p99_um' ORDER BY launcher_id, region").to_pylist()
-    md = "\n".join(["| launcher | region | p99 rate_um_per_shot | n_runs | forecast_shot_count |", "|---|---|---|---|---|"] +
+    md = "\n".join(["| launcher | region | p99 rate_um_per_shot | n_runs | forecast_shot_count |",
+                    "|---|---|---|---|---|"] +
                    [f"| {r['launcher_id']} | {r['region']} | {(r['rate_um_per_shot'] or float('nan')):.4f} | "
                     f"{r['n_runs']} | {r['forecast_shot_count']} |" for r in rows if r["launcher_id"] in counts])
     n_runs = store.query("SELECT count(*) AS n FROM runs").to_pylist()[0]["n"]
