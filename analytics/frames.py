@@ -5,6 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["PaddedFrames", "pad_frames", "pad_frames_xy", "rotate", "apply_pose"]
+
 
 @dataclass(frozen=True)
 class PaddedFrames:
@@ -26,6 +28,13 @@ class PaddedFrames:
         counts = self.counts[rows]
         m = int(counts.max()) if counts.size else 0
         return PaddedFrames(self.xy[rows, :m], self.mask[rows, :m], counts)
+
+    def chunk(self, start: int, stop: int) -> "PaddedFrames":
+        """The frames at positions ``start`` to ``stop - 1`` as views, not copies (trimmed to their own
+        longest frame): a run registered in one chunk is handed to the kernels without a copy."""
+        counts = self.counts[start:stop]
+        m = int(counts.max()) if counts.size else 0
+        return PaddedFrames(self.xy[start:stop, :m], self.mask[start:stop, :m], counts)
 
 
 def pad_frames(frame_index: np.ndarray, xy: np.ndarray, n_frames: int) -> PaddedFrames:

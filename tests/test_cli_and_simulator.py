@@ -17,15 +17,52 @@ def cli(*args):
 def test_help_is_there_for_every_command():
     r = cli("--help")
     assert r.exit_code == 0
-    for cmd in ("simulate", "ingest", "query", "attitude", "demo"):
+    commands = ("simulate", "ingest", "refresh", "demo", "query", "runs", "report", "repeatability", "attitude",
+                "calibrate", "simulate-trolley", "extract", "acquire", "bench")
+    for cmd in commands:
         assert cmd in r.stdout
-        assert cli(cmd, "--help").exit_code == 0
+        h = cli(cmd, "--help")
+        assert h.exit_code == 0 and len(h.stdout.split("Options")[0]) > 60, cmd  # a description, not only usage
+    for cmd in ("accuracy", "registration", "ingest", "extraction", "trolley", "fleet"):
+        h = cli("bench", cmd, "--help")
+        assert h.exit_code == 0 and "Options" in h.stdout, cmd
+    assert "--ingest" in cli("acquire", "--help").stdout and "--shots" in cli("demo", "--help").stdout
+
+
+def _bore(*args, **kw):
+    """``python -m pipelines.cli ARGS`` in a fresh process, on this checkout."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), **kw.pop("env", {})}
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=root, env=env, **kw)
+
+
+def test_python_m_pipelines_cli_and_fast_help():
+    """``python -m pipelines.cli`` is the same CLI, and ``--help`` imports no heavy library."""
+    code = ("import sys; from pipelines.cli import app; "
+            "heavy = sorted(m for m in ('numpy', 'pyarrow', 'duckdb', 'numba', 'sqlalchemy', 'dagster') if m in sys.modules); "
+            "print(heavy)")
+    r = _bore("-c", code)
+    assert r.stdout.strip() == "[]", r.stdout + r.stderr
+    r = _bore("-m", "pipelines.cli", "--help")
+    assert r.returncode == 0 and "bench" in r.stdout
+
+
+def test_errors_are_one_line_with_exit_codes(tmp_path):
+    """main(): a BoreError is exit 2, never a traceback."""
+    r = _bore("-m", "pipelines.cli", "query", "--store", str(tmp_path / "s"), "SELECT * FROM no_such_view")
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "no_such_view" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_simulate_ingest_query(tmp_path):
     out = tmp_path / "runs"
     r = cli("simulate", out, "--launcher", "L09", "--shots", "0,500", "--repeats", "2", "--frames", "40",
-            "--points", "500", "--seed", "3")
+            "--points", "2000", "--seed", "3")  # enough points for the coverage check
     assert r.exit_code == 0, r.output
     names = sorted(p.name for p in out.iterdir())
     assert names == ["L09-000000-a", "L09-000000-b", "L09-000500-a", "L09-000500-b"]
@@ -52,10 +89,12 @@ def test_attitude_command_prints_table_1():
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    r = cli("demo", "--out", tmp_path / "demo", "--frames", "30")
+    r = cli("demo", "--out", tmp_path / "demo", "--frames", "30", "--shots", "0,400", "--no-dagster")
     assert r.exit_code == 0, r.output
-    assert "Region summary" in r.stdout and "Wear trends" in r.stdout
+    assert "Region summary" in r.stdout and "Wear trends" in r.stdout and "Run catalog" in r.stdout
     assert (tmp_path / "demo" / "store" / "bore.duckdb").exists()
+    assert sorted(p.name for p in (tmp_path / "demo" / "runs").iterdir()) == ["L01-000000-a", "L01-000400-a"]
+    assert (tmp_path / "demo" / "report-L01.html").exists()
 
 
 def test_simulator_is_deterministic_and_keeps_the_launcher(launcher):
@@ -108,3 +147,13 @@ def test_profile_path_in_run_json_and_config_file(tmp_path, small_run, profile):
     bad.write_text(json.dumps({"registration": {"overlap": 5}}))
     r = cli("ingest", run, "--store", tmp_path / "s", "--config", bad)
     assert r.exit_code == 2 and "registration.overlap" in r.stderr
+
+
+def test_acquire_with_ingest_prints_the_ingest_lines(tmp_path):
+    r = cli("acquire", "--trolley", "sim://?time_scale=50", "--rangefinder", "sim://", "--camera", "sim://",
+            "--out", tmp_path / "raw", "--frames", "12", "--settle-s", "0", "--ingest", "--store", tmp_path / "store")
+    assert r.exit_code == 0, r.output
+    assert "DONE" in r.stdout and "[1/1] ingested L01-000600-a" in r.stdout
+    assert "1 ingested, 0 failed" in r.stdout and "launcher L01:" in r.stdout
+    q = cli("query", "--store", tmp_path / "store", "--format", "csv", "SELECT run_id, n_frames FROM runs")
+    assert q.stdout.split() == ["run_id,n_frames", "L01-000600-a,12"]

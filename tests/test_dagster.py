@@ -29,6 +29,8 @@ from sensors.runformat import run_id_for
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.store import Store
 
+pytestmark = pytest.mark.dagster
+
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 CHECK_NAMES = {"z_strictly_increasing", "frames_skipped", "registration_rms", "registration_converged",
                "contour_coverage", "spot_visibility"}
