@@ -1,8 +1,7 @@
-"""The Dagster front end (``pipelines/dagster/``): definitions load with the checks of
-``pipelines.checks``; every per-run asset materialised in-process on a temporary instance for a
-simulated run, with the verdicts, reasons, catalog row and stored tables of ``service.ingest_run``;
-blocking and warning checks; retries; re-materialisation; the fleet asset sensor and the inbox sensor
-by their cursors; the sweep; the config-change sensor; the in-process run of ``bore demo``."""
+"""The Dagster front end (``pipelines/dagster/``): definitions with the checks of ``pipelines.checks``;
+the per-run assets on a temporary instance give the verdicts, reasons, catalog rows and tables of
+``service.ingest_run``; blocking and warning checks; retries; re-materialisation; the fleet asset
+sensor and the inbox sensor by their cursors; the sweep; config changes; ``bore demo``'s path."""
 from __future__ import annotations
 
 import json
@@ -83,21 +82,17 @@ def materialised(result):
 
 def verdicts(result):
     """check name -> pass / warn / fail, as Dagster recorded them."""
-    out = {}
-    for c in result.get_asset_check_evaluations():
-        out[c.check_name] = "pass" if c.passed else ("fail" if c.severity == dg.AssetCheckSeverity.ERROR else "warn")
-    return out
+    failed = {dg.AssetCheckSeverity.ERROR: "fail", dg.AssetCheckSeverity.WARN: "warn"}
+    return {c.check_name: "pass" if c.passed else failed[c.severity] for c in result.get_asset_check_evaluations()}
 
 
-SAME_ROW = ("status", "reason", "launcher_id", "shot_count", "n_frames", "n_frames_skipped", "rms_median_um",
-            "config_hash")
+SAME_ROW = ("status", "reason", "launcher_id", "shot_count", "n_frames", "n_frames_skipped", "rms_median_um", "config_hash")
 
 
-def assert_same_row(a: dict, b: dict):
+def assert_same_row(a: dict, b: dict):  # the catalog rows, with the verdicts (Catalog.record_checks)
     assert {k: a[k] for k in SAME_ROW} == {k: b[k] for k in SAME_ROW}
-    if "checks" in a:  # the verdicts the catalog keeps (Catalog.record_checks)
-        assert sorted(json.dumps(c, sort_keys=True) for c in a["checks"] or []) == \
-            sorted(json.dumps(c, sort_keys=True) for c in b["checks"] or [])
+    assert sorted(json.dumps(c, sort_keys=True) for c in a["checks"]) == \
+        sorted(json.dumps(c, sort_keys=True) for c in b["checks"]) != []
 
 
 def test_definitions_load():
@@ -121,9 +116,8 @@ def test_definitions_load():
 
 def test_parallel_job_is_rebuilt_from_its_module():
     """What the multiprocess executor's step processes load: the job rebuilt from the settings."""
-    job = dg.reconstructable(dd.reconstruct_parallel_ingest_job)
-    assert job.get_definition().name == "ingest_run_multiprocess_job"
-    assert job.get_definition().executor_def.name == "multiprocess"
+    job = dg.reconstructable(dd.reconstruct_parallel_ingest_job).get_definition()
+    assert (job.name, job.executor_def.name) == ("ingest_run_multiprocess_job", "multiprocess")
 
 
 def test_every_asset_materialises_and_equals_service_ingest(env, launcher, tmp_path):
@@ -383,8 +377,7 @@ def test_resource_from_settings_and_catalog_in_the_store(env, monkeypatch, tmp_p
     monkeypatch.setenv("BORE_INBOX", str(tmp_path / "i"))
     monkeypatch.setenv("BORE_LIMITS", str(tmp_path / "limits.toml"))
     r = BoreResource.from_settings()
-    assert (r.store_dir, r.inbox_dir, r.limits_path) == (str(tmp_path / "s"), str(tmp_path / "i"),
-                                                         str(tmp_path / "limits.toml"))
+    assert (r.store_dir, r.inbox_dir, r.limits_path) == tuple(str(tmp_path / n) for n in ("s", "i", "limits.toml"))
 
 
 def test_in_process_run_of_an_inbox(tmp_path, launcher, monkeypatch):
@@ -403,6 +396,5 @@ def test_in_process_run_of_an_inbox(tmp_path, launcher, monkeypatch):
         [fleet] = inst.get_run_records(dg.RunsFilter(job_name="fleet_job"))
         assert fleet.dagster_run.run_config["ops"]["wear_trends"]["config"]["launchers"] == ["L01"]
         assert sorted(inst.get_dynamic_partitions("bore_runs")) == ["L01-000000-a", "L01-000300-a", "L01-000600-a"]
-    store = Store(tmp_path / "store")
-    rows = open_catalog(store, Settings(store=str(store.root))).runs()
+    rows = open_catalog(Store(tmp_path / "store"), Settings()).runs()
     assert [(x["status"], x["front_end"]) for x in rows] == [("ingested", "dagster")] * 3
