@@ -13,6 +13,7 @@ inspection after it that is within limits.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -20,9 +21,10 @@ import numpy as np
 import pyarrow as pa
 
 from analytics.deviation import ContourBins
-from analytics.errors import ConfigError
+from analytics.errors import ConfigError, DegenerateFitError
 from analytics.limits import LEVELS, Alert, Levels, MaintenanceLimits, alert_episodes, inter_inspection_rates, message
-from analytics.profile import RAIL_REGIONS
+from analytics.profile import RAIL_REGIONS, BoreProfile
+from analytics.repeatability import icc
 from analytics.wear import TrendConfig, fit_trend
 from analytics.zgrid import ChangeConfig, ZGrid, detect_changes, rate_map, resample_z
 from sensors.trolley_geometry import TROLLEY
@@ -159,9 +161,6 @@ def grid_step_mm(runs: list[dict]) -> float:
 def run_grid(store, run_id: str, step_mm: float):
     """A stored run's deviation on the common z grid, and its contour bins."""
 
-    import json
-
-    from analytics.profile import BoreProfile
 
     dev = store.read_run_table(run_id, "deviation", ["frame", "z_mm", "bin", "deviation_um"]).to_pydict()
     bin_mm = store.read_run_table(run_id, "runs", ["bin_mm"]).column(0)[0].as_py()
@@ -258,9 +257,6 @@ def repeatability(store, launcher_id: str, shot_count: int | None = None) -> lis
     """ICC(2,1) between repeated inspections at the same shot count (``analytics.repeatability``),
     for straightness (side_um, arch_um; targets = z nodes of the common grid) and deviation
     (targets = (z, s) cells). One row per shot count with at least two runs and quantity."""
-    from analytics.errors import DegenerateFitError
-    from analytics.repeatability import icc
-
     runs = store.query("SELECT run_id, shot_count, step_mm FROM runs WHERE launcher_id = ? "
                        "ORDER BY shot_count, started_at, run_id", [launcher_id]).to_pylist()
     by_shot: dict[int, list[dict]] = {}

@@ -7,16 +7,23 @@ from __future__ import annotations
 import base64
 import html
 import io
+import os
 from datetime import datetime, timezone
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 
-from analytics.errors import StoreError
-from analytics.limits import LEVELS
-from storage.files import atomic_write_bytes
+matplotlib.use("Agg")  # a headless report writer: never a window; set before pyplot is imported
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
 
-from .fleet import alert_records, grid_step_mm, load_limits, run_grid
+from analytics.errors import StoreError  # noqa: E402
+from analytics.limits import LEVELS  # noqa: E402
+from analytics.wear import fit_trend  # noqa: E402
+from storage.files import atomic_write_bytes  # noqa: E402
+
+from .fleet import alert_records, grid_step_mm, load_limits, run_grid  # noqa: E402
 
 LEVEL_COLOURS = {"watch": "#e6b800", "warning": "#e67300", "limit": "#cc0000"}
 
@@ -35,8 +42,6 @@ img{max-width:100%;border:1px solid #eee}
 
 
 def _png(fig) -> str:
-    import matplotlib.pyplot as plt
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
     plt.close(fig)
@@ -86,12 +91,6 @@ def _region_spans(bins):
 
 
 def _deviation_map(grid, bins, findings, title) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Rectangle
-
     d = grid.deviation_um.T  # (B, K): s down, z across
     fin = d[np.isfinite(d)]
     lim = float(np.percentile(np.abs(fin), 99.5)) if fin.size else 1.0
@@ -114,8 +113,6 @@ def _deviation_map(grid, bins, findings, title) -> str:
 
 
 def _straightness_plot(curves) -> str:
-    import matplotlib.pyplot as plt
-
     fig, axes = plt.subplots(1, 2, figsize=(14, 3.6), sharex=True)
     cmap = plt.get_cmap("viridis")
     n = max(len(curves), 1)
@@ -133,10 +130,6 @@ def _straightness_plot(curves) -> str:
 
 
 def _trend_plot(series, trend, levels, title) -> str:
-    import matplotlib.pyplot as plt
-
-    from analytics.wear import fit_trend
-
     x, y = series
     fig, ax = plt.subplots(figsize=(6.6, 3.6))
     ax.plot(x, y, "o", color="#1f77b4", label="inspections")
@@ -176,8 +169,6 @@ def _trend_plot(series, trend, levels, title) -> str:
 
 
 def _rate_map_plot(rows, bins) -> str | None:
-    import matplotlib.pyplot as plt
-
     r = [x for x in rows if x["rate_um_per_shot"] is not None and np.isfinite(x["rate_um_per_shot"])]
     if not r:
         return None
@@ -204,10 +195,6 @@ def _rate_map_plot(rows, bins) -> str | None:
 
 def build_report(store, launcher_id: str) -> str:
     """The report's HTML for ``launcher_id``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-
     def q(sql: str, *extra) -> list[dict]:  # every query of the report is about this launcher (bound: ?)
         return store.query(sql, [launcher_id, *extra]).to_pylist()
 
@@ -328,8 +315,6 @@ def build_report(store, launcher_id: str) -> str:
 
 def write_report(store, launcher_id: str, out: Path) -> Path:
     """Write the report atomically; returns its path."""
-    import os
-
     text = build_report(store, launcher_id)
     out = Path(out)
     atomic_write_bytes(out, text.encode())

@@ -178,27 +178,22 @@ def test_bad_endpoint_names_the_setting():
         ObjectStore("s3://bucket/fleet", endpoint="http://")
 
 
-# pipelines/definitions.py still imports storage.store.open_store and reads BORE_* itself: the Dagster
-# worktree's change (storage.open_store, pipelines/settings.py passing the S3 endpoint).
-@pytest.mark.xfail(reason="pipelines/definitions.py not yet on storage.open_store / pipelines.settings", strict=False)
-
-
 @pytest.mark.dagster
 def test_dagster_assets_store_on_s3(s3_env, tmp_path, launcher, monkeypatch):
     import dagster as dg
 
     monkeypatch.setenv("BORE_S3_ENDPOINT", s3_env)  # for pipelines/settings.py
 
-    from pipelines import definitions as d
+    from pipelines.dagster import fleet_assets, resources, run_assets
 
     inbox = tmp_path / "inbox"
     path = _run(inbox, launcher, 300)
-    bore = d.BoreResource(store_dir=_url("dagster"), inbox_dir=str(inbox),
+    bore = resources.BoreResource(store_dir=_url("dagster"), inbox_dir=str(inbox),
                           catalog_url=f"sqlite:///{tmp_path / 'catalog.sqlite'}")
     with dg.instance_for_test() as instance:
-        instance.add_dynamic_partitions(d.RUNS.name, [path.name])
-        res = dg.materialize(d.PER_RUN + d.FLEET, partition_key=path.name, instance=instance,
-                             resources={"bore": bore}, selection=d.PER_RUN)
+        instance.add_dynamic_partitions(run_assets.RUNS.name, [path.name])
+        res = dg.materialize(run_assets.PER_RUN + fleet_assets.FLEET, partition_key=path.name, instance=instance,
+                             resources={"bore": bore}, selection=run_assets.PER_RUN)
         assert res.success
     store = _open(s3_env, "dagster")
     assert store.query("SELECT count(*) AS n FROM runs").column("n")[0].as_py() == 1

@@ -9,18 +9,18 @@ import time
 from pathlib import Path
 from typing import Iterator
 
+import dagster as dg
+
+from .definitions import build_definitions
+from .resources import BoreResource
+from .run_assets import RUNS
+from .sensors import STORED_RUN, fleet_sensor, inbox_sensor
+
 QUIET = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
 
 
 def run_inbox_in_process(inbox: Path, store_dir: Path, home: Path, catalog_url: str | None = None) -> Iterator[str]:
     """Yields one line per Dagster run (the ingest of each run, then the fleet refresh)."""
-    import dagster as dg
-
-    from .definitions import build_definitions
-    from .resources import BoreResource
-    from .run_assets import RUNS
-    from .sensors import STORED_RUN, fleet_sensor, inbox_sensor
-
     home = Path(home).absolute()
     home.mkdir(parents=True, exist_ok=True)
     if not (home / "dagster.yaml").exists():

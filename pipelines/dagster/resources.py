@@ -8,6 +8,10 @@ from typing import Optional
 
 import dagster as dg
 
+from pipelines.checks import CheckThresholds
+from pipelines.config import load_pipeline_config
+from pipelines.settings import get_settings, open_catalog, open_store
+
 
 class BoreResource(dg.ConfigurableResource):
     """Store (folder or ``s3://bucket/prefix``), inbox, catalog URL (None: SQLite in the store), the
@@ -23,40 +27,28 @@ class BoreResource(dg.ConfigurableResource):
 
     @classmethod
     def from_settings(cls, settings=None) -> "BoreResource":
-        from pipelines.settings import get_settings
-
         s = settings or get_settings()
         return cls(store_dir=str(s.store), inbox_dir=str(s.inbox), catalog_url=s.catalog_url,
                    config_path=s.config_path, limits_path=s.limits_path)
 
     def settings(self):
         """The process settings with this resource's locations in place of the environment's."""
-        from pipelines.settings import get_settings
-
         return dataclasses.replace(get_settings(), store=self.store_dir, inbox=self.inbox_dir,
                                    catalog_url=self.catalog_url, config_path=self.config_path,
                                    limits_path=self.limits_path)
 
     def store(self):
-        from pipelines.settings import open_store
-
         return open_store(self.store_dir, settings=self.settings())
 
     def catalog(self, store=None):
-        from pipelines.settings import open_catalog
-
         # the store's location is enough (SQLite in a store folder): no need to open an S3 store for it
         return open_catalog(store if store is not None else self.store_dir, settings=self.settings())
 
     def pipeline_config(self):
         """The stage settings (``BORE_CONFIG``); ConfigError naming the file when unreadable."""
-        from pipelines.config import load_pipeline_config
-
         return load_pipeline_config(self.config_path)
 
     def thresholds(self):
-        from pipelines.checks import CheckThresholds
-
         return CheckThresholds(**self.check_thresholds)
 
     def run_path(self, run_id: str, catalog=None) -> Path:

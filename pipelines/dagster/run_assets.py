@@ -22,6 +22,7 @@ import numpy as np
 
 from analytics.errors import BoreError, RunFormatError
 from pipelines import checks, processing, service
+from pipelines.config import load_pipeline_config
 
 from .checks import check_results, check_specs
 from .resources import BoreResource
@@ -80,8 +81,6 @@ def _asset(**kw):
 def validated_run(context: dg.AssetExecutionContext, bore: BoreResource):
     """The run read and validated against bore-run/1 (raw trolley runs extracted first; frames with
     too few points skipped and reported), with the stage settings it is processed with."""
-    from pipelines.config import load_pipeline_config
-
     run_id, cat = context.partition_key, bore.catalog()
     path = bore.run_path(run_id, cat)
 
