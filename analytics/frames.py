@@ -62,14 +62,14 @@ def pad_frames_xy(frame_index: np.ndarray, x: np.ndarray, y: np.ndarray, n_frame
         idx, x, y = idx[order], np.asarray(x)[order], np.asarray(y)[order]
     counts = np.bincount(idx, minlength=n_frames)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    pos = np.arange(idx.size) - starts[idx]
     m = int(counts.max()) if counts.size else 0
-    out = np.zeros((n_frames, m, 2))
-    mask = np.zeros((n_frames, m), dtype=bool)
-    out[idx, pos, 0] = x
-    out[idx, pos, 1] = y
-    mask[idx, pos] = True
-    return PaddedFrames(out, mask, counts)
+    flat = np.arange(idx.size) + (idx * m - starts[idx])  # row-major position in the (F, M) padding
+    out = np.zeros((n_frames * m, 2))
+    mask = np.zeros(n_frames * m, dtype=bool)
+    out[flat, 0] = x
+    out[flat, 1] = y
+    mask[flat] = True
+    return PaddedFrames(out.reshape(n_frames, m, 2), mask.reshape(n_frames, m), counts)
 
 
 def rotate(xy: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, BinaryIO, ContextManager, Iterable, Mapping, Sequence, Union
 
+import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -194,22 +195,41 @@ class BoreStore(abc.ABC):
             con.execute(stmt)
 
     def connect(self):
-        """An in-memory DuckDB connection with the store's views."""
-        import duckdb
-
+        """An in-memory DuckDB connection with the store's views (yours to use and close)."""
         con = duckdb.connect(":memory:")
         self._create_views(con)
         return con
+
+    #: The views' text decides whether a connection can be reused for the next query: a folder
+    #: store's views read globs that DuckDB expands at every query, so they stay current until a
+    #: dataset gets its first file (the text changes then). An S3 store's views are datasets of the
+    #: versions current when they were made: it connects afresh for every query.
+    reuse_connection: bool = False
+
+    def _views_connection(self):
+        """The connection ``query`` uses: reused while the views' text is unchanged (saves ~20 ms a
+        query), else new. Each query runs on its own cursor of it."""
+        if not self.reuse_connection:
+            return self.connect()
+        stmts = tuple(self._view_statements(None))
+        cached = getattr(self, "_cached_views", None)
+        if cached is not None and cached[0] == stmts:
+            return cached[1].cursor()
+        con = duckdb.connect(":memory:")
+        for stmt in stmts:
+            con.execute(stmt)
+        if cached is not None:
+            cached[1].close()
+        self._cached_views = (stmts, con)
+        return con.cursor()
 
     def query(self, sql: str, params: Params = None) -> pa.Table:
         """Run DuckDB SQL over the views; returns an Arrow table. ``params`` are bound to the
         placeholders (``?`` or ``$1`` from a list, ``$name`` from a dict), never pasted into ``sql``:
         ``store.query("SELECT * FROM runs WHERE launcher_id = ?", [launcher_id])``."""
-        import duckdb
-
         if params is not None and not isinstance(params, Mapping):
             params = list(params)
-        con = self.connect()
+        con = self._views_connection()
         try:
             rel = con.sql(sql, params=params)
             if rel is None:  # a statement without a result

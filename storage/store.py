@@ -30,6 +30,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
 
+import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -49,6 +50,8 @@ _DATASET_GLOB = "runs/*/*/*/{name}.parquet"
 
 class Store(BoreStore):
     """A store folder. Opening it creates it when missing and undoes any interrupted write."""
+
+    reuse_connection = True  # the views read globs (see BoreStore.reuse_connection)
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).absolute()
@@ -190,8 +193,6 @@ class Store(BoreStore):
         """(Re)write ``bore.duckdb`` with the views, atomically. The views read globs, so their text
         changes only when a dataset gets its first file: when it is unchanged (``bore.duckdb.views``
         holds its hash, written after the database) the file is left as it is (saves ~0.1 s a write)."""
-        import duckdb
-
         target = self.root / "bore.duckdb"
         stmts = self._view_statements(None)
         digest = hashlib.sha256("\n".join(stmts).encode()).hexdigest()
