@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from analytics.errors import BoreError, ProfileError, RunFormatError
 from analytics.frames import PaddedFrames, pad_frames_xy
@@ -204,14 +206,12 @@ def peek_meta(run_dir: str | os.PathLike) -> dict:
 
 # ---------------------------------------------------------------------------- parquet tables
 def _read_table(path: Path, required: dict, optional: dict) -> dict[str, np.ndarray]:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     file = str(path)
     if not path.is_file():
         raise RunFormatError("file not found", file=file)
     try:
-        schema = pq.read_schema(path)
+        pf = pq.ParquetFile(path)  # one file: no dataset machinery (pyarrow.dataset costs ~0.05 s to import)
+        schema = pf.schema_arrow
     except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... for damaged files
         raise RunFormatError(f"unreadable or truncated Parquet: {exc}", file=file) from None
     cols = {}
@@ -228,7 +228,7 @@ def _read_table(path: Path, required: dict, optional: dict) -> dict[str, np.ndar
             expected = "an integer type (int32)" if kind == "int" else "a floating type (float32 or float64)"
             raise RunFormatError(f"expected {expected}, got {typ}", file=file, field=name)
     try:
-        table = pq.read_table(path, columns=list(wanted))
+        table = pf.read(columns=list(wanted))
     except Exception as exc:
         raise RunFormatError(f"unreadable or truncated Parquet: {exc}", file=file) from None
     for name, kind in wanted.items():
@@ -346,9 +346,6 @@ def write_run(run_dir: str | os.PathLike, meta: dict, frames: dict[str, np.ndarr
     ``extra`` maps further relative file names to bytes, or to dicts of columns (written as
     Parquet); the simulator stores its ground truth this way.
     """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     final = Path(run_dir)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.", suffix=".tmp"))

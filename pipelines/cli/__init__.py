@@ -16,6 +16,7 @@ module             commands
 """
 from __future__ import annotations
 
+import gc
 import sys
 
 import typer
@@ -53,6 +54,11 @@ for _module in (simulate, ingest, query, trolley, bench):
 def main() -> None:
     """Entry point: BoreErrors (exit 2) and unexpected errors (exit 3) end as one line on stderr,
     never a traceback (BORE_DEBUG=1 shows it)."""
+    # A command is a short-lived process that imports a lot (numpy, scipy, numba, SQLAlchemy): the
+    # cyclic collector's default threshold (700 allocations) runs it hundreds of times during the
+    # imports for nothing. Measured: -0.07 s of a 2 s `bore ingest`. Large arrays are freed by
+    # reference counting either way.
+    gc.set_threshold(100_000, 50, 100)
     try:
         app(standalone_mode=True)
     except BoreError as exc:
