@@ -85,10 +85,12 @@ def rows_table(rows: list[dict]):
 
 def print_run(rep, i: int, n: int, debug: bool = False) -> None:
     """The lines of one ``RunReport`` of a batch: ingested (frames, skipped, rms, seconds) and its
-    warnings, or ``FAILED <path>: <reason>`` on stderr (with the traceback of a bug when ``debug``)."""
+    warnings, or ``FAILED <path>: <reason>`` on stderr (with the traceback of a bug when ``debug``);
+    the path is left out when the reason already starts with it."""
     prefix = f"[{i}/{n}]"
     if not rep.ok:
-        typer.echo(f"{prefix} FAILED {rep.source}: {rep.reason}", err=True)
+        where = "" if str(rep.reason).startswith(str(rep.source)) else f"{rep.source}: "
+        typer.echo(f"{prefix} FAILED {where}{rep.reason}", err=True)
         if debug and rep.traceback:
             typer.echo(rep.traceback.rstrip("\n"), err=True)
         return
