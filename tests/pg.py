@@ -17,6 +17,8 @@ import tempfile
 from contextlib import contextmanager
 from typing import Iterator, Optional
 
+from pipelines.settings import get_settings
+
 
 def _bin(name: str) -> Optional[str]:
     found = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"))
@@ -32,7 +34,7 @@ def _free_port() -> int:
 @contextmanager
 def local_server() -> Iterator[tuple[Optional[str], str]]:
     """Yields (url or None, why not)."""
-    url = os.environ.get("BORE_TEST_PG_URL")
+    url = get_settings().test_pg_url  # BORE_TEST_PG_URL, read with every other setting
     if url:
         yield url, ""
         return

@@ -34,7 +34,7 @@ pytestmark = [pytest.mark.dagster, pytest.mark.postgres, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
-N_RUNS = int(__import__("os").environ.get("BORE_TEST_N_PAR", "5"))
+N_RUNS = 5
 
 
 @pytest.fixture(scope="module")
