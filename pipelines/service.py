@@ -40,7 +40,7 @@ from .config import PipelineConfig
 from .fleet import alert_records, load_limits, refresh_launcher
 
 __all__ = ["RunReport", "BatchReport", "begin", "validate", "apply_checks", "store_run", "fail", "ingest_run",
-           "ingest_runs", "refresh_fleet", "sync_alerts", "expand_run_dirs", "load_limits"]
+           "ingest_runs", "refresh_fleet", "sync_alerts", "all_launchers", "expand_run_dirs", "load_limits"]
 
 
 @dataclass(frozen=True)
@@ -227,6 +227,7 @@ def sync_alerts(store: BoreStore, catalog: Catalog, launchers: Iterable[str]) ->
 
 
 def all_launchers(store: BoreStore) -> list[str]:
+    """Every launcher with a run in the store."""
     return store.query("SELECT DISTINCT launcher_id FROM runs ORDER BY 1").column(0).to_pylist()
 
 

@@ -17,13 +17,13 @@ variable               default                         what it sets
 =====================  ==============================  ==============================================
 
 Front ends take a :class:`Settings` (``get_settings()`` reads the environment) and pass explicit
-values down: ``storage/`` and ``analytics/`` never read the environment. Command-line options
-override settings (``Settings.replace``).
+values down: ``storage/`` and ``analytics/`` never read the environment. A command-line option
+overrides its setting (``--store`` over ``BORE_STORE``, ...).
 """
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping
 
@@ -67,15 +67,6 @@ class Settings:
                 continue
             values[name] = raw.strip().lower() not in _FALSE if name == "debug" else raw
         return cls(**values)
-
-    def replace(self, **changes) -> "Settings":
-        """These settings with the given fields changed; ``None`` values are ignored (an option not given)."""
-        known = {f.name for f in fields(self)}
-        unknown = set(changes) - known
-        if unknown:
-            raise TypeError(f"unknown settings: {sorted(unknown)}")
-        return replace(self, **{k: (str(v) if isinstance(v, Path) else v) for k, v in changes.items()
-                                if v is not None})
 
 
 def get_settings() -> Settings:

@@ -1,0 +1,43 @@
+"""Settings: every BORE_* variable is read in pipelines/settings.py, and only there."""
+import re
+from pathlib import Path
+
+from pipelines.settings import VARIABLES, Settings, open_catalog, open_store, store_location
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_variables_become_typed_settings_and_empty_means_unset():
+    s = Settings.from_env({"BORE_STORE": "/data/store", "BORE_CATALOG_URL": "", "BORE_DEBUG": "0",
+                           "BORE_INBOX": "/inbox", "AWS_DEFAULT_REGION": "eu-west-1", "AWS_REGION": "eu-north-1"})
+    assert (s.store, s.inbox, s.catalog_url, s.debug) == ("/data/store", "/inbox", None, False)
+    assert s.s3_region == "eu-north-1"  # AWS_REGION wins over AWS_DEFAULT_REGION, as in the AWS SDKs
+    assert Settings.from_env({"BORE_DEBUG": "yes"}).debug is True
+    assert Settings.from_env({}) == Settings()
+
+
+def test_an_option_beats_the_setting_and_s3_urls_survive_pathlib():
+    s = Settings(store="/from/env")
+    assert store_location("/from/option", s) == "/from/option"
+    assert store_location(None, s) == "/from/env"
+    assert store_location(Path("s3://bucket/prefix"), s) == "s3://bucket/prefix"
+
+
+def test_catalog_defaults_to_sqlite_in_the_store(tmp_path):
+    store = open_store(tmp_path / "st", Settings())
+    cat = open_catalog(store, Settings())
+    assert cat.url == f"sqlite:///{tmp_path / 'st' / 'catalog.sqlite'}"
+    other = open_catalog(tmp_path / "st", Settings(catalog_url=f"sqlite:///{tmp_path / 'c.db'}"))
+    assert other.url.endswith("c.db")
+
+
+def test_no_other_module_reads_a_bore_variable():
+    readers = set()
+    for path in ROOT.glob("*/**/*.py"):
+        if ".venv" in path.parts or path.parts[len(ROOT.parts)] in ("tests", "build"):
+            continue
+        text = path.read_text()
+        if re.search(r"""environ(?:\.get)?[\(\[]\s*["']BORE_""", text) or re.search(r"getenv\(\s*[\"']BORE_", text):
+            readers.add(str(path.relative_to(ROOT)))
+    assert readers == set(), readers
+    assert all(v.startswith(("BORE_", "AWS_")) for v in VARIABLES)
