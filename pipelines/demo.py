@@ -10,10 +10,10 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from pipelines.cli._output import format_table, rows_table
-from pipelines.config import PipelineConfig
+from pipelines.config import load_pipeline_config
 from pipelines.report import write_report
 from pipelines.service import ingest_runs, load_limits
-from pipelines.settings import open_catalog, open_store
+from pipelines.settings import get_settings, open_catalog, open_store
 from sensors.campaign import simulate_campaign
 from sensors.simulator import ScanConfig
 
@@ -67,8 +67,8 @@ def run_demo(out: Path, frames: int = 833, seed: int = 0, dagster: bool = True,
             echo(f"    {line}")
     else:
         echo(f"2/3 ingesting into {store.root}")
-        report = ingest_runs(paths, store, open_catalog(store), PipelineConfig(), load_limits(store.root),
-                             front_end="demo")
+        report = ingest_runs(paths, store, open_catalog(store), load_pipeline_config(get_settings().config_path),
+                             load_limits(store.root), front_end="demo")
         for rep in report.runs:
             echo(f"    {rep.run_id}: {rep.n_frames} frames, median rms_um {rep.rms_median_um:.2f}, {rep.seconds:.1f} s"
                  if rep.ok else f"    {rep.run_id}: FAILED {rep.reason}")

@@ -30,6 +30,8 @@ from analytics.zgrid import ChangeConfig, ZGrid, detect_changes, rate_map, resam
 from sensors.trolley_geometry import TROLLEY
 from storage.fleet import FLEET_SCHEMAS
 
+from .settings import get_settings
+
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
 SUMMARY_METRICS = ("mean_um", "p01_um", "p99_um", "min_um", "max_um")
 
@@ -43,7 +45,9 @@ class FleetConfig:
 
 
 def load_limits(store_root: Path, path: Path | None = None) -> MaintenanceLimits:
-    """The limits in force: ``path``, else ``STORE/limits.toml``, else the packaged example."""
+    """The limits in force: ``path``, else ``$BORE_LIMITS``, else ``STORE/limits.toml``, else the
+    packaged example. Every front end (ingest, refresh, report, demo, Dagster) resolves them here."""
+    path = path or get_settings().limits_path
     in_store = [] if str(store_root).startswith("s3://") else [Path(store_root) / "limits.toml"]
     for p in ([Path(path)] if path else []) + in_store + [EXAMPLE_LIMITS]:
         if p.exists() or p == Path(path or ""):

@@ -41,3 +41,14 @@ def test_no_other_module_reads_a_bore_variable():
             readers.add(str(path.relative_to(ROOT)))
     assert readers == set(), readers
     assert all(v.startswith(("BORE_", "AWS_")) for v in VARIABLES)
+
+
+def test_bore_limits_is_honoured_by_every_door(tmp_path, monkeypatch):
+    from pipelines.fleet import EXAMPLE_LIMITS, load_limits
+
+    mine = tmp_path / "mine.toml"
+    mine.write_text(EXAMPLE_LIMITS.read_text())
+    assert load_limits(tmp_path).source == str(EXAMPLE_LIMITS)
+    monkeypatch.setenv("BORE_LIMITS", str(mine))
+    assert load_limits(tmp_path).source == str(mine)  # ingest, refresh, report and the demo call this
+    assert load_limits(tmp_path, EXAMPLE_LIMITS).source == str(EXAMPLE_LIMITS)  # an option beats the setting

@@ -38,7 +38,7 @@ def load_limits(store, path: Optional[Path]):
     """The maintenance limits: ``--limits``, else ``$BORE_LIMITS``, else STORE/limits.toml, else the example."""
     from pipelines.service import load_limits as _load
 
-    return _load(store.root, path or settings().limits_path)
+    return _load(store.root, path)
 
 
 def load_config(path: Optional[Path]):
