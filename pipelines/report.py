@@ -10,6 +10,7 @@ import io
 import os
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Callable
 
 import matplotlib
 import numpy as np
@@ -193,8 +194,9 @@ def _rate_map_plot(rows, bins) -> str | None:
     return _png(fig)
 
 
-def build_report(store, launcher_id: str) -> str:
-    """The report's HTML for ``launcher_id``."""
+def build_report(store, launcher_id: str, progress: Callable[[str], None] | None = None) -> str:
+    """The report's HTML for ``launcher_id``; ``progress(stage)`` is told each stage as it begins."""
+    say = progress or (lambda _stage: None)
     def q(sql: str, *extra) -> list[dict]:  # every query of the report is about this launcher (bound: ?)
         return store.query(sql, [launcher_id, *extra]).to_pylist()
 
@@ -253,12 +255,14 @@ def build_report(store, launcher_id: str) -> str:
                                ("n_frames", "frames", 0), ("n_frames_skipped", "skipped", 0), ("step_mm", "step_mm", 1),
                                ("rms_median_um", "median rms_um", 2), ("notes", "notes", None)]))
     # 4. latest deviation map
+    say("deviation map of the latest inspection")
     step = grid_step_mm(runs)
     grid, bins = run_grid(store, latest["run_id"], step)
     parts.append("<h2>Latest deviation map</h2>")
     parts.append(_deviation_map(grid, bins, findings, f"{latest['run_id']} at {latest['shot_count']:,} shots: "
                                 "bore surface unrolled over (z, s)"))
     # 5. straightness
+    say(f"straightness of {len(runs)} inspection(s)")
     curves = []
     for r in runs:
         t = store.read_run_table(r["run_id"], "straightness", ["z_mm", "side_um", "arch_um"]).to_pydict()
@@ -266,6 +270,7 @@ def build_report(store, launcher_id: str) -> str:
     parts.append("<h2>Straightness (eq. 8)</h2>")
     parts.append(_straightness_plot(curves))
     # 6. trends
+    say("trend plots")
     parts.append("<h2>Wear trends and forecasts</h2>")
     summ = q("SELECT r.shot_count, r.region, r.mean_um, r.p99_um, r.min_um FROM region_summary r "
              "WHERE r.launcher_id = ? ORDER BY shot_count")
@@ -296,6 +301,7 @@ def build_report(store, launcher_id: str) -> str:
                  "limit, with the 90 % prediction interval; given only when the slope is significant (least-squares "
                  "t-test, p &lt; 0.05, at least 3 inspections since the last maintenance).</p>")
     # 7. wear-rate map
+    say("wear-rate map")
     rm = q("SELECT z_mm, s_mm, rate_um_per_shot FROM wear_rate_map WHERE launcher_id = ?")
     img = _rate_map_plot(rm, bins)
     parts.append("<h2>Where it wears</h2>")
@@ -313,9 +319,9 @@ def build_report(store, launcher_id: str) -> str:
     return "\n".join(parts)
 
 
-def write_report(store, launcher_id: str, out: Path) -> Path:
-    """Write the report atomically; returns its path."""
-    text = build_report(store, launcher_id)
+def write_report(store, launcher_id: str, out: Path, progress: Callable[[str], None] | None = None) -> Path:
+    """Write the report atomically; returns its path. ``progress``: as :func:`build_report`."""
+    text = build_report(store, launcher_id, progress)
     out = Path(out)
     atomic_write_bytes(out, text.encode())
     os.chmod(out, 0o644)  # a report is for reading by others

@@ -106,16 +106,21 @@ def ingest_figures(frames: int = 833, points: int = 2000, batch: int = 6, repeat
     return rows
 
 
-def size_rows(sizes=(5000,), points: int = 2000, repeats: int = 1, workdir: Path | None = None) -> list[dict]:
+def size_rows(sizes=(5000,), points: int = 2000, repeats: int = 1, workdir: Path | None = None,
+              echo=None) -> list[dict]:
     """Figure (d): ``bore ingest`` of one run of each size, with the launcher refresh that follows by
-    default and without it (``--no-refresh``), with the stage timings the ingest stored."""
+    default and without it (``--no-refresh``), with the stage timings the ingest stored. ``echo``
+    is told each stage."""
+    say = echo or (lambda _msg: None)
     root = Path(workdir or tempfile.mkdtemp(prefix="bore-bench-"))
     rows = []
     try:
         for n in sizes:
+            say(f"simulating a run of {n} frames x {points} points")
             run_dir = make_runs(root / f"size-{n}", 1, n, points, seed=n)[0]
             store = root / f"store-{n}"
             base = bore_command("ingest", run_dir, "--store", store)
+            say(f"timing bore ingest of the {n}-frame run, with and without the refresh")
             measure(base)  # warm the numba cache
             for refresh in (True, False):
                 wall, rss = best_of(base + ([] if refresh else ["--no-refresh"]), repeats)

@@ -12,7 +12,10 @@ module             commands
 ``simulate``       ``simulate``
 ``trolley``        ``calibrate``, ``simulate-trolley``, ``extract``, ``acquire``
 ``bench``          ``bench accuracy|registration|ingest|extraction|trolley|fleet``
+``export``         ``export``
 =================  ============================================================================
+
+Help follows click's conventions (``_help.BoreCommand``); ``bore --version`` prints the version.
 """
 from __future__ import annotations
 
@@ -20,12 +23,13 @@ import gc
 import sys
 
 import typer
-from typer.core import TyperGroup
 
 from analytics.errors import BoreError
 
+from ._help import BoreGroup
 
-class _BoreGroup(TyperGroup):
+
+class _BoreGroup(BoreGroup):
     """A BoreError from any command ends it as ``error: ...`` on stderr with exit code 2."""
 
     def invoke(self, ctx):
@@ -45,9 +49,33 @@ app = typer.Typer(
           "every BORE_* variable is described in pipelines/settings.py."),
 )
 
-from . import bench, ingest, query, simulate, trolley  # noqa: E402  (each registers its commands on app)
 
-for _module in (simulate, ingest, query, trolley, bench):
+def version_text() -> str:
+    """``bore X.Y.Z (bore-health, Python 3.11.x)``: the installed package's version."""
+    from importlib import metadata
+
+    try:
+        v = metadata.version("bore-health")
+    except metadata.PackageNotFoundError:
+        v = "unknown (not installed)"
+    return f"bore {v} (bore-health, Python {sys.version.split()[0]})"
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(version_text())
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    pass
+
+
+from . import bench, export, ingest, query, simulate, trolley  # noqa: E402  (each registers its commands on app)
+
+for _module in (simulate, ingest, query, export, trolley, bench):
     _module.register(app)
 
 

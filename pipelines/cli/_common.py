@@ -20,18 +20,68 @@ def settings():
     return get_settings()
 
 
-def open_store(location: Optional[Path]):
-    """The store named by the option, else the settings' (``$BORE_STORE``)."""
+def open_store(location: Optional[Path], create: bool = True):
+    """The store named by the option, else the settings' (``$BORE_STORE``). With ``create=False``
+    (every command that only reads a store) a folder that is not a store is refused and nothing is
+    created (:func:`require_store`)."""
     from pipelines.settings import open_store as _open
 
+    if not create:
+        require_store(location)
     return _open(location, settings())
 
 
-def open_catalog(store):
-    """The run catalog of ``store`` (a store, a folder, or None for the settings' store)."""
+def require_store(location: Optional[Path]) -> None:
+    """End the command when the store folder named by ``location`` (or ``$BORE_STORE``) does not
+    exist or is not a store (has neither ``runs/`` nor ``_schema/``): opening a folder store creates
+    it, so a mistyped ``--store`` would otherwise answer from a new, empty store. An
+    ``s3://`` store is not checked here (its prefix exists once a run is written)."""
+    from pipelines.settings import store_location
+
+    loc = store_location(location, settings())
+    if loc.startswith("s3://"):
+        return
+    root = Path(loc).absolute()
+    via = "--store" if location is not None else ("$BORE_STORE" if settings().store != "bore-store" else
+                                                  "the default store (./bore-store; --store or $BORE_STORE name another)")
+    if not root.exists():
+        fail(f"store {root} does not exist ({via}); 'bore ingest RUN_DIR --store {root}' creates it")
+    if not ((root / "runs").is_dir() or (root / "_schema").is_dir()):
+        fail(f"store {root}: is not a store (no runs/ or _schema/ in it; {via})")
+
+
+def open_catalog(store, create: bool = True):
+    """The run catalog of ``store`` (a store, a folder, or None for the settings' store). With
+    ``create=False`` a catalog in a store folder that does not exist is refused (as :func:`require_store`);
+    a catalog at ``$BORE_CATALOG_URL`` is opened as it is."""
     from pipelines.settings import open_catalog as _open
 
+    if not create and not settings().catalog_url and (store is None or isinstance(store, (str, Path))):
+        require_store(store)
     return _open(store, settings())
+
+
+def pick_launcher(store, launcher: Optional[str]) -> str:
+    """``--launcher``, else the store's only launcher; a store with none or several is refused."""
+    if launcher:
+        return launcher
+    from pipelines.service import all_launchers
+
+    ids = all_launchers(store)
+    if len(ids) == 1:
+        return ids[0]
+    if not ids:
+        fail(f"store {store.root} has no runs: nothing to report on")
+    fail(f"--launcher: the store has {len(ids)} launchers ({', '.join(ids[:10])}{', ...' if len(ids) > 10 else ''}); "
+         "name one")
+
+
+def check_paths_exist(paths, option: str = "RUN_DIR") -> None:
+    """End the command, before anything is opened or created, when a named path does not exist."""
+    missing = [p for p in paths if not Path(p).exists()]
+    if missing:
+        fail(f"{option}: {', '.join(str(Path(p).absolute()) for p in missing)} "
+             f"do{'es' if len(missing) == 1 else ''} not exist")
 
 
 def load_limits(store, path: Optional[Path]):
@@ -55,16 +105,23 @@ def ingest_batch(paths: list[Path], store: Optional[Path], config: Optional[Path
     with its ``exit_code``)."""
     from pipelines import service
 
-    from ._output import print_batch_end, print_run
+    from ._output import Stages, print_batch_end, print_run
 
+    check_paths_exist(paths)
+    stages = Stages("ingest")
+    stages("loading the pipeline")
     st = open_store(store)
     cfg = load_config(config)
     lim = load_limits(st, limits)
     debug = debug or settings().debug
 
     def progress(event, rep, i, n):
-        if event == "done":
+        if event == "start":
+            stages(f"run {i}/{n}: validating, registering, gridding, storing")
+        elif event == "done":
             print_run(rep, i, n, debug)
+        elif event == "refresh":
+            stages("refreshing trends, findings and alerts")
 
     report = service.ingest_runs(paths, st, open_catalog(st), cfg, lim, progress=progress, front_end=front_end,
                                  refresh=refresh)

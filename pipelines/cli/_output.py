@@ -7,6 +7,7 @@ import io
 import json
 import math
 import sys
+import time
 from enum import Enum
 
 import typer
@@ -24,22 +25,66 @@ def fail(message: str, code: int = 2):
     raise typer.Exit(code)
 
 
-def fmt_number(v) -> str:
-    """A cell as text: floats with up to 4 decimals (tiny or huge ones in 4 significant digits)."""
+#: Decimals shown in table output, by the unit at the end of a column's name (longest match first):
+#: 0.1 um, 1 um in mm, 1 urad, 10 ms, ... ``None``: 4 significant digits. CSV and JSON keep full precision.
+DECIMALS: tuple[tuple[str, int | None], ...] = (
+    ("_um_per_shot", None), ("_per_shot", None), ("shot_count", 0), ("_mm2", 1), ("_mm3", 2), ("_um", 1),
+    ("_mm", 3), ("_mrad", 3), ("_rad", 6), ("_px", 3), ("_mb", 1), ("_s", 2), ("_per_s", 1), ("_x", 1),
+    ("p_value", None), ("icc", 3), ("ci_low", 3), ("ci_high", 3), ("coverage", 3), ("coverage_median", 3),
+    ("value", 1), ("threshold", 1),
+)
+
+
+def column_decimals(name: str | None) -> int | None:
+    """The decimals a column shows in a table (None: 4 significant digits), from its unit suffix."""
+    if not name:
+        return None
+    best = None
+    for suffix, dec in DECIMALS:
+        if name == suffix or name.endswith(suffix):
+            if best is None or len(suffix) > len(best[0]):
+                best = (suffix, dec)
+    return best[1] if best else None
+
+
+def fmt_number(v, name: str | None = None) -> str:
+    """A cell as text: a float rounded to the precision of its column's unit (:data:`DECIMALS`:
+    ``deviation_um`` 0.1 um, ``z_mm`` 1 um, ...), else to 4 significant digits; ``inf``, ``NaN``."""
     if v is None:
         return ""
     if isinstance(v, float):
         if v != v:
             return "NaN"
-        if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e9):
-            return f"{v:.4g}"
-        text = f"{v:.4f}".rstrip("0")
-        return text + "0" if text.endswith(".") else text
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        dec = column_decimals(name)
+        if dec is None:
+            if v == 0:
+                return "0"
+            if abs(v) < 1e-4 or abs(v) >= 1e9:
+                return f"{v:.3e}"
+            dec = min(max(0, 3 - int(math.floor(math.log10(abs(v))))), 8)
+            text = f"{v:.{dec}f}"
+            return text.rstrip("0").rstrip(".") if "." in text else text
+        text = f"{v:.{dec}f}"
+        return text[1:] if text.startswith("-") and float(text) == 0 else text
+    if hasattr(v, "strftime") and hasattr(v, "hour"):  # a timestamp: UTC to the second
+        if getattr(v, "tzinfo", None) is not None:
+            from datetime import timezone
+
+            v = v.astimezone(timezone.utc)
+        return v.strftime("%Y-%m-%d %H:%M:%S")
     return str(v)
 
 
-def format_table(table, fmt: Fmt = Fmt.table) -> str:
-    """An Arrow table as an aligned table with a row count, CSV with a header, or JSON records."""
+def _clip(text: str, width: int) -> str:
+    return text if len(text) <= width else text[:max(width - 3, 0)] + "..."
+
+
+def format_table(table, fmt: Fmt = Fmt.table, max_width: int | None = None, shrink: str | None = None) -> str:
+    """An Arrow table as an aligned table with a row count (numbers rounded to their column's
+    precision), CSV with a header, or JSON records (both at full precision). With ``max_width``
+    the text column ``shrink`` is cut (ending in ``...``) so that the table's lines fit."""
     rows = table.to_pylist()
     cols = table.column_names
     out = io.StringIO()
@@ -56,9 +101,14 @@ def format_table(table, fmt: Fmt = Fmt.table) -> str:
         json.dump([{c: clean(r[c]) for c in cols} for r in rows], out, indent=1)
         out.write("\n")
     else:
-        cells = [[fmt_number(r[c]) for c in cols] for r in rows]
+        cells = [[fmt_number(r[c], c) for c in cols] for r in rows]
         numeric = [bool(rows) and all(isinstance(r[c], (int, float)) or r[c] is None for r in rows) for c in cols]
         widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(cols)]
+        if max_width and shrink in cols and sum(widths) + 2 * (len(cols) - 1) > max_width:
+            k = cols.index(shrink)
+            widths[k] = max(len(shrink), max_width - (sum(widths) - widths[k]) - 2 * (len(cols) - 1))
+            for row in cells:
+                row[k] = _clip(row[k], widths[k])
 
         def line(values):
             return "  ".join(v.rjust(w) if num else v.ljust(w)
@@ -71,8 +121,8 @@ def format_table(table, fmt: Fmt = Fmt.table) -> str:
     return out.getvalue()
 
 
-def print_table(table, fmt: Fmt = Fmt.table, out=None) -> None:
-    (out or sys.stdout).write(format_table(table, fmt))
+def print_table(table, fmt: Fmt = Fmt.table, out=None, max_width: int | None = None, shrink: str | None = None) -> None:
+    (out or sys.stdout).write(format_table(table, fmt, max_width, shrink))
 
 
 def rows_table(rows: list[dict]):
@@ -110,3 +160,40 @@ def print_batch_end(report, store_root) -> None:
         typer.echo(f"launcher {lid}: {c['trends']} trends, {c['findings']} finding(s), "
                    f"{c['open_alerts']} open alert(s) of {c['alerts']} (limits: {report.limits_source})")
     typer.echo(f"{report.n_ingested} ingested, {report.n_failed} failed; store {store_root}")
+
+
+class Stages:
+    """Progress of a long command, one line per stage on stderr: ``LABEL: STAGE (at 3.2 s)``. For
+    work over ~3 s (``bore report``, ``bore ingest``, ``bore bench ...``); stdout keeps the results."""
+
+    def __init__(self, label: str):
+        self.label = label
+        self.t0 = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        typer.echo(f"{self.label}: {stage} (at {time.perf_counter() - self.t0:.1f} s)", err=True)
+
+
+class Counter:
+    """Progress of ``total`` steps on stderr without a flood: on a terminal one line redrawn in place,
+    else a line at most every ``every_s`` seconds and one at the end (a 20-frame extraction that
+    takes a second prints one line)."""
+
+    def __init__(self, what: str, total: int, every_s: float = 2.0, stream=None):
+        self.what, self.total, self.every_s = what, total, every_s
+        self.stream = stream if stream is not None else sys.stderr
+        self.t0 = self.last = time.perf_counter()
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def __call__(self, done: int) -> None:
+        now = time.perf_counter()
+        end = done >= self.total
+        if not end and now - self.last < (0.2 if self.tty else self.every_s):
+            return
+        self.last = now
+        text = f"{self.what} {done}/{self.total} ({now - self.t0:.1f} s)"
+        if self.tty:
+            self.stream.write("\r" + text + ("\n" if end else ""))
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()

@@ -8,20 +8,22 @@ from typing import Optional
 import typer
 
 from ._common import ints
+from ._help import BoreCommand, BoreGroup
 from ._output import print_table, rows_table
 
-bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that measure the service's figures and print a table "
+bench_app = typer.Typer(cls=BoreGroup, no_args_is_help=True, help="Benchmarks that measure the service's figures and print a table "
                                                    "with each figure's target.")
 
 
-@bench_app.command("accuracy")
+@bench_app.command("accuracy", cls=BoreCommand)
 def accuracy(
     seeds: int = typer.Option(3, min=1, help="Simulated launchers (seeds 0..N-1)."),
     shots: str = typer.Option("0,600", help="Shot counts, comma-separated."),
     frames: int = typer.Option(800, min=20, help="Frames per run."),
 ):
-    """Registration, deviation and straightness accuracy against the simulator's truth, under the
-    foundation issue's conditions (2,000 points, 10 um noise, 0.8 % outliers, 7 deg occlusion,
+    """Registration, deviation and straightness accuracy against the simulator's truth.
+
+    Under the foundation issue's conditions (2,000 points, 10 um noise, 0.8 % outliers, 7 deg occlusion,
     4 deg roll, 2 mm offset, a 5 mm foreign body), the worst of each against its acceptance limit."""
     from dataclasses import asdict
 
@@ -36,9 +38,9 @@ def accuracy(
     print_table(rows_table(worst_rows(rows)))
 
 
-@bench_app.command("registration")
+@bench_app.command("registration", cls=BoreCommand)
 def registration(
-    run_dir: Optional[Path] = typer.Argument(None, help="A bore-run/1 run to register (default: simulate one)."),
+    run_dir: Optional[Path] = typer.Argument(None, exists=True, file_okay=False, metavar="RUN_DIR", help="A bore-run/1 run to register (default: simulate one)."),
     frames: int = typer.Option(833, min=10, help="Frames of the simulated run."),
     points: int = typer.Option(2000, min=100, help="Points per frame of the simulated run."),
     shots: int = typer.Option(300, min=0, help="Shot count of the simulated run (its wear)."),
@@ -46,7 +48,9 @@ def registration(
     repeats: int = typer.Option(3, min=1, help="Timed repeats (the best is reported)."),
     open3d: bool = typer.Option(True, "--open3d/--no-open3d", help="Run the Open3D ICP peer (about 20 s)."),
 ):
-    """The method's comparison (its Table 2): each coarse method followed by TrICP, then plain ICP,
+    """The method's comparison of registration methods (its Table 2), timed, with pose errors.
+
+    Each coarse method followed by TrICP, then plain ICP,
     the point-to-line variant (the default) and Open3D's ICP on the same frames; pose errors against
     the simulated truth. Then live registration throughput, and the figures against their targets."""
     from pipelines.bench.registration import bench_run, live_table, registration_table, summary_rows
@@ -61,7 +65,7 @@ def registration(
     print_table(rows_table(summary_rows(rows, live)))
 
 
-@bench_app.command("ingest")
+@bench_app.command("ingest", cls=BoreCommand)
 def ingest(
     frames: int = typer.Option(833, min=10, help="Frames of the single run and of each batch run."),
     points: int = typer.Option(2000, min=100, help="Points per frame."),
@@ -70,8 +74,9 @@ def ingest(
                                            "(with and without the refresh)."),
     repeats: int = typer.Option(3, min=1, help="Timed repeats of each command (the best is reported)."),
 ):
-    """What a user waits for, each a whole 'bore' command in a fresh process (start-up and the
-    launcher refresh included): one run's ingest (wall_s, peak_rss_mb), a batch's (total wall_s,
+    """What a user waits for in 'bore ingest' and 'bore query', each a whole command in a fresh process.
+
+    Start-up and the launcher refresh included: one run's ingest (wall_s, peak_rss_mb), a batch's (total wall_s,
     s_per_run after the first), a one-row 'bore query' (wall_s), then runs of other sizes with
     the time per stage; each figure against its target."""
     from pipelines.bench.ingest import ingest_figures, size_rows
@@ -81,29 +86,31 @@ def ingest(
 
     figures = ingest_figures(frames, points, batch, repeats, echo=say)
     print_table(rows_table(figures))
-    print_table(rows_table(size_rows(ints(sizes, "--sizes"), points)))
+    print_table(rows_table(size_rows(ints(sizes, "--sizes"), points, echo=say)))
 
 
-@bench_app.command("extraction")
+@bench_app.command("extraction", cls=BoreCommand)
 def extraction(
     frames: int = typer.Option(120, min=10, help="Frames to extract (rendered 1280 x 1024 px, repeated)."),
 ):
-    """Stripe + spot extraction throughput on rendered 1280 x 1024 frames, against its target
-    (BENCH_TARGETS extraction_frames_per_s)."""
+    """Stripe and spot extraction throughput on rendered 1280 x 1024 frames, against its target.
+
+    The target is BENCH_TARGETS extraction_frames_per_s."""
     from pipelines.bench.trolley import bench_extraction
 
     print_table(rows_table(bench_extraction(frames)))
 
 
-@bench_app.command("trolley")
+@bench_app.command("trolley", cls=BoreCommand)
 def trolley(
     seeds: int = typer.Option(3, min=1, help="Simulated launchers (seeds 0..N-1)."),
     frames: int = typer.Option(60, min=5, help="Rendered frames per run."),
     speckle: float = typer.Option(0.15, min=0, help="Relative speckle RMS of the rendered stripe."),
     calibrated: bool = typer.Option(True, help="Also extract with a camera calibrated from rendered checkerboards."),
 ):
-    """Pixels-to-grid accuracy on the virtual trolley's 1280 x 1024 frames of known bores (600 shots):
-    deviation grid error after registration, spot error, and with --calibrated the calibration
+    """Pixels-to-grid accuracy on the virtual trolley's frames of known bores.
+
+    Frames of 1280 x 1024 px at 600 shots: deviation grid error after registration, spot error, and with --calibrated the calibration
     figures (focal error, reprojection rms); the worst of each against its ACCEPTANCE limit."""
     from pipelines.bench.trolley import bench_rendered_accuracy, worst_rows
     from sensors.render import RenderConfig
@@ -117,7 +124,7 @@ def trolley(
     print_table(rows_table(worst_rows(rows)))
 
 
-@bench_app.command("fleet")
+@bench_app.command("fleet", cls=BoreCommand)
 def fleet(
     store: Optional[Path] = typer.Option(None, help="Store folder to synthesise into (default: a temporary "
                                                     "folder, deleted after). An existing fleet there is reused."),
@@ -125,8 +132,9 @@ def fleet(
                                                     "frames x ~250 bins (~100 M cells); 0.01 for a quick look."),
     repeat: int = typer.Option(3, min=1, help="Times each query runs (best and worst are shown)."),
 ):
-    """Synthesise a fleet-size store at the grid level (the real schemas and layout) and time the
-    queries users run: a launcher's trend, the worst locations across the fleet, one run's map.
+    """Time the queries users run on a synthesised fleet-size store.
+
+    The store is synthesised at the grid level (the real schemas and layout); the queries are a launcher's trend, the worst locations across the fleet, one run's map.
     Prints the timings against their targets and the storage per inspection."""
     from pipelines.bench.fleet import run_fleet_bench
 

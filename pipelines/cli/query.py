@@ -2,36 +2,51 @@
 the store and the catalog, and the method's attitude figures."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from ._common import STORE_HELP, floats, open_catalog, open_store
-from ._output import Fmt, fail, print_table, rows_table
+from ._common import STORE_HELP, floats, open_catalog, open_store, pick_launcher
+from ._help import BoreCommand
+from ._output import Fmt, fail, format_table, print_table, rows_table
 
 RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "front_end", "attempts",
                "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at"]
+#: ``bore runs`` without ``--wide``: what fits 120 columns (the reason is cut to fit)
+RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "rms_median_um", "finished_at", "reason"]
+TABLE_WIDTH = 120
 
 
 def query(
-    sql: str = typer.Argument(..., help="DuckDB SQL over the views: runs, poses, deviation, straightness, "
-                                        "region_summary, wear_trends, alerts, findings, wear_rate_map."),
+    sql: str = typer.Argument(..., metavar="SQL", help="DuckDB SQL over the views: runs, poses, deviation, straightness, "
+                                                       "region_summary, wear_trends, alerts, findings, wear_rate_map; "
+                                                       "'-' reads it from stdin."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
-    format: Fmt = typer.Option(Fmt.table, "--format", help="Output format."),
+    format: Fmt = typer.Option(Fmt.table, "--format", help="Output format: table (numbers rounded to their unit's "
+                                                           "precision), csv or json (full precision)."),
 ):
     """Run SQL over the store and print the result."""
-    print_table(open_store(store).query(sql), format)
+    if sql == "-":
+        sql = sys.stdin.read()
+        if not sql.strip():
+            fail("SQL: '-' reads the query from stdin, and stdin was empty")
+    print_table(open_store(store, create=False).query(sql), format)
 
 
 def runs(
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     launcher: Optional[str] = typer.Option(None, help="Only this launcher."),
     status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed."),
-    format: Fmt = typer.Option(Fmt.table, "--format", help="Output format."),
+    format: Fmt = typer.Option(Fmt.table, "--format", help="Output format (csv and json: every column)."),
+    wide: bool = typer.Option(False, "--wide", help="Every column in the table (default: run, launcher, shots, status, "
+                                                    "rms, finished, and the reason cut to fit 120 characters)."),
 ):
-    """List the run catalog: every inspection run seen, its state (received, processing, ingested or
-    failed with the reason), config hash and timings. The catalog is $BORE_CATALOG_URL, else
+    """List the run catalog: every inspection run seen, with its state and reason.
+
+    States are received, processing, ingested or failed (with the reason); --wide adds the config
+    hash, front end, attempts, skipped frames and times. The catalog is $BORE_CATALOG_URL, else
     catalog.sqlite in the store."""
     import pyarrow as pa
 
@@ -39,38 +54,53 @@ def runs(
 
     if status and status not in STATUSES:
         fail(f"--status: expected one of {', '.join(STATUSES)}, got {status!r}")
-    rows = open_catalog(store).runs(launcher_id=launcher, status=status)
-    print_table(pa.table({c: pa.array([r[c] for r in rows]) if rows else pa.array([], pa.string())
-                          for c in RUN_COLUMNS}), format)
+    rows = open_catalog(store, create=False).runs(launcher_id=launcher, status=status)
+    cols = RUN_COLUMNS if wide or format is not Fmt.table else RUN_COLUMNS_NARROW
+    table = pa.table({c: pa.array([r[c] for r in rows]) if rows else pa.array([], pa.string()) for c in cols})
+    text = format_table(table, format, max_width=None if wide else TABLE_WIDTH, shrink="reason")
+    sys.stdout.write(text)
+    if format is Fmt.table and not wide and "...\n" in text:
+        typer.echo("(reasons cut to fit 120 columns: --wide, or --format csv, shows them whole)")
 
 
 def report(
-    launcher: str = typer.Option(..., help="Launcher id."),
-    out: Optional[Path] = typer.Option(None, help="HTML file to write (default: report-LAUNCHER.html)."),
+    launcher: Optional[str] = typer.Option(None, help="Launcher id (default: the store's only launcher)."),
+    out: Optional[Path] = typer.Option(None, metavar="FILE", help="HTML file to write (default: report-LAUNCHER.html)."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
 ):
-    """Write one self-contained HTML report for a maintenance planner: open alerts first, findings since
-    the last inspection, runs, the latest deviation map, straightness, trends with limits and forecasts."""
+    """Write the maintenance planner's HTML report of a launcher.
+
+    One self-contained file: open alerts first, findings since the last inspection, runs, the latest
+    deviation map, straightness, trends with limits and forecasts. Progress goes to stderr."""
+    from ._output import Stages
+
+    stages = Stages("report")
+    stages("reading the store")
+    st = open_store(store, create=False)
+    launcher = pick_launcher(st, launcher)
     from pipelines.report import write_report
 
-    path = write_report(open_store(store), launcher, out or Path(f"report-{launcher}.html"))
+    path = write_report(st, launcher, out or Path(f"report-{launcher}.html"), progress=stages)
     typer.echo(f"report written: {path.absolute()}")
 
 
 def repeatability(
-    launcher: str = typer.Option(..., help="Launcher id."),
+    launcher: Optional[str] = typer.Option(None, help="Launcher id (default: the store's only launcher)."),
     shot_count: Optional[int] = typer.Option(None, help="Only this shot count (default: every shot count with repeats)."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
 ):
-    """Intraclass correlation ICC(2,1) with its 95 % interval between repeated inspections at the same
-    shot count, for straightness (side_um, arch_um) and the deviation grid (deviation_um)."""
+    """Agreement between repeated inspections at the same shot count: ICC(2,1) with its 95 % interval.
+
+    For straightness (side_um, arch_um) and the deviation grid (deviation_um)."""
     from pipelines.fleet import repeatability as icc
 
-    rows = icc(open_store(store), launcher, shot_count)
+    st = open_store(store, create=False)
+    launcher = pick_launcher(st, launcher)
+    rows = icc(st, launcher, shot_count)
     if not rows:
         fail(f"launcher {launcher}: no shot count has two or more inspections to compare", code=1)
     cols = ["shot_count", "quantity", "n_runs", "n_targets", "icc", "ci_low", "ci_high"]
-    print_table(rows_table([{c: round(r[c], 4) if isinstance(r[c], float) else r[c] for c in cols} for r in rows]))
+    print_table(rows_table([{c: r[c] for c in cols} for r in rows]))
     typer.echo(f"ICC: {rows[0]['icc_type']}, 95 % interval (F test, McGraw & Wong 1996)")
 
 
@@ -82,9 +112,11 @@ def attitude(
     registration_um: float = typer.Option(7.5, help="Registration (pose) error (um; 7.5 is the measured p99 on simulated runs)."),
     spot_um: float = typer.Option(3.0, help="Dot-laser spot centre error (um)."),
 ):
-    """Attitude deviation caused by a wheel lift (eq. 14-15; the method's Table 1) and the test accuracy
-    it leaves (eq. 29: root-sum-square of the sensor, registration, spot and attitude errors), so you can
-    see what a rough bore (a wheel riding over a bump of LIFT mm) costs."""
+    """What a wheel lift costs: the attitude deviation and the test accuracy it leaves.
+
+    Attitude deviation by eq. 14-15 (the method's Table 1); test accuracy by eq. 29, the
+    root-sum-square of the sensor, registration, spot and attitude errors: what a rough bore (a
+    wheel riding over a bump of LIFT mm) costs."""
     import numpy as np
 
     from analytics.attitude import attitude_deviation_um, pitch_rad, test_accuracy_um
@@ -106,4 +138,4 @@ def attitude(
 
 def register(app: typer.Typer) -> None:
     for command in (query, runs, report, repeatability, attitude):
-        app.command()(command)
+        app.command(cls=BoreCommand)(command)

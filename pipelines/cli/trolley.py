@@ -9,19 +9,21 @@ from typing import List, Optional
 import typer
 
 from ._common import LIMITS_HELP, STORE_HELP, floats, ingest_batch
-from ._output import print_table, rows_table
+from ._help import BoreCommand
+from ._output import Counter, print_table, rows_table
 
 
 def calibrate(
-    images: List[Path] = typer.Argument(..., help="Checkerboard images (PNG/TIFF...), the board at varied angles, at least 3."),
-    plane: List[Path] = typer.Option(..., "--plane", help="Image(s) of the board held in the laser plane (repeat the option for more)."),
+    images: List[Path] = typer.Argument(..., exists=True, dir_okay=False, metavar="IMAGE", help="Checkerboard images (PNG/TIFF...), the board at varied angles, at least 3."),
+    plane: List[Path] = typer.Option(..., "--plane", exists=True, dir_okay=False, metavar="IMAGE", help="Image(s) of the board held in the laser plane (repeat the option for more)."),
     out: Path = typer.Option(Path("calibration.json"), help="Calibration file to write (bore-calibration/1)."),
     board: str = typer.Option("9x6", help="Inner corners of the checkerboard, COLSxROWS."),
     square_mm: float = typer.Option(8.0, help="Checkerboard square size (mm)."),
     plane_origin_mm: str = typer.Option("-32,-20", help="Laser-plane position (x_mm,y_mm) of the plane target's first inner corner."),
 ):
-    """Calibrate the trolley camera: intrinsics and distortion from checkerboard views (Zhang), then
-    the laser-plane homography (eq. 2) from views of the board held in the laser plane. Prints the
+    """Calibrate the trolley camera from checkerboard images and write the calibration file.
+
+    Intrinsics and distortion from checkerboard views (Zhang), then the laser-plane homography (eq. 2) from views of the board held in the laser plane. Prints the
     reprojection error per view and writes the calibration file."""
     from pipelines.trolley import calibrate_files, parse_board
 
@@ -45,15 +47,16 @@ def calibrate(
 
 
 def simulate_trolley(
-    out: Path = typer.Argument(..., help="Folder to write into."),
+    out: Path = typer.Argument(..., metavar="OUT", help="Folder to write into."),
     launcher: str = typer.Option("L01", help="Launcher id."),
     shots: int = typer.Option(600, min=0, help="Shot count of the simulated bore."),
     frames: int = typer.Option(20, min=2, help="Frames (camera images) of the raw run."),
     seed: int = typer.Option(0, help="Seed of the launcher and the noise."),
     boards: bool = typer.Option(False, "--boards", help="Also render calibration images (checkerboards) into OUT/calibration-images."),
 ):
-    """The virtual trolley: render a raw run (camera images of a simulated bore, bore-raw-run/1) and,
-    with --boards, checkerboard images to try 'bore calibrate' on."""
+    """The virtual trolley: render a raw run of camera images of a simulated bore.
+
+    The raw run is bore-raw-run/1; with --boards also checkerboard images to try 'bore calibrate' on."""
     from pipelines.trolley import simulate_boards, simulate_trolley_run
 
     path = simulate_trolley_run(out, launcher, shots, frames, seed)
@@ -65,17 +68,20 @@ def simulate_trolley(
 
 
 def extract(
-    raw_run: Path = typer.Argument(..., help="Raw run folder (bore-raw-run/1: images/, calibration.json, frames.parquet)."),
-    out_run: Path = typer.Argument(..., help="bore-run/1 run folder to write (replaced if it exists)."),
+    raw_run: Path = typer.Argument(..., exists=True, file_okay=False, metavar="RAW_RUN", help="Raw run folder (bore-raw-run/1: images/, calibration.json, frames.parquet)."),
+    out_run: Path = typer.Argument(..., metavar="OUT_RUN", help="bore-run/1 run folder to write (replaced if it exists)."),
     workers: int = typer.Option(2, min=1, help="Threads decoding and extracting images."),
 ):
-    """Extract the ring stripe and the dot-laser spot of every image of a raw run, in laser-plane mm,
-    and write a bore-run/1 run ('bore ingest' also accepts raw runs directly)."""
+    """Turn a raw run's camera images into a bore-run/1 run.
+
+    The ring stripe and the dot-laser spot of every image are extracted in laser-plane mm ('bore
+    ingest' also accepts raw runs directly). Progress on stderr: a line every 2 s at most."""
     from sensors.raw import extract_raw_run
 
+    counters = {}
+
     def progress(k, n):
-        if k == n or k % max(1, n // 10) == 0:
-            typer.echo(f"extracted {k}/{n} frames", err=True)
+        counters.setdefault("c", Counter("extracted frames", n))(k)
 
     t0 = time.perf_counter()
     path = extract_raw_run(raw_run, out_run, workers=workers, progress=progress)
@@ -106,8 +112,9 @@ def acquire(
     config: Optional[Path] = typer.Option(None, help="Stage settings (JSON) for --ingest; default $BORE_CONFIG."),
     limits: Optional[Path] = typer.Option(None, help=LIMITS_HELP + " Used with --ingest."),
 ):
-    """Record a raw run step by step (move, settle, capture, range) with a progress bar and live
-    registration numbers; DONE is written only after the last frame, so an interrupted or failed
+    """Record a raw run from the trolley's devices, step by step, with live registration numbers.
+
+    Each step moves, settles, captures and ranges, with a progress bar; DONE is written only after the last frame, so an interrupted or failed
     acquisition is never ingested. With --ingest the recorded run is then ingested."""
     from analytics.errors import BoreError
     from pipelines.trolley import Ports, acquisition_meta, run_acquisition
@@ -150,7 +157,7 @@ def _progress_printer(out: Path, profile: Optional[Path], frames: int):
 
 
 def register(app: typer.Typer) -> None:
-    app.command()(calibrate)
-    app.command("simulate-trolley")(simulate_trolley)
-    app.command()(extract)
-    app.command()(acquire)
+    app.command(cls=BoreCommand)(calibrate)
+    app.command("simulate-trolley", cls=BoreCommand)(simulate_trolley)
+    app.command(cls=BoreCommand)(extract)
+    app.command(cls=BoreCommand)(acquire)
