@@ -95,7 +95,9 @@ def _summaries(store, echo) -> None:
 
 
 def _where_to_look(store, runs_dir: Path, home: Path, dagster: bool, echo) -> None:
+    """Commands to try next, with absolute paths only (they work from any folder)."""
     bore = bore_executable()
+    runs_dir, home = Path(runs_dir).absolute(), Path(home).absolute()
     echo("Where to look:")
     echo(f"  {bore} query --store {store.root} \"SELECT * FROM runs\"")
     echo(f"  {bore} runs --store {store.root}")

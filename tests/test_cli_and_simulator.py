@@ -54,6 +54,9 @@ def test_python_m_pipelines_cli_and_fast_help():
 
 def test_errors_are_one_line_with_exit_codes(tmp_path):
     """main(): a BoreError is exit 2, never a traceback."""
+    from storage.store import Store
+
+    Store(tmp_path / "s")  # an empty store (a missing one is refused: tests/test_cli_conventions.py)
     r = _bore("-m", "pipelines.cli", "query", "--store", str(tmp_path / "s"), "SELECT * FROM no_such_view")
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "no_such_view" in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
