@@ -66,9 +66,10 @@ def demo(
 ):
     """The main job end to end on simulated data, with the planner's report at the end.
 
-    Simulates a launcher's inspections (a foreign body in the last) into OUT/runs, ingest them (through the Dagster inbox sensor and job,
-    in-process, by default), print the summaries, the catalog, open alerts and where to look, and
-    write the maintenance planner's report."""
+    Simulates a launcher's inspections (a foreign body in the last) into OUT/runs, ingests them
+    (through the Dagster inbox sensor and job, in-process, by default), prints the summaries, the
+    catalog, the open alerts and where to look (absolute paths), and writes the maintenance
+    planner's report."""
     from pipelines.demo import run_demo
 
     run_demo(out, frames, seed, dagster, shots=tuple(ints(shots, "--shots")), echo=typer.echo)
