@@ -92,4 +92,4 @@ def test_calibrate_cli(tmp_path, views):
     assert abs(back.K[0, 0] / cam.K[0, 0] - 1) < ACCEPTANCE.cal_focal_rel_tol
     res = CliRunner().invoke(app, ["calibrate", str(tmp_path / "missing.png"), "--plane", str(tmp_path / "plane.png"),
                                    "--out", str(tmp_path / "x.json")])
-    assert res.exit_code == 2 and "missing.png: cannot read the image" in res.output
+    assert res.exit_code == 2 and "missing.png' does not exist" in res.output  # refused before any image is read

@@ -155,4 +155,4 @@ def test_extract_cli_and_ingest_cli(rendered, tmp_path):
     run = read_run(tmp_path / "out")
     assert run.n_frames == SCAN6.n_frames and "extraction" in run.meta.raw
     res = CliRunner().invoke(app, ["extract", str(tmp_path / "nope"), str(tmp_path / "out2")])
-    assert res.exit_code == 2 and "nope: not a run directory" in res.output
+    assert res.exit_code == 2 and "nope' does not exist" in res.output and not (tmp_path / "out2").exists()
