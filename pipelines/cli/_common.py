@@ -103,13 +103,12 @@ def ingest_batch(paths: list[Path], store: Optional[Path], config: Optional[Path
     """``service.ingest_runs`` of ``paths`` into the store of the options, printing each run as it is
     done, then the launchers refreshed and the totals; returns the BatchReport (the caller exits
     with its ``exit_code``)."""
-    from pipelines import service
-
     from ._output import Stages, print_batch_end, print_run
 
     check_paths_exist(paths)
     stages = Stages("ingest")
-    stages("loading the pipeline")
+    stages(f"loading the pipeline for {len(paths)} path(s)")
+    from pipelines import service
     st = open_store(store)
     cfg = load_config(config)
     lim = load_limits(st, limits)
