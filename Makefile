@@ -14,9 +14,10 @@ demo: install
 test: install
 	$(BIN)/python -m pytest -q
 
-# everything but the slow tests and those needing PostgreSQL, S3 or Dagster (markers in pyproject.toml)
+# everything but the slow tests and those needing PostgreSQL, S3, Dagster or the loopback Celery
+# deployment (markers in pyproject.toml)
 test-fast: install
-	$(BIN)/python -m pytest -q -m "not slow and not postgres and not s3 and not dagster"
+	$(BIN)/python -m pytest -q -m "not slow and not postgres and not s3 and not dagster and not distributed"
 
 # The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox.
 dagster: install
@@ -29,16 +30,23 @@ install: $(STAMP)
 $(STAMP): pyproject.toml | system-deps
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,distributed]'
 	touch $(STAMP)
 
-# open3d loads libusb-1.0 at import time; install it from Debian when it is missing.
+# From Debian, when missing: libusb-1.0 (open3d loads it at import time); redis-server and postgresql
+# (the loopback Celery deployment of tests/test_distributed.py and the PostgreSQL tests start them;
+# without them those tests skip and say why, so a failed install does not stop the build).
 system-deps:
-	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
-		echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
-		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-		$$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null; \
-	fi
+	@SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); PKGS=""; \
+	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || PKGS="$$PKGS libusb-1.0-0"; \
+	command -v redis-server >/dev/null || PKGS="$$PKGS redis-server"; \
+	ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || PKGS="$$PKGS postgresql"; \
+	if [ -n "$$PKGS" ] && command -v apt-get >/dev/null; then \
+		echo "installing Debian packages:$$PKGS"; \
+		{ $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$PKGS >/dev/null; } \
+			|| echo "note: could not install$$PKGS; the tests that need them will say so and skip"; \
+	fi; \
+	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || { echo "libusb-1.0-0 is needed by open3d"; exit 1; }
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) bore-store .pytest_cache dagster-local

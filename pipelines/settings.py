@@ -1,20 +1,28 @@
 """The service's settings: every ``BORE_*`` environment variable is read here, and only here.
 
-=====================  ==============================  ==============================================
-variable               default                         what it sets
-=====================  ==============================  ==============================================
-``BORE_STORE``         ``./bore-store``                the store: a folder, or ``s3://bucket/prefix``
-``BORE_INBOX``         ``./inbox``                     the folder the trolley drops complete runs into
-``BORE_CATALOG_URL``   SQLite in the store             the run catalog (any SQLAlchemy URL)
-``BORE_CONFIG``        the defaults                    JSON file of stage settings (``pipelines.config``)
-``BORE_LIMITS``        ``STORE/limits.toml``, else     the maintenance limits (TOML: watch/warning/limit)
-                       the packaged example
-``BORE_S3_ENDPOINT``   AWS                             S3-compatible endpoint, e.g. ``http://minio:9000``
-``BORE_DEBUG``         off                             show tracebacks of unexpected errors
-``BORE_TEST_PG_URL``   a throw-away server             PostgreSQL for the tests (``tests/pg.py``)
-``AWS_REGION``         ``us-east-1``                   the S3 region (also ``AWS_DEFAULT_REGION``); the
-                                                       credentials pyarrow reads itself (``AWS_*``)
-=====================  ==============================  ==============================================
+======================================  ===============================  ==================================================
+variable                                default                          what it sets
+======================================  ===============================  ==================================================
+``BORE_STORE``                          ``./bore-store``                 the store: a folder, or ``s3://bucket/prefix``
+``BORE_INBOX``                          ``./inbox``                      the folder the trolley drops complete runs into
+``BORE_CATALOG_URL``                    SQLite in the store              the run catalog (any SQLAlchemy URL)
+``BORE_CONFIG``                         the defaults                     JSON file of stage settings (``pipelines.config``)
+``BORE_LIMITS``                         ``STORE/limits.toml``, else the  the maintenance limits (TOML: watch/warning/limit)
+                                        packaged example
+``BORE_S3_ENDPOINT``                    AWS                              S3-compatible endpoint, e.g. ``http://minio:9000``
+``BORE_DEBUG``                          off                              show tracebacks of unexpected errors
+``BORE_CELERY_BROKER``                  ``redis://localhost:6379/0``     the Celery broker (``.[distributed]``,
+                                                                         ``pipelines.dagster.celery_jobs``)
+``BORE_CELERY_BACKEND``                 ``redis://localhost:6379/1``     the Celery result backend
+``BORE_CELERY_VISIBILITY_TIMEOUT_S``    900                              a step whose worker died is redelivered this long
+                                                                         after it was taken (must exceed the longest step)
+``BORE_DAGSTER_IO``                     ``$DAGSTER_HOME/storage``        Dagster's intermediate results (the celery code
+                                                                         location): a folder every worker reaches, or
+                                                                         ``s3://bucket/prefix``
+``BORE_TEST_PG_URL``                    a throw-away server              PostgreSQL for the tests (``tests/pg.py``)
+``AWS_REGION``                          ``us-east-1``                    the S3 region (also ``AWS_DEFAULT_REGION``); the
+                                                                         credentials pyarrow reads itself (``AWS_*``)
+======================================  ===============================  ==================================================
 
 Front ends take a :class:`Settings` (``get_settings()`` reads the environment) and pass explicit
 values down: ``storage/`` and ``analytics/`` never read the environment. A command-line option
@@ -27,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping
 
+from analytics.errors import ConfigError
 from storage.open import open_store as _open_store
 
 if TYPE_CHECKING:
@@ -38,9 +47,22 @@ VARIABLES = {
     "BORE_STORE": "store", "BORE_INBOX": "inbox", "BORE_CATALOG_URL": "catalog_url",
     "BORE_CONFIG": "config_path", "BORE_LIMITS": "limits_path", "BORE_S3_ENDPOINT": "s3_endpoint",
     "BORE_DEBUG": "debug", "BORE_TEST_PG_URL": "test_pg_url",
+    "BORE_CELERY_BROKER": "celery_broker", "BORE_CELERY_BACKEND": "celery_backend",
+    "BORE_CELERY_VISIBILITY_TIMEOUT_S": "celery_visibility_timeout_s", "BORE_DAGSTER_IO": "dagster_io",
     "AWS_DEFAULT_REGION": "s3_region", "AWS_REGION": "s3_region",   # the later one wins
 }
 _FALSE = {"", "0", "false", "no", "off"}
+_POSITIVE_FLOATS = {"celery_visibility_timeout_s"}
+
+
+def _positive_float(var: str, raw: str) -> float:
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise ConfigError(f"expected a positive number of seconds, got {raw!r}", field=var)
+    return value
 
 
 @dataclass(frozen=True)
@@ -56,6 +78,10 @@ class Settings:
     s3_region: str = "us-east-1"
     debug: bool = False
     test_pg_url: str | None = None
+    celery_broker: str = "redis://localhost:6379/0"
+    celery_backend: str = "redis://localhost:6379/1"
+    celery_visibility_timeout_s: float = 900.0
+    dagster_io: str | None = None
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None) -> "Settings":
@@ -65,7 +91,12 @@ class Settings:
             raw = env.get(var)
             if raw is None or raw == "":
                 continue
-            values[name] = raw.strip().lower() not in _FALSE if name == "debug" else raw
+            if name == "debug":
+                values[name] = raw.strip().lower() not in _FALSE
+            elif name in _POSITIVE_FLOATS:
+                values[name] = _positive_float(var, raw)
+            else:
+                values[name] = raw
         return cls(**values)
 
 

@@ -8,6 +8,7 @@ import ast
 import importlib
 import re
 import shutil
+import subprocess
 import sys
 import uuid
 from pathlib import Path
@@ -62,14 +63,59 @@ def pg_server():
         yield url, why
 
 
+BORE_SERVICES = ("pools", "code", "webserver", "daemon", "worker")  # the services running the project's image
+
+
 def test_services_and_images():
-    assert set(SERVICES) == {"postgres", "minio", "code", "webserver", "daemon"}
+    assert set(SERVICES) == {"postgres", "minio", "redis", "pools", "code", "webserver", "daemon", "worker"}
     assert SERVICES["code"]["build"] == "."
-    # webserver and daemon run the image the code service builds
-    assert SERVICES["webserver"]["image"] == SERVICES["daemon"]["image"] == SERVICES["code"]["image"]
-    for name in ("code", "webserver", "daemon"):
+    # webserver, daemon and workers run the image the code service builds
+    assert {SERVICES[n]["image"] for n in BORE_SERVICES} == {SERVICES["code"]["image"]}
+    for name in BORE_SERVICES:
         for dep in SERVICES[name]["depends_on"]:
             assert dep in SERVICES
+
+
+def test_compose_file_follows_the_compose_specification(tmp_path):
+    """check-jsonschema's copy of the Compose specification's schema (no container engine needed);
+    a file breaking it is refused, so the check can fail."""
+    exe = Path(sys.executable).parent / "check-jsonschema"
+    if not exe.exists():
+        pytest.skip("check-jsonschema is not installed (pip install '.[test]')")
+    check = lambda path: subprocess.run([str(exe), "--builtin-schema", "vendor.compose-spec", str(path)],  # noqa: E731
+                                        capture_output=True, text=True, timeout=120)
+    r = check(ROOT / "docker-compose.yml")
+    assert r.returncode == 0, r.stdout + r.stderr
+    bad = tmp_path / "docker-compose.yml"
+    bad.write_text(yaml.safe_dump({**COMPOSE, "services": {**SERVICES, "worker": {**SERVICES["worker"],
+                                                                                   "depends_on": 7}}}))
+    assert check(bad).returncode != 0
+
+
+def test_workers_scale_and_share_the_broker_and_storage():
+    """`docker compose up --scale worker=N`: no fixed name or host port; every service of the image
+    reaches the same broker and the same intermediate-results bucket."""
+    from pipelines.dagster.celery_local import WORKER_COMMAND
+
+    worker = SERVICES["worker"]
+    assert "container_name" not in worker and "ports" not in worker
+    assert worker["command"] == WORKER_COMMAND
+    assert arg(SERVICES["code"]["command"], "-m") == "pipelines.dagster.celery_definitions"
+    redis_port = [int(p) for p in SERVICES["redis"]["expose"]]
+    for name in BORE_SERVICES:
+        env = env_of(name)
+        for var in ("BORE_CELERY_BROKER", "BORE_CELERY_BACKEND"):
+            u = urlparse(env[var])
+            assert u.scheme == "redis" and u.hostname == "redis" and u.port in redis_port, (name, var)
+        assert env["BORE_DAGSTER_IO"].startswith("s3://") and env["BORE_STORE"].startswith("s3://")
+    assert env_of("worker") == env_of("code")  # workers rebuild the same definitions as the code location
+    assert "redis" in worker["depends_on"] and "redis" in SERVICES["code"]["depends_on"]
+    # the store writer's pool is set once, before the code location and the workers start
+    from pipelines.dagster.run_assets import stored_run
+
+    assert SERVICES["pools"]["command"] == ["dagster", "instance", "concurrency", "set", stored_run.op.pool, "1"]
+    for name in ("code", "worker"):
+        assert SERVICES[name]["depends_on"]["pools"] == {"condition": "service_completed_successfully"}
 
 
 def test_code_location_command_loads_the_project():
@@ -108,7 +154,7 @@ def test_environment_matches_the_code():
     pg = env_of("postgres")
     minio = env_of("minio")
     minio_cmd = SERVICES["minio"]["command"]
-    for name in ("code", "webserver", "daemon"):
+    for name in BORE_SERVICES:
         env = env_of(name)
         assert {k for k in env if k.startswith("BORE_")} <= read, "a BORE_ variable the code never reads"
         for k, v in env.items():  # and each really changes the settings the code runs with
@@ -144,11 +190,12 @@ def test_environment_matches_the_code():
 def test_dockerfile_copies_what_the_package_needs():
     for pkg in ("analytics", "sensors", "storage", "pipelines"):
         assert f"COPY {pkg} {pkg}" in DOCKERFILE
-    assert '".[deploy]"' in DOCKERFILE
+    assert '".[deploy,distributed]"' in DOCKERFILE
     import tomllib
 
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     assert any(d.startswith("dagster-postgres") for d in extras["deploy"])
+    assert any(d.startswith("dagster-celery") for d in extras["distributed"])
 
 
 def test_dagster_yaml_passes_dagsters_validation(tmp_path, monkeypatch):

@@ -133,5 +133,32 @@ def fleet(
     run_fleet_bench(store, scale, repeat, echo=typer.echo, print_table=print_table)
 
 
+@bench_app.command("campaign")
+def campaign(
+    workers: str = typer.Option("1,2", help="Worker counts to measure, comma-separated (one step at a time each)."),
+    runs: int = typer.Option(6, min=1, help="Runs of the campaign (launchers of 3 runs at 0, 300, 600 shots)."),
+    frames: int = typer.Option(833, min=10, help="Frames per run."),
+    points: int = typer.Option(2000, min=100, help="Points per frame."),
+    concurrent_runs: int = typer.Option(4, min=1, help="Dagster runs at once (the run queue's max_concurrent_runs)."),
+    machines: str = typer.Option("1,2,4,8,16", help="Machine counts of the projection, comma-separated."),
+    cores: int = typer.Option(2, min=1, help="Worker processes per machine in the projection."),
+):
+    """A campaign ingested through the distributed executor (pip install '.[distributed]'; Debian's
+    redis-server and postgresql started on 127.0.0.1): for each worker count, runs per minute, DONE
+    to queryable seconds per run, the per-run costs and the speed-up; then, on paper, a fleet of 50
+    launchers x 25 inspections on N machines projected from the measured per-run costs."""
+    from pipelines.bench.campaign import run_campaign_bench
+
+    def say(msg):
+        typer.echo(msg, err=True)
+
+    try:
+        run_campaign_bench(ints(workers, "--workers"), runs, frames, points, concurrent_runs,
+                           ints(machines, "--machines"), cores, echo=say, print_table=lambda rows: print_table(rows_table(rows)))
+    except RuntimeError as exc:
+        typer.echo(f"bore bench campaign: {exc}", err=True)
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(bench_app, name="bench")

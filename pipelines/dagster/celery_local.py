@@ -1,0 +1,310 @@
+"""A Celery deployment on loopback, for the end-to-end test and ``bore bench campaign``: Debian's
+``redis-server`` (the broker and the result backend) and PostgreSQL (Dagster's instance and the run
+catalog) started on 127.0.0.1 on free ports in a temporary folder, Celery workers started with the
+command docker-compose.yml's ``worker`` service runs (:data:`WORKER_COMMAND`), and Dagster runs
+started as a run launcher starts them (``dagster job execute``, one process per run, each the
+orchestrator of its steps). Every process is the leader of its own process group (``setsid``), so
+:meth:`Cluster.kill_worker` takes a worker's pool processes with it and nothing outlives the
+``with`` block."""
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Optional
+
+import pipelines
+
+CODE_MODULE = "pipelines.dagster.celery_definitions"
+#: what docker-compose.yml's ``worker`` service runs (tests/test_distributed.py checks they agree)
+WORKER_COMMAND = ["dagster-celery", "worker", "start", "-A", "pipelines.dagster.celery_app", "-l", "WARNING"]
+ROOT = Path(pipelines.__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _debian_bin(name: str) -> Optional[str]:
+    found = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"))
+    return found[-1] if found else shutil.which(name)
+
+
+def _run_as_postgres() -> list[str]:
+    """PostgreSQL refuses to run as root: run its binaries as the ``postgres`` user then."""
+    return ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+
+
+def unavailable() -> Optional[str]:
+    """Why a loopback cluster cannot be started here (None: it can)."""
+    if not shutil.which("redis-server"):
+        return "no redis-server (Debian package redis-server)"
+    if not _debian_bin("initdb") or not _debian_bin("pg_ctl"):
+        return "no PostgreSQL binaries (Debian package postgresql)"
+    if os.geteuid() == 0:
+        import pwd
+
+        try:
+            pwd.getpwnam("postgres")
+        except KeyError:
+            return "running as root and there is no 'postgres' user to run PostgreSQL as"
+    try:
+        import dagster_celery  # noqa: F401
+        import psycopg2  # noqa: F401  (dagster-postgres)
+        import redis  # noqa: F401
+    except ImportError as exc:
+        return f"{exc.name} is not installed (pip install '.[distributed,test]')"
+    return None
+
+
+class Process:
+    """A child process leading its own process group."""
+
+    def __init__(self, name: str, args: list[str], env: dict, cwd: Path, log: Path):
+        self.name, self.log = name, log
+        self._fh = open(log, "ab")
+        self.popen = subprocess.Popen(args, env=env, cwd=cwd, stdout=self._fh, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, start_new_session=True)
+        self.pgid = self.popen.pid
+
+    def alive(self) -> bool:
+        try:
+            os.killpg(self.pgid, 0)
+            return True
+        except ProcessLookupError:
+            return False
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        try:
+            os.killpg(self.pgid, sig)
+        except ProcessLookupError:
+            pass
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        """SIGTERM to the group, then SIGKILL to whatever is left of it."""
+        self.kill(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        while self.alive() and time.monotonic() < deadline:
+            self.popen.poll()
+            time.sleep(0.1)
+        self.kill(signal.SIGKILL)
+        try:
+            self.popen.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            pass
+        self._fh.close()
+
+    def tail(self, n_chars: int = 3000) -> str:
+        return self.log.read_text(errors="replace")[-n_chars:] if self.log.exists() else ""
+
+
+@contextmanager
+def local_redis(root: Path) -> Iterator[str]:
+    """``redis://127.0.0.1:PORT`` of a redis-server without persistence in ``root``."""
+    port = free_port()
+    proc = Process("redis", ["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--dir", str(root),
+                             "--save", "", "--appendonly", "no", "--daemonize", "no"], dict(os.environ), root,
+                   root / "redis.log")
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1) as s:
+                    s.sendall(b"PING\r\n")
+                    if s.recv(16).startswith(b"+PONG"):
+                        break
+            except OSError:
+                pass
+            if time.monotonic() > deadline or not proc.alive():
+                raise RuntimeError(f"redis-server did not start: {proc.tail()}")
+            time.sleep(0.1)
+        yield f"redis://127.0.0.1:{port}"
+    finally:
+        proc.stop()
+
+
+@contextmanager
+def local_postgres() -> Iterator[str]:
+    """The SQLAlchemy URL of a PostgreSQL server (user ``bore``, trust auth) on 127.0.0.1, its data in
+    a temporary folder of its own (owned by ``postgres`` when run as root), removed after."""
+    prefix, port = _run_as_postgres(), free_port()
+    root = Path(tempfile.mkdtemp(prefix="bore-pg-"))
+    data, pg_ctl = root / "data", _debian_bin("pg_ctl")
+    run = lambda args: subprocess.run(prefix + args, capture_output=True, text=True, timeout=120)  # noqa: E731
+    started = False
+    try:
+        if prefix:
+            shutil.chown(root, "postgres")
+        r = run([_debian_bin("initdb"), "-D", str(data), "-A", "trust", "-U", "bore", "-E", "UTF8", "--no-sync"])
+        if r.returncode:
+            raise RuntimeError(f"initdb failed: {r.stderr.strip()[-500:]}")
+        r = run([pg_ctl, "-D", str(data), "-l", str(root / "log"), "-w", "-t", "60", "-o",
+                 f"-h 127.0.0.1 -p {port} -k {root} -c fsync=off -c max_connections=200", "start"])
+        if r.returncode:
+            raise RuntimeError(f"pg_ctl start failed: {(r.stderr or r.stdout).strip()[-500:]}")
+        started = True
+        yield f"postgresql+psycopg://bore@127.0.0.1:{port}/postgres"
+    finally:
+        if started and run([pg_ctl, "-D", str(data), "-m", "fast", "-w", "-t", "30", "stop"]).returncode:
+            run([pg_ctl, "-D", str(data), "-m", "immediate", "-w", "stop"])
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def create_database(server_url: str, name: str) -> str:
+    """A new empty database ``name`` on the server; its URL."""
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    eng = create_engine(server_url, isolation_level="AUTOCOMMIT")
+    with eng.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    eng.dispose()
+    return make_url(server_url).set(database=name).render_as_string(hide_password=False)
+
+
+def instance_yaml(dagster_pg_url: str) -> str:
+    """The Dagster instance of the cluster: PostgreSQL storage, pool ``bore_store`` limited to one step."""
+    return (f"storage:\n  postgres:\n    postgres_url: {dagster_pg_url}\n"
+            "concurrency:\n  pools:\n    default_limit: 1\n"
+            "run_monitoring:\n  enabled: false\ntelemetry:\n  enabled: false\n")
+
+
+def set_store_pool_limit(cluster: "Cluster", limit: int = 1) -> None:
+    """``dagster instance concurrency set bore_store 1`` before the first run. Left to the instance's
+    ``default_limit``, runs that start together each create the pool's row on first use, and on
+    PostgreSQL all but one fail (dagster 1.13.27: unique violation in
+    ``initialize_concurrency_limit_to_default``); docker-compose.yml's ``pools`` service does the same."""
+    from .run_assets import stored_run
+
+    r = subprocess.run([str(BIN / "dagster"), "instance", "concurrency", "set", stored_run.op.pool, str(limit)],
+                       env=cluster.env, cwd=cluster.root, capture_output=True, text=True, timeout=120)
+    if r.returncode:
+        raise RuntimeError(f"could not set the pool limit: {r.stderr.strip()[-500:]}")
+
+
+@dataclass
+class Cluster:
+    root: Path
+    env: dict
+    broker: str
+    workers: dict = field(default_factory=dict)
+    runs: list = field(default_factory=list)
+
+    @property
+    def home(self) -> Path:
+        return Path(self.env["DAGSTER_HOME"])
+
+    def hostname(self, name: str) -> str:
+        return f"{name}@{socket.gethostname()}"
+
+    def start_worker(self, name: str, concurrency: int = 1) -> Process:
+        cmd = [str(BIN / WORKER_COMMAND[0]), *WORKER_COMMAND[1:], "-n", name, "--", "--concurrency", str(concurrency),
+               "--without-gossip", "--without-mingle"]
+        self.workers[name] = p = Process(name, cmd, self.env, self.root, self.root / f"{name}.log")
+        return p
+
+    def wait_for_workers(self, names: list[str], timeout_s: float = 120.0) -> None:
+        """Until every named worker answers a ping through the broker."""
+        from celery import Celery
+
+        app = Celery(broker=self.broker + "/0")
+        want = {self.hostname(n) for n in names}
+        deadline = time.monotonic() + timeout_s
+        try:
+            while True:
+                answered = set((app.control.inspect(timeout=1.0).ping() or {}))
+                if want <= answered:
+                    return
+                dead = [n for n in names if not self.workers[n].alive()]
+                if dead or time.monotonic() > deadline:
+                    raise RuntimeError(f"workers {sorted(want - answered)} did not come up: "
+                                       + " | ".join(self.workers[n].tail(1500) for n in names))
+                time.sleep(0.5)
+        finally:
+            app.close()
+
+    def kill_worker(self, name: str) -> None:
+        """``kill -9`` the worker's whole process group (its main process and its pool processes)."""
+        w = self.workers[name]
+        w.kill(signal.SIGKILL)
+        w.popen.wait(timeout=30)
+
+    def launch(self, job: str, partition: Optional[str] = None, run_config: Optional[dict] = None,
+               tags: Optional[dict] = None) -> Process:
+        """One Dagster run of ``job`` in its own process (what DefaultRunLauncher does)."""
+        n = len(self.runs)
+        cmd = [str(BIN / "dagster"), "job", "execute", "-m", CODE_MODULE, "-j", job,
+               "--tags", json.dumps({**({"dagster/partition": partition} if partition else {}), **(tags or {})})]
+        if run_config:
+            cfg = self.root / f"run-{n}.json"
+            cfg.write_text(json.dumps(run_config))
+            cmd += ["-c", str(cfg)]
+        p = Process(f"run-{n}", cmd, self.env, self.root, self.root / f"run-{n}.log")
+        self.runs.append(p)
+        return p
+
+    def wait(self, procs: list[Process], timeout_s: float = 600.0) -> None:
+        """Until the runs ended; RuntimeError with the log of any that failed."""
+        deadline = time.monotonic() + timeout_s
+        for p in procs:
+            try:
+                code = p.popen.wait(timeout=max(1.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                raise RuntimeError(f"{p.name} did not finish in {timeout_s:.0f} s: {p.tail()}") from None
+            if code:
+                raise RuntimeError(f"{p.name} failed (exit {code}): {p.tail()}")
+
+    def instance(self):
+        import dagster as dg
+
+        return dg.DagsterInstance.from_config(str(self.home))
+
+
+@contextmanager
+def local_cluster(root: Path, *, store: str, inbox: str, pg_server_url: Optional[str] = None,
+                  visibility_timeout_s: float = 900.0, extra_env: Optional[dict] = None) -> Iterator[Cluster]:
+    """Redis, PostgreSQL (``pg_server_url``, else one started here), a Dagster home and the
+    environment every worker and run shares; no worker yet (:meth:`Cluster.start_worker`)."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    with ExitStack() as stack:
+        broker = stack.enter_context(local_redis(root))
+        if pg_server_url is None:
+            pg_server_url = stack.enter_context(local_postgres())
+        tag = f"{os.getpid()}_{time.time_ns() % 10**9}"
+        catalog_url = create_database(pg_server_url, f"bore_catalog_{tag}")
+        dagster_url = create_database(pg_server_url, f"dagster_{tag}").replace("+psycopg", "+psycopg2")
+        home = root / "dagster_home"
+        home.mkdir(exist_ok=True)
+        (home / "dagster.yaml").write_text(instance_yaml(dagster_url))
+        (root / "io").mkdir(exist_ok=True)
+        env = {**os.environ,
+               "PATH": os.pathsep.join([str(BIN), os.environ.get("PATH", "")]),
+               "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
+               "DAGSTER_HOME": str(home), "BORE_STORE": store, "BORE_INBOX": inbox, "BORE_CATALOG_URL": catalog_url,
+               "BORE_CELERY_BROKER": f"{broker}/0", "BORE_CELERY_BACKEND": f"{broker}/1",
+               "BORE_CELERY_VISIBILITY_TIMEOUT_S": str(visibility_timeout_s), "BORE_DAGSTER_IO": str(root / "io"),
+               **(extra_env or {})}
+        cluster = Cluster(root=root, env=env, broker=broker)
+        set_store_pool_limit(cluster)
+        try:
+            yield cluster
+        finally:
+            for p in cluster.runs + list(cluster.workers.values()):
+                p.kill(signal.SIGKILL)
+            for p in cluster.runs + list(cluster.workers.values()):
+                p.stop(grace_s=0)
