@@ -6,9 +6,22 @@ refused, nothing of it is stored). Dagster shows them as asset checks (a blockin
 run's downstream assets); ``bore ingest`` prints warnings and refuses on a failure; both record the
 verdicts in the catalog.
 
-``registration_rms`` is a warning, not a refusal: the median trimmed RMS is the distance to the
-*design* profile, so it grows with wear (5 um on a new bore, ~25 um at 1,800 shots) and would refuse
-exactly the worn inspections that matter most.
+**Registration quality** is judged on figures that wear does not move (:mod:`analytics.quality`),
+not on the trimmed RMS residual ``rms_um``: that is the distance to the *design* profile, so it grows
+with wear (5 um new, ~25 um at 1,800 shots, ~40 um at 3,000) and refused exactly the worn inspections
+that matter most (it is still stored in ``poses``, for information). Instead, at the deviation grid:
+
+* ``pose_consistency`` (warning): each frame's pose against its neighbours along the bore
+  (``pose_jump_um``, offset + 40 mm x roll of the rigid motion between the frame's cells and its
+  neighbours'); frames beyond ``max_pose_jump_um`` are named. Measured on simulated runs of 300
+  frames: p99 3.7 um new, 8.1 um at 1,500 shots, 16.6 um at 3,000 (max 17.2); frames perturbed by
+  50 um / 1 mrad read 50-97 um (30 of 30 found, none falsely).
+* ``registration_consistent`` (blocking): at most ``max_inconsistent_fraction`` of the frames beyond
+  it. A run registered against the wrong design profile lands its frames in different compromise
+  poses: insulators 1 mm off (w48/w52 for a w50 bore): 88-96 % of frames; a convex R80 profile: 28 %;
+  R65 rails for R60: 8 % (then a warning).
+* ``registration_noise`` (warning): the median per-frame spread of the points about their own
+  cell's level (7.5 um new, 8.3 um at 3,000 shots).
 """
 from __future__ import annotations
 
@@ -19,6 +32,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from analytics.errors import BoreError
+from analytics.quality import registration_quality
 
 from .processing import frame_z_mm
 
@@ -31,7 +45,10 @@ class CheckThresholds:
     """Thresholds of the run-quality checks (not the maintenance limits, which are a TOML file)."""
 
     max_skipped_fraction: float = 0.10     # run reader: frames skipped (too few points, bad range)
-    max_rms_median_um: float = 20.0        # registration: median trimmed RMS over frames (warning)
+    max_pose_jump_um: float = 30.0         # registration quality: a frame's pose against its neighbours'
+    max_inconsistent_warn: float = 0.0     # ... fraction of frames beyond it that passes without a warning
+    max_inconsistent_fraction: float = 0.20  # ... beyond which the run is refused
+    max_noise_median_um: float = 20.0      # registration quality: median spread about the cells' levels (warning)
     min_converged_fraction: float = 0.95   # registration: frames that converged
     min_coverage_median: float = 0.30      # deviation grid: median fraction of contour bins filled per frame
     #                                        (600 points a frame fill ~0.49, 2000 fill more; a half-blind laser less)
@@ -86,12 +103,17 @@ CHECKS: tuple[CheckSpec, ...] = (
     CheckSpec("z_strictly_increasing", "validated_run", True, lambda t: "axial position z_mm increases frame to frame"),
     CheckSpec("frames_skipped", "validated_run", True,
               lambda t: f"at most {t.max_skipped_fraction:.0%} of frames skipped"),
-    CheckSpec("registration_rms", "registered_poses", False,
-              lambda t: f"median trimmed RMS <= {t.max_rms_median_um:g} um (grows with wear: a warning)"),
     CheckSpec("registration_converged", "registered_poses", True,
               lambda t: f"at least {t.min_converged_fraction:.0%} of frames converged"),
     CheckSpec("contour_coverage", "deviation_grid", True,
               lambda t: f"median per-frame coverage of the contour >= {t.min_coverage_median:.0%}"),
+    CheckSpec("pose_consistency", "deviation_grid", False,
+              lambda t: f"no frame's pose is more than {t.max_pose_jump_um:g} um off its neighbours' along the bore"),
+    CheckSpec("registration_consistent", "deviation_grid", True,
+              lambda t: f"at most {t.max_inconsistent_fraction:.0%} of frames more than {t.max_pose_jump_um:g} um "
+                        "off their neighbours' (misregistered run, wrong design profile)"),
+    CheckSpec("registration_noise", "deviation_grid", False,
+              lambda t: f"median spread of the points about their cell's level <= {t.max_noise_median_um:g} um"),
     CheckSpec("spot_visibility", "straightness", False,
               lambda t: f"the muzzle laser spot is seen on >= {t.min_spot_fraction:.0%} of frames"),
 )
@@ -129,21 +151,42 @@ def check_validated_run(run, t: CheckThresholds) -> list[CheckResult]:
 
 
 def check_registered_poses(reg, t: CheckThresholds) -> list[CheckResult]:
-    rms = _f(np.nanmedian(reg.rms_um)) if reg.registered.any() else float("nan")
     conv = float(reg.converged.mean()) if reg.n_frames else 0.0
     return [
-        _result("registration_rms", math.isfinite(rms) and rms <= t.max_rms_median_um,
-                f"median rms_um {rms:.2f} (limit {t.max_rms_median_um:g})", {"rms_median_um": rms}),
         _result("registration_converged", conv >= t.min_converged_fraction,
                 f"{conv:.1%} of frames converged (limit {t.min_converged_fraction:.0%})", {"converged_fraction": conv}),
     ]
 
 
-def check_deviation_grid(grid, t: CheckThresholds) -> list[CheckResult]:
+def _frames_text(frames: np.ndarray, most: int = 12) -> str:
+    shown = ", ".join(str(int(f)) for f in frames[:most])
+    return shown + (f" and {frames.size - most} more" if frames.size > most else "")
+
+
+def check_deviation_grid(grid, t: CheckThresholds, frame_numbers=None) -> list[CheckResult]:
+    """Coverage and registration quality. ``frame_numbers`` (F,) names the frames (the run's frame
+    numbers; positions when not given)."""
     coverage = grid.coverage()
     cov = _f(np.median(coverage)) if coverage.size else 0.0
+    q = registration_quality(grid)
+    bad = q.inconsistent(t.max_pose_jump_um)
+    names = np.asarray(frame_numbers if frame_numbers is not None else np.arange(grid.n_frames))[bad]
+    fraction = bad.size / max(grid.n_frames, 1)
+    p99 = _f(np.nanpercentile(q.pose_jump_um, 99)) if np.isfinite(q.pose_jump_um).any() else float("nan")
+    noise = _f(np.nanmedian(q.noise_um)) if np.isfinite(q.noise_um).any() else float("nan")
+    which = f": frame(s) {_frames_text(names)}" if bad.size else ""
+    meta = {"pose_jump_p99_um": p99, "inconsistent_frames": int(bad.size), "inconsistent_fraction": _f(fraction),
+            "frames": _frames_text(names, 50)}
     return [_result("contour_coverage", cov >= t.min_coverage_median,
-                    f"median coverage {cov:.1%} (limit {t.min_coverage_median:.0%})", {"coverage_median": cov})]
+                    f"median coverage {cov:.1%} (limit {t.min_coverage_median:.0%})", {"coverage_median": cov}),
+            _result("pose_consistency", fraction <= t.max_inconsistent_warn,
+                    f"{bad.size} of {grid.n_frames} frames more than {t.max_pose_jump_um:g} um off their neighbours' "
+                    f"pose (p99 {p99:.1f} um){which}", meta),
+            _result("registration_consistent", fraction <= t.max_inconsistent_fraction,
+                    f"{fraction:.1%} of frames more than {t.max_pose_jump_um:g} um off their neighbours' pose "
+                    f"(limit {t.max_inconsistent_fraction:.0%}){which}", meta),
+            _result("registration_noise", math.isfinite(noise) and noise <= t.max_noise_median_um,
+                    f"median noise {noise:.1f} um (limit {t.max_noise_median_um:g})", {"noise_median_um": noise})]
 
 
 def check_straightness(run, t: CheckThresholds) -> list[CheckResult]:
@@ -162,7 +205,7 @@ def run_checks(stage: str, *, run=None, registration=None, grid=None,
     if stage == "registered_poses":
         return check_registered_poses(registration, thresholds)
     if stage == "deviation_grid":
-        return check_deviation_grid(grid, thresholds)
+        return check_deviation_grid(grid, thresholds, None if run is None else run.frame)
     return check_straightness(run, thresholds)
 
 

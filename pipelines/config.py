@@ -14,6 +14,7 @@ from pathlib import Path
 
 from analytics.deviation import DeviationConfig
 from analytics.errors import BoreError, ConfigError
+from analytics.events import EventConfig
 from analytics.registration import RegistrationConfig
 from sensors.runformat import MIN_POINTS_PER_FRAME
 
@@ -25,6 +26,7 @@ class PipelineConfig:
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     deviation: DeviationConfig = field(default_factory=DeviationConfig)
     min_points_per_frame: int = MIN_POINTS_PER_FRAME
+    events: EventConfig = field(default_factory=EventConfig)
 
     def __post_init__(self):
         n = self.min_points_per_frame
@@ -42,14 +44,14 @@ class PipelineConfig:
     def from_dict(cls, doc: dict) -> "PipelineConfig":
         if not isinstance(doc, dict):
             raise ConfigError(f"expected a JSON object of stage settings, got {type(doc).__name__}")
-        unknown = set(doc) - {"registration", "deviation", "min_points_per_frame"}
+        unknown = set(doc) - {"registration", "deviation", "min_points_per_frame", "events"}
         if unknown:
             raise ConfigError(f"unknown setting(s) {sorted(unknown)}; expected registration, deviation, "
-                              "min_points_per_frame")
+                              "min_points_per_frame, events")
         reg = {k: v for k, v in (doc.get("registration") or {}).items() if k != "step_rule_effective"}
         try:
             return cls(RegistrationConfig(**reg), DeviationConfig(**(doc.get("deviation") or {})),
-                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME))
+                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME), EventConfig(**(doc.get("events") or {})))
         except (TypeError, AttributeError) as exc:
             raise ConfigError(f"unknown or malformed setting: {exc}") from None
 

@@ -13,23 +13,24 @@ inspection after it that is within limits.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
-from analytics.deviation import ContourBins
 from analytics.errors import ConfigError, DegenerateFitError
+from analytics.events import EventConfig
+from analytics.findings import ChangeConfig
 from analytics.limits import LEVELS, Alert, Levels, MaintenanceLimits, alert_episodes, inter_inspection_rates, message
-from analytics.profile import RAIL_REGIONS, BoreProfile
+from analytics.profile import RAIL_REGIONS
 from analytics.repeatability import icc
 from analytics.wear import TrendConfig, fit_trend
-from analytics.zgrid import ChangeConfig, ZGrid, detect_changes, rate_map, resample_z
+from analytics.zgrid import ZGrid, rate_map, resample_z
 from sensors.trolley_geometry import TROLLEY
 from storage.fleet import FLEET_SCHEMAS
 
+from . import fleet_quality
 from .settings import get_settings
 
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
@@ -40,6 +41,7 @@ SUMMARY_METRICS = ("mean_um", "p01_um", "p99_um", "min_um", "max_um")
 class FleetConfig:
     trend: TrendConfig = field(default_factory=TrendConfig)
     change: ChangeConfig = field(default_factory=ChangeConfig)
+    events: EventConfig = field(default_factory=EventConfig)
     reset_drop_um: float = 30.0
     rate_map_min_runs: int = 3
 
@@ -163,20 +165,10 @@ def grid_step_mm(runs: list[dict]) -> float:
 
 
 def run_grid(store, run_id: str, step_mm: float):
-    """A stored run's deviation on the common z grid, and its contour bins."""
-
-
-    dev = store.read_run_table(run_id, "deviation", ["frame", "z_mm", "bin", "deviation_um"]).to_pydict()
-    bin_mm = store.read_run_table(run_id, "runs", ["bin_mm"]).column(0)[0].as_py()
-    bins = ContourBins.for_profile(BoreProfile.from_dict(json.loads(store.read_run_bytes(run_id, "profile.json"))),
-                                   bin_mm)
-    frame = np.asarray(dev["frame"])
-    frames, pos = np.unique(frame, return_inverse=True)
-    z = np.full(frames.size, np.nan)
-    z[pos] = np.asarray(dev["z_mm"])
-    dense = np.full((frames.size, bins.n_bins), np.nan)
-    dense[pos, np.asarray(dev["bin"])] = np.asarray(dev["deviation_um"], float)
-    return resample_z(z, dense, step_mm, bin_mm, bins.centres_mm), bins
+    """A stored run's usable deviation cells (trusted, not events) on the common z grid, and its
+    contour bins (``fleet_quality.run_cells`` has the rest)."""
+    cells = fleet_quality.run_cells(store, run_id, step_mm)
+    return cells.zgrid, cells.bins
 
 
 def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None = None,
@@ -197,22 +189,15 @@ def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
     alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
     # common z grid, wear-rate map and findings
     grids: list[ZGrid] = []
-    finding_rows, map_rows = [], {}
+    finding_rows, map_rows, event_rows = [], {}, []
     if runs:
         step = grid_step_mm(runs)
-        bins = None
-        for r in runs:
-            g, bins = run_grid(store, r["run_id"], step)
-            grids.append(g)
+        cells = [fleet_quality.run_cells(store, r["run_id"], step, config.change) for r in runs]
+        grids, bins = [c.zgrid for c in cells], cells[-1].bins
         regions = np.asarray(bins.regions, dtype=object)
-        for i in range(1, len(runs)):
-            for f in detect_changes(grids[i - 1], grids[i], bins.region, config.change):
-                d = asdict(f)
-                d["region"] = str(regions[d.pop("region_index")])
-                finding_rows.append(dict(d, launcher_id=launcher_id, run_id=runs[i]["run_id"],
-                                         previous_run_id=runs[i - 1]["run_id"], shot_count=runs[i]["shot_count"],
-                                         previous_shot_count=runs[i - 1]["shot_count"],
-                                         threshold_um=config.change.threshold_um))
+        finding_rows = fleet_quality.finding_rows(launcher_id, runs, cells, config.change)
+        event_rows, event_alerts = fleet_quality.event_rows(launcher_id, runs, cells, step, config.events)
+        alert_rows += [dict(a, limits_source=limits.source) for a in event_alerts]
         sub = grids[start:]
         if len(sub) >= 1:
             rm = rate_map(sub, shots[start:], config.rate_map_min_runs)
@@ -234,9 +219,11 @@ def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
 
     store.write_fleet({"wear_trends": table("wear_trends", trends), "alerts": table("alerts", alert_rows),
                        "findings": table("findings", finding_rows),
-                       "wear_rate_map": table("wear_rate_map", map_rows)}, launcher_id)
+                       "wear_rate_map": table("wear_rate_map", map_rows), "events": table("events", event_rows)},
+                      launcher_id)
     return {"trends": len(trends), "alerts": len(alert_rows),
-            "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows)}
+            "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows),
+            "events": len(event_rows)}
 
 
 def alert_records(store, launcher_id: str | None = None, open_only: bool = False) -> list[dict]:

@@ -11,6 +11,8 @@ import numpy as np
 
 from analytics.deviation import DeviationGrid, RegionSummary, deviation_grid, region_summary
 from analytics.errors import DegenerateFitError
+from analytics.events import flag_events
+from analytics.quality import RegistrationQuality, registration_quality
 from analytics.registration import RegistrationResult, register_frames
 from analytics.straightness import Straightness, axial_z_mm, straightness
 from sensors.runformat import Run
@@ -31,6 +33,7 @@ class RunResults:
     summary: RegionSummary
     warnings: tuple[str, ...]
     timings_s: dict
+    quality: RegistrationQuality
 
 
 def frame_z_mm(run: Run) -> np.ndarray:
@@ -43,7 +46,8 @@ def register_run(run: Run, config: PipelineConfig) -> RegistrationResult:
 
 
 def grid_run(run: Run, reg: RegistrationResult, config: PipelineConfig) -> DeviationGrid:
-    return deviation_grid(run.points, reg, run.profile, config.deviation)
+    """The deviation grid, glints dropped, with its event cells flagged (``analytics.events``)."""
+    return flag_events(deviation_grid(run.points, reg, run.profile, config.deviation), config.events)
 
 
 def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, tuple[str, ...]]:
@@ -58,7 +62,8 @@ def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, t
 
 
 def summarise_run(grid: DeviationGrid) -> RegionSummary:
-    """Per contour region: mean, 1st/99th percentile, min and max deviation (um)."""
+    """Per contour region: mean, 1st/99th percentile, min and max deviation (um) of the usable cells
+    (trusted, not events)."""
     return region_summary(grid)
 
 
@@ -70,7 +75,8 @@ def finish_results(run: Run, config: PipelineConfig, reg: RegistrationResult, gr
     n_bad = int((~reg.converged).sum())
     if n_bad:
         warnings += (f"{n_bad} frame(s) did not converge or could not be registered",)
-    return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s))
+    return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s),
+                      registration_quality(grid))
 
 
 def process_run(run: Run, config: PipelineConfig = PipelineConfig(),

@@ -21,9 +21,11 @@ from matplotlib.patches import Rectangle  # noqa: E402
 from analytics.errors import StoreError  # noqa: E402
 from analytics.limits import LEVELS  # noqa: E402
 from analytics.wear import fit_trend  # noqa: E402
+from analytics.zgrid import resample_z  # noqa: E402
 from storage.files import atomic_write_bytes  # noqa: E402
 
-from .fleet import alert_records, grid_step_mm, load_limits, run_grid  # noqa: E402
+from .fleet import alert_records, grid_step_mm, load_limits  # noqa: E402
+from .fleet_quality import run_cells  # noqa: E402
 
 LEVEL_COLOURS = {"watch": "#e6b800", "warning": "#e67300", "limit": "#cc0000"}
 
@@ -247,6 +249,18 @@ def build_report(store, launcher_id: str) -> str:
                                        ("s_min_mm", "s from mm", 0), ("s_max_mm", "s to mm", 0),
                                        ("depth_um", "depth_um", 0), ("area_mm2", "area_mm2", 0),
                                        ("volume_mm3", "volume_mm3", 2)]))
+    # 2b. events: local features far beyond their region's level, apart from the wear
+    events = q("SELECT * FROM events WHERE launcher_id = ? ORDER BY persists DESC, abs(depth_um) DESC")
+    parts.append(f"<h2>Events ({len(events)})</h2>")
+    if events:
+        parts.append("<p class='note'>Foreign bodies, deposit lumps and pits far beyond their region's general level: "
+                     "reported on their own and left out of the wear trends, forecasts and the wear-rate map.</p>")
+        parts.append(_table(events, [("kind", "kind", None), ("region", "region", None), ("z_mm", "z mm", 0),
+                                     ("s_mm", "s mm", 1), ("depth_um", "depth_um", 0), ("area_mm2", "area_mm2", 0),
+                                     ("first_run_id", "first seen", None), ("last_run_id", "last seen", None),
+                                     ("persists", "persists", None)]))
+    else:
+        parts.append("<p class='ok'>No events.</p>")
     # 3. runs
     parts.append("<h2>Inspections</h2>")
     parts.append(_table(runs, [("run_id", "run", None), ("shot_count", "shot_count", 0), ("started_at", "started (UTC)", None),
@@ -254,7 +268,9 @@ def build_report(store, launcher_id: str) -> str:
                                ("rms_median_um", "median rms_um", 2), ("notes", "notes", None)]))
     # 4. latest deviation map
     step = grid_step_mm(runs)
-    grid, bins = run_grid(store, latest["run_id"], step)
+    cells = run_cells(store, latest["run_id"], step)  # every trusted cell, events included
+    bins = cells.bins
+    grid = resample_z(cells.z_mm, cells.deviation_um, step, bins.bin_mm, bins.centres_mm)
     parts.append("<h2>Latest deviation map</h2>")
     parts.append(_deviation_map(grid, bins, findings, f"{latest['run_id']} at {latest['shot_count']:,} shots: "
                                 "bore surface unrolled over (z, s)"))

@@ -246,11 +246,13 @@ class SimulatedRun:
     shots: int
     scan: ScanConfig
 
-    def truth_grid_um(self, s_centres_mm: np.ndarray, bin_mm: float = 1.0, samples: int = 5) -> np.ndarray:
+    def truth_grid_um(self, s_centres_mm: np.ndarray, bin_mm=1.0, samples: int = 5) -> np.ndarray:
         """True deviation (um) per frame and contour bin (F, B): the median of the surface over the
-        bin, sampled at ``samples`` points across it."""
+        bin, sampled at ``samples`` points across it. ``bin_mm`` is the bins' width, one number or
+        one per bin (B,) (``ContourBins.width_mm``: bins laid per segment differ at segment ends)."""
         off = (np.arange(samples) + 0.5) / samples - 0.5
-        s = np.asarray(s_centres_mm)[None, :, None] + bin_mm * off[None, None, :]
+        width = np.broadcast_to(np.asarray(bin_mm, float), np.shape(s_centres_mm))
+        s = np.asarray(s_centres_mm)[None, :, None] + width[None, :, None] * off[None, None, :]
         z = self.truth.z_mm[:, None, None]
         dev = self.launcher.deviation_mm(s, z, self.shots, self.truth.extra_pits, self.truth.foreign_body)
         return 1000.0 * np.median(dev, axis=-1)
@@ -369,7 +371,7 @@ def save_run(sim: SimulatedRun, run_dir, truth_bin_mm: float = 1.0):
 
     tr = sim.truth
     bins = ContourBins.for_profile(sim.launcher.profile, truth_bin_mm)
-    grid = sim.truth_grid_um(bins.centres_mm, truth_bin_mm)
+    grid = sim.truth_grid_um(bins.centres_mm, bins.width_mm)
     f, b = grid.shape
     truth_frames = {"frame": sim.frames["frame"], "z_mm": tr.z_mm, "roll_rad": tr.roll_rad,
                     "tx_mm": tr.tx_mm, "ty_mm": tr.ty_mm, "centre_side_mm": tr.centre_side_mm,

@@ -4,6 +4,8 @@
     STORE/fleet/alerts.parquet          one row per alert episode, open or cleared (view ``alerts``)
     STORE/fleet/findings.parquet        changes between consecutive inspections (view ``findings``)
     STORE/fleet/wear_rate_map.parquet   wear rate per (z, s) cell of the common grid (view ``wear_rate_map``)
+    STORE/fleet/events.parquet          local features far beyond their region's level, followed
+                                        through the runs (view ``events``)
 
 Each file holds every launcher; ``BoreStore.write_fleet`` (storage/base.py) rewrites it whole with one
 launcher's rows replaced (:func:`merge_launcher_rows`), atomically: temp file + rename under the
@@ -38,10 +40,19 @@ FLEET_SCHEMAS: dict[str, pa.Schema] = {
         ("z_min_mm", F64), ("z_max_mm", F64), ("s_min_mm", F64), ("s_max_mm", F64),
         ("z_peak_mm", F64), ("s_peak_mm", F64), ("n_cells", I64), ("area_mm2", F64),
         ("depth_um", F64), ("volume_mm3", F64), ("threshold_um", F64),
+        # support (analytics.findings): measured cells of the later run that confirm the change
+        ("n_frames", I64), ("n_measured", I64), ("noise_um", F64), ("snr", F64),
     ]),
     "wear_rate_map": pa.schema([
         ("launcher_id", STR), ("z_mm", F64), ("s_mm", F64), ("region", STR),
         ("rate_um_per_shot", F64), ("n_runs", I64), ("latest_um", F64),
+    ]),
+    "events": pa.schema([
+        ("launcher_id", STR), ("event_id", STR), ("kind", STR), ("region", STR),
+        ("z_mm", F64), ("s_mm", F64), ("z_min_mm", F64), ("z_max_mm", F64), ("s_min_mm", F64), ("s_max_mm", F64),
+        ("area_mm2", F64), ("depth_um", F64), ("deviation_um", F64), ("n_cells", I64), ("n_frames", I64),
+        ("first_run_id", STR), ("first_shot_count", I64), ("last_run_id", STR), ("last_shot_count", I64),
+        ("n_runs_seen", I64), ("persists", pa.bool_()), ("cleared_run_id", STR), ("cleared_shot_count", I64),
     ]),
 }
 

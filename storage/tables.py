@@ -17,6 +17,9 @@ SCHEMAS: dict[str, pa.Schema] = {
         ("rms_median_um", pa.float64()), ("coverage_median", pa.float64()), ("bin_mm", pa.float64()),
         ("config_hash", pa.string()), ("source_path", pa.string()), ("ingested_at", pa.timestamp("us", tz="UTC")),
         ("warnings", pa.string()),
+        # registration quality (analytics.quality): noise and pose consistency, not wear
+        ("noise_median_um", pa.float64()), ("pose_jump_p99_um", pa.float64()), ("n_glints", pa.int64()),
+        ("n_event_cells", pa.int64()), ("n_untrusted_cells", pa.int64()),
     ]),
     "poses": pa.schema(KEYS + [
         ("frame", pa.int32()), ("z_mm", pa.float64()), ("range_mm", pa.float64()),
@@ -24,10 +27,14 @@ SCHEMAS: dict[str, pa.Schema] = {
         ("rms_um", pa.float64()), ("iterations", pa.int32()), ("converged", pa.bool_()),
         ("coarse_roll_rad", pa.float64()), ("coarse_tx_mm", pa.float64()), ("coarse_ty_mm", pa.float64()),
         ("coarse_ok", pa.bool_()), ("n_points", pa.int32()), ("coverage", pa.float64()), ("status", pa.string()),
+        ("noise_um", pa.float64()), ("pose_jump_um", pa.float64()), ("n_glints", pa.int32()),
     ]),
     "deviation": pa.schema(KEYS + [
         ("frame", pa.int32()), ("z_mm", pa.float64()), ("bin", pa.int32()), ("s_mm", pa.float64()),
         ("region", pa.string()), ("deviation_um", pa.float32()), ("n_points", pa.int32()),
+        # support (analytics.deviation, analytics.events): the bin's segment, the points' spread,
+        # whether the cell is trusted (one surface) and whether it is part of an event
+        ("segment", pa.int32()), ("spread_um", pa.float32()), ("trusted", pa.bool_()), ("event", pa.bool_()),
     ]),
     "straightness": pa.schema(KEYS + [
         ("frame", pa.int32()), ("z_mm", pa.float64()), ("spot_x_mm", pa.float64()), ("spot_y_mm", pa.float64()),
@@ -52,9 +59,15 @@ def _table(name: str, cols: dict) -> pa.Table:
     return pa.table({f.name: pa.array(cols[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
 
 
+def _finite_or_none(v) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
 def results_to_tables(results, source_path: str, ingested_at: datetime | None = None) -> dict[str, pa.Table]:
     """The store's tables for one run (``pipelines.processing.RunResults``)."""
     run, reg, grid, st, summ = results.run, results.registration, results.grid, results.straightness, results.summary
+    q = results.quality
     meta = run.meta
     key = (meta.run_id, meta.launcher_id, meta.shot_count)
     f = run.n_frames
@@ -80,13 +93,17 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
         "n_points": np.concatenate([run.points.counts, np.zeros(len(skipped), np.int64)]).astype(np.int32),
         "coverage": np.concatenate([coverage, nan_sk]),
         "status": list(reg.status.astype(str)) + [f"skipped: {s.reason}" for s in skipped],
+        "noise_um": np.concatenate([q.noise_um, nan_sk]), "pose_jump_um": np.concatenate([q.pose_jump_um, nan_sk]),
+        "n_glints": np.concatenate([grid.n_glints, np.zeros(len(skipped), np.int64)]).astype(np.int32),
     })
     regions = np.asarray(grid.bins.regions, dtype=object)
     k = grid.frame_pos.size
     dev = _keys(k, *key)
     dev.update({"frame": run.frame[grid.frame_pos].astype(np.int32), "z_mm": results.z_mm[grid.frame_pos],
                 "bin": grid.bin.astype(np.int32), "s_mm": grid.s_mm, "region": regions[grid.region],
-                "deviation_um": grid.deviation_um.astype(np.float32), "n_points": grid.n_points.astype(np.int32)})
+                "deviation_um": grid.deviation_um.astype(np.float32), "n_points": grid.n_points.astype(np.int32),
+                "segment": grid.segment.astype(np.int32), "spread_um": grid.spread_um.astype(np.float32),
+                "trusted": grid.trusted, "event": grid.event})
     stt = _keys(f, *key)
     stt.update({"frame": run.frame.astype(np.int32), "z_mm": st.z_mm, "spot_x_mm": run.spot_xy_mm[:, 0],
                 "spot_y_mm": run.spot_xy_mm[:, 1], "x_rp_mm": st.x_rp_mm, "y_rp_mm": st.y_rp_mm,
@@ -107,6 +124,11 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
         "coverage_median": [float(np.median(coverage))], "bin_mm": [grid.bins.bin_mm],
         "config_hash": [results.config.hash()], "source_path": [source_path], "ingested_at": [now],
         "warnings": ["; ".join(results.warnings)],
+        "noise_median_um": [_finite_or_none(np.nanmedian(q.noise_um)) if np.isfinite(q.noise_um).any() else None],
+        "pose_jump_p99_um": [_finite_or_none(np.nanpercentile(q.pose_jump_um, 99))
+                             if np.isfinite(q.pose_jump_um).any() else None],
+        "n_glints": [int(grid.n_glints.sum())], "n_event_cells": [int(grid.event.sum())],
+        "n_untrusted_cells": [int((~grid.trusted).sum())],
     })
     return {"runs": _table("runs", runs), "poses": _table("poses", poses), "deviation": _table("deviation", dev),
             "straightness": _table("straightness", stt), "region_summary": _table("region_summary", rs)}

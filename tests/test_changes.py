@@ -66,6 +66,23 @@ def repeats(tmp_path_factory, launcher):
     return store
 
 
+def test_three_repeats_give_no_findings(repeats):
+    """Issue 12: repeated inspections at one shot count, nothing changed: no finding between them."""
+    from pipelines.fleet import refresh_launcher
+
+    counts = refresh_launcher(repeats, "L01")
+    assert counts["findings"] == 0 and counts["events"] == 0
+    assert repeats.query("SELECT count(*) FROM findings").column(0)[0].as_py() == 0
+
+
+def test_the_pit_finding_carries_its_support(inspections):
+    store, pit, sims = inspections
+    f = store.query(f"SELECT * FROM findings WHERE run_id = '{sims[2].meta['run_id']}' "
+                    "ORDER BY abs(depth_um) DESC").to_pylist()[0]
+    assert f["n_frames"] >= 3 and f["n_measured"] >= 6      # 10 mm long at a 2 mm step: several frames
+    assert f["snr"] > 10 and 1.0 < f["noise_um"] < 20.0
+
+
 def test_repeatability_icc_of_straightness(repeats):
     from pipelines.fleet import repeatability
 

@@ -31,8 +31,8 @@ from storage.store import Store
 pytestmark = pytest.mark.dagster
 
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
-CHECK_NAMES = {"z_strictly_increasing", "frames_skipped", "registration_rms", "registration_converged",
-               "contour_coverage", "spot_visibility"}
+CHECK_NAMES = {"z_strictly_increasing", "frames_skipped", "registration_converged", "contour_coverage",
+               "pose_consistency", "registration_consistent", "registration_noise", "spot_visibility"}
 
 
 def write_run(launcher, inbox, shots, repeat=0, done=True):
@@ -111,7 +111,11 @@ def test_definitions_load():
              for a in ra.PER_RUN for s in a.check_specs}
     assert specs == {(c.name, c.stage, c.description, c.blocking) for c in checks.CHECKS}
     assert {s[0] for s in specs} == CHECK_NAMES
-    assert not next(c for c in checks.CHECKS if c.name == "registration_rms").blocking  # a warning (issue 12)
+    # registration quality by figures wear does not move (issue 12): a frame off its neighbours warns,
+    # a run with many such frames is refused; the noise figure warns
+    blocking = {c.name: c.blocking for c in checks.CHECKS}
+    assert not blocking["pose_consistency"] and blocking["registration_consistent"]
+    assert not blocking["registration_noise"]
 
 
 def test_parallel_job_is_rebuilt_from_its_module():
@@ -238,13 +242,13 @@ def test_failed_blocking_check_stops_downstream(env, launcher, tmp_path):
     assert_same_row(row, other_cat.run(path.name))
 
 
-def test_registration_rms_is_a_warning(env, launcher):
+def test_registration_noise_is_a_warning(env, launcher):
     bore, inbox, instance = env
     bore = BoreResource(store_dir=bore.store_dir, inbox_dir=bore.inbox_dir,
-                        check_thresholds={"max_rms_median_um": 0.1})  # every run "worn"
+                        check_thresholds={"max_noise_median_um": 0.1})  # every run "noisy"
     path = write_run(launcher, inbox, 0)
     res = materialize_run(bore, instance, path.name)
-    assert res.success and verdicts(res)["registration_rms"] == "warn"
+    assert res.success and verdicts(res)["registration_noise"] == "warn"
     assert bore.catalog().run(path.name)["status"] == "ingested"
 
 

@@ -28,9 +28,10 @@ def worn_result(sim600, profile):
 
 
 def _grid_error(sim, grid):
-    dense = grid.dense()
-    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.bin_mm)
-    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= ACCEPTANCE.junction_margin_mm)[None, :]
+    """Errors of every cell with enough support (trusted), junction bins included (issue 12)."""
+    dense = grid.dense(where=grid.trusted)
+    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.width_mm)
+    use = np.isfinite(dense)
     fb = sim.truth.foreign_body
     if fb is not None:
         near_edge = fb.covers(grid.bins.centres_mm[None, :], sim.truth.z_mm[:, None], 2.0, 2 * SCAN.step_mm) & \
@@ -42,6 +43,10 @@ def _grid_error(sim, grid):
 def test_grid_error_on_a_worn_bore(sim600, worn_result):
     err, use = _grid_error(sim600, worn_result[1])
     assert use.sum() > 0.8 * use.size * 0.9
+    junction = worn_result[1].bins.at_junction
+    assert np.percentile(np.abs((worn_result[1].dense(where=worn_result[1].trusted)
+                                 - sim600.truth_grid_um(worn_result[1].bins.centres_mm, worn_result[1].bins.width_mm))
+                                [:, junction][use[:, junction]]), 99) <= ACCEPTANCE.grid_p99_um
     assert np.percentile(np.abs(err), 99) <= ACCEPTANCE.grid_p99_um
     # the bore really is worn: the check is not against a flat truth
     assert sim600.truth_grid_um(worn_result[1].bins.centres_mm).max() > 80
@@ -116,8 +121,11 @@ def test_bin_width_is_configurable(sim600, profile, worn_result):
     frames = sim600.padded().subset(np.arange(20))
     reg = register_frames(frames, profile)
     g2 = deviation_grid(frames, reg, profile, DeviationConfig(bin_mm=2.0))
-    assert g2.bins.n_bins == int(np.ceil(profile.perimeter_mm / 2.0))
-    assert g2.bins.centres_mm[-1] < profile.perimeter_mm
+    bins = g2.bins
+    lengths = np.array([s.length_mm for s in profile.segments])
+    assert bins.n_bins == int(np.round(lengths / 2.0).sum())  # per segment: shorter or merged end bins
+    assert 1.0 <= bins.width_mm.min() and bins.width_mm.max() < 3.0
+    assert bins.centres_mm[-1] < profile.perimeter_mm and bins.hi_mm[-1] == pytest.approx(profile.perimeter_mm)
 
 
 def test_attitude_reproduces_table_1():

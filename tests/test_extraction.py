@@ -42,7 +42,7 @@ def test_grid_error_from_rendered_frames(rendered):
     res = process_run(read_run(out))
     grid = res.grid
     dense = grid.dense()
-    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.bin_mm)
+    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.width_mm)
     use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= ACCEPTANCE.junction_margin_mm)[None, :]
     assert use.sum() > 0.8 * use.size * 0.85  # a 7 degree sector is missing in every frame
     err = np.abs(dense - truth)[use]

@@ -81,8 +81,10 @@ def test_a_worn_run_gets_one_verdict_and_is_not_refused_for_wear(three_stores):
         assert worn["status"] == "ingested", (door, worn["reason"])
         verdicts[door] = worn["checks"]
     assert verdicts["cli"] == verdicts["demo"] == verdicts["dagster"]
-    rms = dict(((s, n), v) for s, n, v in verdicts["cli"])[("registered_poses", "registration_rms")]
-    assert rms in ("pass", "warn")  # a warning at most: the rms measures wear too (issue 12)
+    got = dict(((s, n), v) for s, n, v in verdicts["cli"])
+    # registration quality by figures that wear does not move (issue 12): a worn run passes them
+    for name in ("pose_consistency", "registration_consistent", "registration_noise"):
+        assert got[("deviation_grid", name)] == "pass", name
 
 
 def test_front_end_is_recorded(three_stores):

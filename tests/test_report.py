@@ -34,9 +34,12 @@ def test_report_is_self_contained_with_alerts_first(small_store, tmp_path):
     order = [text.index(h) for h in ("Open alerts", "Changes since the previous inspection", "Inspections",
                                      "Latest deviation map", "Straightness", "Wear trends", "Cleared alerts")]
     assert order == sorted(order)
-    # the 5 mm foreign body of the last run: an open LIMIT alert and a finding on the left insulator
-    assert "left insulator" in text and "LIMIT" in text and "EXAMPLE limits" in text
-    assert "deposit" in text.split("Changes since the previous inspection")[1].split("Inspections")[0]
+    # the 5 mm foreign body of the last run: an event on the left insulator with its own open alert,
+    # not a wear finding and not a trend (issue 12)
+    assert "left insulator: foreign body" in text and "WARNING" in text.upper() and "EXAMPLE limits" in text
+    events = text.split("<h2>Events (1)</h2>")[1].split("Inspections")[0]
+    assert "deposit" in events and "left_insulator" in events
+    assert "deposit" not in text.split("Changes since the previous inspection")[1].split("<h2>Events")[0]
 
 
 def test_report_of_an_unknown_launcher_is_one_line(small_store, tmp_path):

@@ -42,7 +42,7 @@ def campaign(tmp_path_factory, profile):
     truth_p99, levels_after = [], []
     for sh in SHOTS + [AFTER_SHOT]:
         sim = simulate_run(model, sh, np.random.default_rng([5, sh]), scan)
-        g = sim.truth_grid_um(bins.centres_mm)
+        g = sim.truth_grid_um(bins.centres_mm, bins.width_mm)
         truth_p99.append([np.percentile(g[:, bins.region == profile.regions.index(r)], 99) for r in RAIL_REGIONS])
         ingest_ok(save_run(sim, root / "runs" / f"{sh}"), store, limits=limits)
         rows = store.query("SELECT level, status FROM alerts WHERE region = 'upper_rail' AND metric = 'p99_um' "
@@ -177,3 +177,13 @@ fleet = { watch = 2.0, warning = 3.0, limit = 5.0 }
     assert st.level == "warning" and st.max_level == "warning" and st.threshold == 750.0
     assert st.status == "cleared" and st.cleared_run_id == "R1000"
     assert ("p99_um", "R0") not in alerts  # the level limits are never reached
+
+
+def test_steady_wear_with_glints_gives_no_findings_and_no_events(campaign):
+    """Issue 12: 9 inspections, 0 to 2,000 shots, 0.8 % specular points, no local change beyond the
+    general wear: nothing to report (the old grid gave 49 findings)."""
+    q = campaign["store"].query
+    assert q(f"SELECT count(*) FROM findings WHERE shot_count <= {SHOTS[-1]}").column(0)[0].as_py() == 0
+    assert q("SELECT count(*) FROM events").column(0)[0].as_py() == 0
+    # a new bore's summaries are not made by single cells: the rail's max is within noise of zero
+    assert q("SELECT max(max_um) FROM region_summary WHERE shot_count = 0").column(0)[0].as_py() < 60.0

@@ -53,11 +53,11 @@ def accuracy_row(seed: int, shots: int, n_frames: int, scan: ScanConfig | None =
     t2 = time.perf_counter()
     tr = sim.truth
     off, roll, pose = pose_errors(reg.roll_rad, reg.tx_mm, reg.ty_mm, tr.roll_rad, tr.tx_mm, tr.ty_mm)
-    dense = grid.dense()
-    truth = sim.truth_grid_um(grid.bins.centres_mm)
+    dense = grid.dense(where=grid.trusted)  # every cell with enough support, junction bins included
+    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.width_mm)
     s, z = grid.bins.centres_mm[None, :], tr.z_mm[:, None]
     edge = fb.covers(s, z, 2.0, 2 * scan.step_mm) & ~fb.covers(s, z, -2.0, -2 * scan.step_mm)
-    use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= ACCEPTANCE.junction_margin_mm)[None, :] & ~edge
+    use = np.isfinite(dense) & ~edge
     inside = fb.covers(s, z, -1.0, -1.0) & np.isfinite(dense)
     zz = axial_z_mm(sim.frames["range_mm"], scan.range_offset_mm, scan.reflector_to_laser_plane_mm)
     st = straightness(zz, np.stack([sim.frames["spot_x_mm"], sim.frames["spot_y_mm"]], 1), reg.roll_rad, reg.t_mm)

@@ -66,8 +66,9 @@ class Acceptance:
     # issue 2: registration, deviation grid, straightness (simulated point runs)
     pose_p99_um: float = 10.0            # offset error + 40 mm x roll error, 99th percentile
     roll_p99_mrad: float = 0.25
-    grid_p99_um: float = 20.0            # bins >= junction_margin_mm from segment junctions, off foreign-body edges
-    junction_margin_mm: float = 3.0
+    grid_p99_um: float = 20.0            # every trusted cell (bins laid per segment: junction bins included,
+    #                                      issue 12), off foreign-body edges
+    junction_margin_mm: float = 3.0      # the rendered trolley's grid figure (issue 6) still leaves these out
     foreign_body_tol_um: float = 25.0    # a 5 mm foreign body reads -5000 um within this
     foreign_body_um: float = -5000.0
     straightness_rms_um: float = 10.0    # side and arch straightness against the truth

@@ -97,7 +97,7 @@ def bench_rendered_accuracy(seed: int, frames: int = 60, shots: int = 600, rende
     reg = register_frames(frames_p, prof)
     grid = deviation_grid(frames_p, reg, prof)
     dense = grid.dense()
-    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.bin_mm)
+    truth = sim.truth_grid_um(grid.bins.centres_mm, grid.bins.width_mm)
     use = np.isfinite(dense) & (grid.bins.junction_distance_mm >= ACCEPTANCE.junction_margin_mm)[None, :]
     err = np.abs(dense - truth)[use]
     true_spot = np.column_stack([sim.frames["spot_x_mm"], sim.frames["spot_y_mm"]])

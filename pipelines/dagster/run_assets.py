@@ -130,7 +130,7 @@ def deviation_grid(context: dg.AssetExecutionContext, bore: BoreResource, valida
     yield dg.Output(grid, metadata={"cells": int(grid.deviation_um.size),
                                     "coverage_median": _f(np.median(cov)) if cov.size else 0.0,
                                     "worst_deviation_um": _worst(grid.deviation_um)})
-    yield from _checked(bore, cat, run_id, "deviation_grid", grid=grid)
+    yield from _checked(bore, cat, run_id, "deviation_grid", grid=grid, run=validated_run.run)
 
 
 @_asset(check_specs=check_specs("straightness"))
