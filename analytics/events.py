@@ -27,6 +27,7 @@ from scipy import ndimage
 
 from .deviation import DeviationGrid
 from .errors import ConfigError
+from .quality import _nanmedian as _fast_nanmedian
 
 __all__ = ["EventConfig", "Event", "TrackedEvent", "general_level", "flag_events", "run_events", "track_events"]
 
@@ -54,7 +55,7 @@ class EventConfig:
 def _nanmedian(a, axis):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(a, axis=axis)
+        return _fast_nanmedian(a, axis)
 
 
 def general_level(dense: np.ndarray, window_frames: int) -> np.ndarray:

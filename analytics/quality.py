@@ -27,7 +27,6 @@ profile whose shape does not match the surface.
 """
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,24 +75,29 @@ class RegistrationQuality:
 
 
 def _nanmedian(a: np.ndarray, axis: int) -> np.ndarray:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(a, axis=axis)
+    """NaN-ignoring median along ``axis`` (NaN where all are NaN): one sort, NaNs last (5-10x
+    faster than ``np.nanmedian`` on these shapes)."""
+    srt = np.sort(a, axis=axis)
+    n = np.isfinite(srt).sum(axis=axis, keepdims=True)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0), axis=axis)
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0), axis=axis)
+    out = np.squeeze(0.5 * (lo + hi), axis=axis)
+    return np.where(np.squeeze(n, axis=axis) > 0, out, np.nan)
 
 
 def neighbour_median(dense: np.ndarray, neighbours: int) -> np.ndarray:
     """Per frame and bin (F, B): the median of the ``neighbours`` frames on each side (not the frame
     itself), NaN-aware; frames are in bore order."""
     f = dense.shape[0]
-    stack = np.full((2 * neighbours,) + dense.shape, np.nan)
+    stack = np.full(dense.shape + (2 * neighbours,), np.nan)  # the small axis last: a fast sort
     for i, d in enumerate([d for j in range(1, neighbours + 1) for d in (-j, j)]):
         if abs(d) >= f:
             continue
         if d < 0:
-            stack[i, -d:] = dense[:f + d]
+            stack[-d:, :, i] = dense[:f + d]
         else:
-            stack[i, :f - d] = dense[d:]
-    return _nanmedian(stack, 0)
+            stack[:f - d, :, i] = dense[d:]
+    return _nanmedian(stack, 2)
 
 
 def _rigid_fit(r: np.ndarray, a: np.ndarray, config: QualityConfig):
@@ -103,10 +107,14 @@ def _rigid_fit(r: np.ndarray, a: np.ndarray, config: QualityConfig):
     ok = np.isfinite(r)
     r0 = np.where(ok, r, 0.0)
     w = ok.astype(float)
+    aa = np.ascontiguousarray((a[:, :, None] * a[:, None, :]).reshape(-1, 9))
+    at = np.ascontiguousarray(a.T)
     x = np.full((f, 3), np.nan)
     for it in range(config.refits + 1):
-        nm = np.einsum("fb,bi,bj->fij", w, a, a)
-        rhs = np.einsum("fb,bi,fb->fi", w, a, r0)
+        # sums over the cells without BLAS (small products: BLAS's thread start-up costs more here)
+        nm = np.stack([(w * aa[:, k]).sum(1) for k in range(9)], axis=1).reshape(f, 3, 3)
+        wr = w * r0
+        rhs = np.stack([(wr * a[:, k]).sum(1) for k in range(3)], axis=1)
         good = w.sum(1) >= config.min_cells
         good[good] = np.linalg.cond(nm[good]) < 1e10
         x = np.full((f, 3), np.nan)
@@ -114,7 +122,8 @@ def _rigid_fit(r: np.ndarray, a: np.ndarray, config: QualityConfig):
             x[good] = np.linalg.solve(nm[good], rhs[good][..., None])[..., 0]
         if it == config.refits:
             break
-        e = np.abs(r0 - np.nan_to_num(x) @ a.T)
+        xx = np.nan_to_num(x)
+        e = np.abs(r0 - xx[:, 0:1] * at[0] - xx[:, 1:2] * at[1] - xx[:, 2:3] * at[2])
         scale = _nanmedian(np.where(ok, e, np.nan), 1) if f else np.zeros(0)
         limit = np.maximum(config.reject_sigma * 1.4826 * np.nan_to_num(scale), config.reject_floor_um)
         w = (ok & (e <= limit[:, None])).astype(float)
@@ -125,7 +134,11 @@ def registration_quality(grid: DeviationGrid, config: QualityConfig = QualityCon
     """Noise and pose consistency of every frame of ``grid`` (frames in bore order; the cells used
     are :attr:`DeviationGrid.usable`). The consistency is fitted twice: the second time the frames
     the first fit found inconsistent (jump above ``exclude_jump_um``) are left out of their
-    neighbours' reference, so one misregistered frame does not make its neighbours look wrong."""
+    neighbours' reference, so one misregistered frame does not make its neighbours look wrong.
+    The result is memoised on ``grid`` (the run checks and the stored tables both ask for it)."""
+    memo = grid.__dict__.get("_quality_memo")
+    if memo is not None and memo[0] == config and memo[1] is grid.event:
+        return memo[2]
     use = grid.usable
     dense = grid.dense(where=use)
     f = grid.n_frames
@@ -144,4 +157,6 @@ def registration_quality(grid: DeviationGrid, config: QualityConfig = QualityCon
         ref = dense.copy()
         ref[bad] = np.nan
         x, kept = _rigid_fit(dense - neighbour_median(ref, config.neighbours), a, config)
-    return RegistrationQuality(noise, x[:, 0], x[:, 1], x[:, 2], size(x), kept)
+    result = RegistrationQuality(noise, x[:, 0], x[:, 1], x[:, 2], size(x), kept)
+    grid.__dict__["_quality_memo"] = (config, grid.event, result)
+    return result

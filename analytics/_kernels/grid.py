@@ -17,9 +17,17 @@ __all__ = ["grid_batch", "MAD_TO_SIGMA"]
 MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): MAD of a normal sample -> its sigma
 
 
-@nb.njit(cache=True, nogil=True)
-def _median_sorted(v, m):
-    return 0.5 * (v[(m - 1) // 2] + v[m // 2])
+@nb.njit(cache=True, nogil=True, inline="always")
+def _sorted_median(buf, lo, m):
+    """Median of buf[lo:lo + m], sorted in place (insertion sort: cells hold a few points)."""
+    for p in range(lo + 1, lo + m):
+        cur = buf[p]
+        q = p - 1
+        while q >= lo and buf[q] > cur:
+            buf[q + 1] = buf[q]
+            q -= 1
+        buf[q + 1] = cur
+    return 0.5 * (buf[lo + (m - 1) // 2] + buf[lo + m // 2])
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
@@ -103,23 +111,20 @@ def grid_batch(xy, counts, roll, t, table, perimeter, bin_mm, first_bin, seg_bin
             if near and not agree:
                 keep[p] = False
                 n_glints[f] += 1
+        buf = np.empty(n)
         for k in range(n_bins):
+            lo = start[k]
             m = 0
             for p in range(start[k], start[k + 1]):
                 if keep[p]:
+                    buf[lo + m] = od[p]
                     m += 1
             cnt[f, k] = m
             if m == 0:
                 continue
-            v = np.empty(m)
-            m = 0
-            for p in range(start[k], start[k + 1]):
-                if keep[p]:
-                    v[m] = od[p]
-                    m += 1
-            v = np.sort(v)
-            mk = _median_sorted(v, m)
+            mk = _sorted_median(buf, lo, m)
             med[f, k] = mk
-            a = np.sort(np.abs(v - mk))
-            spread[f, k] = MAD_TO_SIGMA * _median_sorted(a, m)
+            for p in range(lo, lo + m):
+                buf[p] = abs(buf[p] - mk)
+            spread[f, k] = MAD_TO_SIGMA * _sorted_median(buf, lo, m)
     return med, cnt, spread, n_glints
