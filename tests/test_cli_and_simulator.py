@@ -135,12 +135,17 @@ def test_profile_path_in_run_json_and_config_file(tmp_path, small_run, profile):
     meta["profile"] = str(shared)
     (run / "run.json").write_text(json.dumps(meta))
     cfg = tmp_path / "cfg.json"
-    cfg.write_text(json.dumps({"registration": {"method": "icp"}, "deviation": {"bin_mm": 2.0}}))
+    # (plain "icp" is pulled 23-68 um off by the glints: the registration_consistent check refuses it)
+    cfg.write_text(json.dumps({"registration": {"method": "tricp"}, "deviation": {"bin_mm": 2.0}}))
     r = cli("ingest", run, "--store", tmp_path / "s", "--config", cfg)
     assert r.exit_code == 0, r.output
     stored = next((tmp_path / "s").glob("runs/*/*/*/config.json"))
     doc = json.loads(stored.read_text())
-    assert doc["config"]["registration"]["method"] == "icp" and doc["config"]["deviation"]["bin_mm"] == 2.0
+    assert doc["config"]["registration"]["method"] == "tricp" and doc["config"]["deviation"]["bin_mm"] == 2.0
+    icp = tmp_path / "icp.json"
+    icp.write_text(json.dumps({"registration": {"method": "icp"}}))
+    r = cli("ingest", run, "--store", tmp_path / "s2", "--config", icp)
+    assert r.exit_code == 1 and "registration_consistent failed" in r.output and "frame(s)" in r.output
     q = cli("query", "--store", tmp_path / "s", "--format", "csv", "SELECT DISTINCT s_mm FROM deviation ORDER BY s_mm LIMIT 2")
     assert q.stdout.split() == ["s_mm", "1.0", "3.0"]
     bad = tmp_path / "bad.json"

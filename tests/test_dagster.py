@@ -111,11 +111,7 @@ def test_definitions_load():
              for a in ra.PER_RUN for s in a.check_specs}
     assert specs == {(c.name, c.stage, c.description, c.blocking) for c in checks.CHECKS}
     assert {s[0] for s in specs} == CHECK_NAMES
-    # registration quality by figures wear does not move (issue 12): a frame off its neighbours warns,
-    # a run with many such frames is refused; the noise figure warns
-    blocking = {c.name: c.blocking for c in checks.CHECKS}
-    assert not blocking["pose_consistency"] and blocking["registration_consistent"]
-    assert not blocking["registration_noise"]
+    assert [c.blocking for c in checks.CHECKS if c.stage == "deviation_grid"] == [True, False, True, False]  # issue 12
 
 
 def test_parallel_job_is_rebuilt_from_its_module():
@@ -393,7 +389,7 @@ def test_in_process_run_of_an_inbox(tmp_path, launcher, monkeypatch):
     for shots in (0, 300, 600):
         write_run(launcher, inbox, shots)
     lines = list(run_inbox_in_process(inbox, tmp_path / "store", home))
-    assert sum("ingested, checks 6/6 passed" in x for x in lines) == 3, lines
+    assert sum("ingested, checks 8/8 passed" in x for x in lines) == 3, lines
     assert lines[-1] == "fleet_job (wear_trends, maintenance_alerts): ok"
     with dg.DagsterInstance.from_config(str(home)) as inst:
         assert inst.get_runs_count(dg.RunsFilter(job_name="ingest_run_job", statuses=[dg.DagsterRunStatus.SUCCESS])) == 3

@@ -84,7 +84,9 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
     d.update({"frame": frame, "z_mm": np.repeat(z, nb), "bin": binn, "s_mm": np.tile(bins.centres_mm, nf),
               "region": pa.DictionaryArray.from_arrays(pa.array(np.tile(bins.region, nf).astype(np.int32)),
                                                        pa.array(list(regions))).cast(pa.string()),
-              "deviation_um": dev.ravel(), "n_points": rng.integers(3, 12, n).astype(np.int32)})
+              "deviation_um": dev.ravel(), "n_points": rng.integers(3, 12, n).astype(np.int32),
+              "segment": np.tile(bins.segment, nf).astype(np.int32), "spread_um": np.full(n, 8.0, np.float32),
+              "trusted": np.ones(n, bool), "event": np.zeros(n, bool)})
     p = _keys(nf, *key)
     zeros = np.zeros(nf)
     p.update({"frame": np.arange(nf, dtype=np.int32), "z_mm": z, "range_mm": z + 500.0,
@@ -92,7 +94,8 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
               "rms_um": np.abs(rng.normal(8, 1, nf)), "iterations": np.full(nf, 6, np.int32),
               "converged": np.ones(nf, bool), "coarse_roll_rad": zeros, "coarse_tx_mm": zeros, "coarse_ty_mm": zeros,
               "coarse_ok": np.ones(nf, bool), "n_points": np.full(nf, 2000, np.int32), "coverage": np.full(nf, 0.9),
-              "status": ["ok"] * nf})
+              "status": ["ok"] * nf, "noise_um": np.full(nf, 8.0), "pose_jump_um": np.abs(rng.normal(3, 1, nf)),
+              "n_glints": np.full(nf, 16, np.int32)})
     s = _keys(nf, *key)
     bow = lrng.uniform(-40, 40) * np.sin(np.pi * z / max(z[-1], 1.0))
     s.update({"frame": np.arange(nf, dtype=np.int32), "z_mm": z, "spot_x_mm": rng.normal(0, 0.01, nf),
@@ -116,7 +119,8 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
                  "trolley_id": ["T-synth"], "step_mm": [spec.step_mm], "wheelbase_mm": [300.0],
                  "notes": ["synthesised by bore bench fleet"], "rms_median_um": [8.0], "coverage_median": [0.9],
                  "bin_mm": [1.0], "config_hash": ["synthetic"], "source_path": ["synthetic"],
-                 "ingested_at": [datetime.now(timezone.utc)], "warnings": [""]})
+                 "ingested_at": [datetime.now(timezone.utc)], "warnings": [""], "noise_median_um": [8.0],
+                 "pose_jump_p99_um": [6.0], "n_glints": [16 * nf], "n_event_cells": [0], "n_untrusted_cells": [0]})
     dev_tab = pa.table({f.name: (d[f.name] if isinstance(d[f.name], pa.Array) else pa.array(d[f.name], f.type))
                         for f in SCHEMAS["deviation"]}, schema=SCHEMAS["deviation"])
     return {"runs": _table("runs", runs), "poses": _table("poses", p), "deviation": dev_tab,
