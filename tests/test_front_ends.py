@@ -57,7 +57,7 @@ def three_stores(tmp_path_factory):
 def test_the_store_is_the_same_whichever_door(three_stores):
     cli = three_stores["cli"]
     assert cli.query("SELECT count(*) AS n FROM runs").column(0)[0].as_py() == len(SHOTS)
-    for name in DATASETS + ("wear_trends", "alerts", "findings", "wear_rate_map"):
+    for name in DATASETS + ("wear_trends", "alerts", "findings", "wear_rate_map", "events"):
         ref = _table(cli, name)
         for door in ("demo", "dagster"):
             assert _table(three_stores[door], name) == ref, f"{name}: {door} differs from bore ingest"
@@ -66,7 +66,7 @@ def test_the_store_is_the_same_whichever_door(three_stores):
 def test_catalog_rows_alerts_and_verdicts_are_the_same(three_stores):
     ref_runs, ref_alerts = _catalog(three_stores["cli"])
     assert [r["status"] for r in ref_runs] == ["ingested"] * len(SHOTS)
-    assert all(len(r["checks"]) == 6 for r in ref_runs), ref_runs
+    assert all(len(r["checks"]) == 8 for r in ref_runs), ref_runs
     for door in ("demo", "dagster"):
         runs, alerts = _catalog(three_stores[door])
         assert runs == ref_runs, f"catalog of {door} differs from bore ingest"
