@@ -57,7 +57,7 @@ def three_stores(tmp_path_factory):
 def test_the_store_is_the_same_whichever_door(three_stores):
     cli = three_stores["cli"]
     assert cli.query("SELECT count(*) AS n FROM runs").column(0)[0].as_py() == len(SHOTS)
-    for name in DATASETS + ("wear_trends", "alerts", "findings", "wear_rate_map"):
+    for name in DATASETS + ("wear_trends", "alerts", "findings", "wear_rate_map", "events"):
         ref = _table(cli, name)
         for door in ("demo", "dagster"):
             assert _table(three_stores[door], name) == ref, f"{name}: {door} differs from bore ingest"
@@ -66,7 +66,7 @@ def test_the_store_is_the_same_whichever_door(three_stores):
 def test_catalog_rows_alerts_and_verdicts_are_the_same(three_stores):
     ref_runs, ref_alerts = _catalog(three_stores["cli"])
     assert [r["status"] for r in ref_runs] == ["ingested"] * len(SHOTS)
-    assert all(len(r["checks"]) == 6 for r in ref_runs), ref_runs
+    assert all(len(r["checks"]) == 8 for r in ref_runs), ref_runs
     for door in ("demo", "dagster"):
         runs, alerts = _catalog(three_stores[door])
         assert runs == ref_runs, f"catalog of {door} differs from bore ingest"
@@ -81,8 +81,10 @@ def test_a_worn_run_gets_one_verdict_and_is_not_refused_for_wear(three_stores):
         assert worn["status"] == "ingested", (door, worn["reason"])
         verdicts[door] = worn["checks"]
     assert verdicts["cli"] == verdicts["demo"] == verdicts["dagster"]
-    rms = dict(((s, n), v) for s, n, v in verdicts["cli"])[("registered_poses", "registration_rms")]
-    assert rms in ("pass", "warn")  # a warning at most: the rms measures wear too (issue 12)
+    got = dict(((s, n), v) for s, n, v in verdicts["cli"])
+    # registration quality by figures that wear does not move (issue 12): a worn run passes them
+    for name in ("pose_consistency", "registration_consistent", "registration_noise"):
+        assert got[("deviation_grid", name)] == "pass", name
 
 
 def test_front_end_is_recorded(three_stores):
