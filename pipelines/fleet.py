@@ -30,6 +30,7 @@ from analytics.zgrid import ChangeConfig, ZGrid, detect_changes, rate_map, resam
 from sensors.trolley_geometry import TROLLEY
 from storage.fleet import FLEET_SCHEMAS
 
+from .epochs import comparable_epochs, epoch_rows
 from .settings import get_settings
 
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
@@ -71,6 +72,8 @@ def _observations(store, launcher_id: str):
     order = {r["run_id"]: i for i, r in enumerate(runs)}
     obs: dict[tuple[str, str], np.ndarray] = {}
     n = len(runs)
+    rs = [row for row in rs if row["run_id"] in order]  # a run stored meanwhile (no snapshot): next refresh
+    st = [row for row in st if row["run_id"] in order]
     for row in rs:
         for m in SUMMARY_METRICS:
             obs.setdefault((row["region"], m), np.full(n, np.nan))[order[row["run_id"]]] = row[m]
@@ -179,27 +182,18 @@ def run_grid(store, run_id: str, step_mm: float):
     return resample_z(z, dense, step_mm, bin_mm, bins.centres_mm), bins
 
 
-def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None = None,
-                     config: FleetConfig = FleetConfig()) -> dict:
-    """Recompute and store the fleet datasets of ``launcher_id``. Returns counts for the caller."""
-    limits = limits or load_limits(store.root)
-    runs, obs = _observations(store, launcher_id)
-    shots = np.array([r["shot_count"] for r in runs], float)
+def _epoch_results(store, launcher_id, runs, shots, obs, limits, config, fleet_rates, current: bool) -> dict:
+    """Trends, findings, wear-rate map (and rate alerts) of one comparable epoch's runs
+    (pipelines/epochs.py): the map and the alerts only for the ``current`` epoch."""
     start = maintenance_index(shots, obs, config.reset_drop_um)
     trends = _trend_rows(launcher_id, shots, obs, start, limits, config.trend)
-    # the fleet's rate per region and metric: median over the other launchers' trends
-    others = store.query("SELECT region, metric, median(rate_um_per_shot) AS r FROM wear_trends "
-                         "WHERE launcher_id <> ? AND rate_um_per_shot IS NOT NULL GROUP BY region, metric",
-                         [launcher_id]).to_pylist()
-    fleet_rates = {(o["region"], o["metric"]): o["r"] for o in others}
-    alerts = _alerts(launcher_id, runs, shots, obs, limits, fleet_rates)
-    alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
-    alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
+    alerts = [a for a in _alerts(launcher_id, runs, shots, obs, limits, fleet_rates) if a.kind != "level"] \
+        if current else []
     # common z grid, wear-rate map and findings
     grids: list[ZGrid] = []
     finding_rows, map_rows = [], {}
+    step = grid_step_mm(runs) if runs else None
     if runs:
-        step = grid_step_mm(runs)
         bins = None
         for r in runs:
             g, bins = run_grid(store, r["run_id"], step)
@@ -214,7 +208,7 @@ def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
                                          previous_shot_count=runs[i - 1]["shot_count"],
                                          threshold_um=config.change.threshold_um))
         sub = grids[start:]
-        if len(sub) >= 1:
+        if current and len(sub) >= 1:
             rm = rate_map(sub, shots[start:], config.rate_map_min_runs)
             kk, bb = np.nonzero(rm.n_runs > 0)
             latest = grids[-1]
@@ -223,20 +217,66 @@ def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
             map_rows = {"launcher_id": [launcher_id] * kk.size, "z_mm": rm.z_mm[kk], "s_mm": rm.s_mm[bb],
                         "region": regions[bins.region[bb]].tolist(), "rate_um_per_shot": rm.rate_um_per_shot[kk, bb],
                         "n_runs": rm.n_runs[kk, bb].astype(np.int64), "latest_um": lat[kk, bb]}
+    return {"trends": trends, "alerts": alerts, "findings": finding_rows, "map": map_rows, "step_mm": step,
+            "since": int(shots[start]) if shots.size else None}
 
-    def table(name, rows):
-        schema = FLEET_SCHEMAS[name]
-        if isinstance(rows, dict):
-            if not rows:
-                return schema.empty_table()
-            return pa.table({f.name: pa.array(rows[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
-        return pa.Table.from_pylist([{f.name: r.get(f.name) for f in schema} for r in rows], schema=schema)
 
-    store.write_fleet({"wear_trends": table("wear_trends", trends), "alerts": table("alerts", alert_rows),
-                       "findings": table("findings", finding_rows),
-                       "wear_rate_map": table("wear_rate_map", map_rows)}, launcher_id)
-    return {"trends": len(trends), "alerts": len(alert_rows),
-            "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows)}
+def _fleet_table(name, rows):
+    schema = FLEET_SCHEMAS[name]
+    if isinstance(rows, dict):
+        if not rows:
+            return schema.empty_table()
+        return pa.table({f.name: pa.array(rows[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
+    return pa.Table.from_pylist([{f.name: r.get(f.name) for f in schema} for r in rows], schema=schema)
+
+
+def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None = None,
+                     config: FleetConfig = FleetConfig()) -> tuple[dict[str, pa.Table], dict]:
+    """The fleet datasets of ``launcher_id`` recomputed from its stored runs (nothing written):
+    (tables by dataset name, counts for the caller). Everything that compares runs is computed per
+    comparable epoch (pipelines/epochs.py); level alerts over the whole history."""
+    limits = limits or load_limits(store.root)
+    runs, obs = _observations(store, launcher_id)
+    shots = np.array([r["shot_count"] for r in runs], float)
+    epochs = comparable_epochs(store, launcher_id, runs)
+    # the fleet's rate per region and metric: median over the other launchers' trends
+    others = store.query("SELECT region, metric, median(rate_um_per_shot) AS r FROM wear_trends "
+                         "WHERE launcher_id <> ? AND rate_um_per_shot IS NOT NULL GROUP BY region, metric",
+                         [launcher_id]).to_pylist()
+    fleet_rates = {(o["region"], o["metric"]): o["r"] for o in others}
+    alerts = [a for a in _alerts(launcher_id, runs, shots, obs, limits, fleet_rates) if a.kind == "level"]
+    trends, all_trends, finding_rows, map_rows, steps, since = [], [], [], {}, {}, {}
+    for ep in epochs:
+        part = _epoch_results(store, launcher_id, *ep.take(runs, shots, obs), limits, config, fleet_rates,
+                              ep.current)
+        tag = {"epoch": ep.epoch, "profile_name": ep.profile_name, "bin_mm": ep.bin_mm, "current_epoch": ep.current}
+        all_trends += [dict(t, **tag) for t in part["trends"]]
+        finding_rows += [dict(f, epoch=ep.epoch) for f in part["findings"]]
+        alerts += part["alerts"]
+        steps[ep.epoch], since[ep.epoch] = part["step_mm"], part["since"]
+        if ep.current:
+            trends = [dict(t, **tag) for t in part["trends"]]
+            map_rows = dict(part["map"], epoch=[ep.epoch] * len(part["map"]["z_mm"])) if part["map"] else {}
+    alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
+    alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
+    tables = {"wear_trends": _fleet_table("wear_trends", trends), "alerts": _fleet_table("alerts", alert_rows),
+              "findings": _fleet_table("findings", finding_rows),
+              "wear_rate_map": _fleet_table("wear_rate_map", map_rows),
+              "epoch_trends": _fleet_table("epoch_trends", all_trends),
+              "epochs": _fleet_table("epochs", epoch_rows(launcher_id, epochs, runs, steps, since))}
+    current = next((e.epoch for e in epochs if e.current), None)
+    return tables, {"trends": len(trends), "alerts": len(alert_rows),
+                    "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows),
+                    "epochs": len(epochs), "current_epoch": current, "n_runs": len(runs)}
+
+
+def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None = None,
+                     config: FleetConfig = FleetConfig()) -> dict:
+    """Recompute and store the fleet datasets of ``launcher_id``. Returns counts for the caller.
+    (``pipelines.freshness.refresh_one`` does the same and records the refresh state.)"""
+    tables, counts = compute_launcher(store, launcher_id, limits, config)
+    store.write_fleet(tables, launcher_id)
+    return counts
 
 
 def alert_records(store, launcher_id: str | None = None, open_only: bool = False) -> list[dict]:
@@ -254,7 +294,8 @@ def alert_records(store, launcher_id: str | None = None, open_only: bool = False
     return store.query(sql, params).to_pylist()
 
 
-__all__ = ["FleetConfig", "Levels", "load_limits", "refresh_launcher", "alert_records", "EXAMPLE_LIMITS"]
+__all__ = ["FleetConfig", "Levels", "load_limits", "compute_launcher", "refresh_launcher", "alert_records",
+           "EXAMPLE_LIMITS"]
 
 
 def repeatability(store, launcher_id: str, shot_count: int | None = None) -> list[dict]:
@@ -263,11 +304,13 @@ def repeatability(store, launcher_id: str, shot_count: int | None = None) -> lis
     (targets = (z, s) cells). One row per shot count with at least two runs and quantity."""
     runs = store.query("SELECT run_id, shot_count, step_mm FROM runs WHERE launcher_id = ? "
                        "ORDER BY shot_count, started_at, run_id", [launcher_id]).to_pylist()
-    by_shot: dict[int, list[dict]] = {}
+    # repeats are compared within one comparable epoch (pipelines/epochs.py): same profile and bins
+    epoch_of = {runs[i]["run_id"]: ep.epoch for ep in comparable_epochs(store, launcher_id, runs) for i in ep.index}
+    by_shot: dict[tuple[int, str], list[dict]] = {}
     for r in runs:
-        by_shot.setdefault(r["shot_count"], []).append(r)
+        by_shot.setdefault((r["shot_count"], epoch_of[r["run_id"]]), []).append(r)
     out = []
-    for sh, group in sorted(by_shot.items()):
+    for (sh, epoch), group in sorted(by_shot.items()):
         if len(group) < 2 or (shot_count is not None and sh != shot_count):
             continue
         step = grid_step_mm(group)
@@ -289,8 +332,9 @@ def repeatability(store, launcher_id: str, shot_count: int | None = None) -> lis
                 res = icc(vals)
             except DegenerateFitError as exc:
                 out.append({"shot_count": sh, "quantity": q, "n_runs": len(group), "n_targets": 0, "icc": None,
-                            "ci_low": None, "ci_high": None, "icc_type": str(exc)})
+                            "ci_low": None, "ci_high": None, "icc_type": str(exc), "epoch": epoch})
                 continue
             out.append({"shot_count": sh, "quantity": q, "n_runs": res.n_raters, "n_targets": res.n_targets,
-                        "icc": res.icc, "ci_low": res.ci_low, "ci_high": res.ci_high, "icc_type": res.icc_type})
+                        "icc": res.icc, "ci_low": res.ci_low, "ci_high": res.ci_high, "icc_type": res.icc_type,
+                        "epoch": epoch})
     return out

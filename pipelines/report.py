@@ -223,6 +223,11 @@ def build_report(store, launcher_id: str) -> str:
              f"<p class='sub'>latest inspection {html.escape(latest['run_id'])} at {latest['shot_count']:,} shots "
              f"({latest['started_at']:%Y-%m-%d}); {len(runs)} inspection(s); generated "
              f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC</p>"]
+    for st in store.query("SELECT stale_reason FROM fleet_status WHERE launcher_id = ? AND stale",
+                          [launcher_id]).to_pylist():  # never shown as current when stale (pipelines/freshness.py)
+        parts.append(f"<div class='banner'>The trends, findings and alerts below are <b>STALE</b>: "
+                     f"{html.escape(str(st['stale_reason']))}. Run 'bore refresh --launcher "
+                     f"{html.escape(launcher_id)}'.</div>")
     if "example" in str(limits_source):
         parts.append(f"<div class='banner'>Alerts are judged against the <b>EXAMPLE limits</b> "
                      f"({html.escape(str(limits_source))}). Replace them with the launcher's maintenance limits "

@@ -11,6 +11,15 @@ Dagster runs the same stages one asset at a time: :func:`begin` + :func:`validat
 ``processing.register_run`` / ``grid_run`` / ``straightness_run`` / ``summarise_run``, with
 :func:`apply_checks` after each checked stage, then :func:`store_run` (``stored_run``), and
 :func:`refresh_fleet` / :func:`sync_alerts` (the fleet assets).
+
+**A run_id is one run.** A run whose ``run_id`` is already stored under another launcher is refused
+before it is processed, with a reason naming both launchers; ``allow_move=True`` (``bore ingest
+--move``) moves it on purpose, and both launchers are refreshed.
+
+**Refreshes** go launcher by launcher through ``pipelines.freshness``: one launcher's failure is a
+one-line message in :attr:`BatchReport.refresh_failed` (exit code 1), never stops another's and
+never touches the stored runs; a batch also redoes the refreshes that an earlier command left
+unfinished (``freshness.needs_refresh``).
 """
 from __future__ import annotations
 
@@ -19,14 +28,14 @@ import shutil
 import tempfile
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
 
-from analytics.errors import BoreError
+from analytics.errors import BoreError, StoreError
 from analytics.limits import MaintenanceLimits
 from sensors.raw import extract_raw_run, is_raw_run
 from sensors.runformat import Run, peek_meta, peek_run_id, read_run
@@ -34,13 +43,15 @@ from storage.base import BoreStore
 from storage.catalog import Catalog
 from storage.tables import results_to_tables
 
-from . import processing
+from . import freshness, processing
 from .checks import CheckResult, CheckThresholds, RunRefused, blocking_failure, refusal_reason, run_checks
 from .config import PipelineConfig
-from .fleet import alert_records, load_limits, refresh_launcher
+from .fleet import alert_records, load_limits
+from .freshness import FleetRefresh
 
-__all__ = ["RunReport", "BatchReport", "begin", "validate", "apply_checks", "store_run", "fail", "ingest_run",
-           "ingest_runs", "refresh_fleet", "sync_alerts", "all_launchers", "expand_run_dirs", "load_limits"]
+__all__ = ["RunReport", "BatchReport", "FleetRefresh", "begin", "validate", "check_launcher", "apply_checks",
+           "store_run", "fail", "ingest_run", "ingest_runs", "refresh_fleet", "refresh_stale", "sync_alerts",
+           "all_launchers", "stored_launcher", "expand_run_dirs", "load_limits"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +72,7 @@ class RunReport:
     warnings: tuple[str, ...] = ()
     seconds: float = 0.0
     traceback: str | None = None      # of an unexpected error (a bug), for BORE_DEBUG
+    moved_from: str | None = None     # the launcher the run_id was stored under, when moved (allow_move)
 
     @property
     def ok(self) -> bool:
@@ -72,9 +84,10 @@ class BatchReport:
     """What happened to a batch of runs, and to the launchers they touched."""
 
     runs: tuple[RunReport, ...]
-    refreshed: dict            # launcher -> {trends, findings, alerts, open_alerts}
+    refreshed: dict            # launcher -> {trends, findings, alerts, open_alerts, epochs, ...}
     alerts_synced: dict        # counts of Catalog.sync_alerts
     limits_source: str | None
+    refresh_failed: dict = field(default_factory=dict)  # launcher -> one-line message (FleetRefreshError)
 
     @property
     def n_ingested(self) -> int:
@@ -86,15 +99,39 @@ class BatchReport:
 
     @property
     def exit_code(self) -> int:
-        return 1 if self.n_failed else 0
+        return 1 if self.n_failed or self.refresh_failed else 0
 
 
 # ---------------------------------------------------------------------------- stages
 def begin(catalog: Catalog, source: Path, config: PipelineConfig, front_end: str) -> str:
-    """A processing attempt of the run at ``source`` begins; returns its run id (``peek_run_id``)."""
+    """A processing attempt of the run at ``source`` begins; returns its run id (``peek_run_id``).
+    The attempt is held by this process, except a Dagster run's (its steps may run in processes of
+    their own): that one by its lease, renewed by each stage's checks (storage/catalog.py)."""
     run_id = peek_run_id(source)
-    catalog.started(run_id, str(Path(source).absolute()), config.hash(), front_end)
+    owner = None if front_end == "dagster" else "this process"
+    catalog.started(run_id, str(Path(source).absolute()), config.hash(), front_end, owner=owner)
     return run_id
+
+
+def stored_launcher(store: BoreStore, run_id: str) -> str | None:
+    """The launcher ``run_id`` is stored under, or None. (The store branch's
+    ``BoreStore.stored_launcher(run_id)`` replaces this query at merge.)"""
+    rows = store.query("SELECT launcher_id FROM runs WHERE run_id = ?", [run_id]).column(0).to_pylist()
+    return rows[0] if rows else None
+
+
+def check_launcher(store: BoreStore, run: Run, allow_move: bool = False, source: Path | None = None) -> str | None:
+    """Refuse a run whose run_id is stored under another launcher (StoreError naming both and the
+    way to move it), unless ``allow_move``; returns that other launcher when the run is moved."""
+    meta = run.meta
+    old = stored_launcher(store, meta.run_id)
+    if old is None or old == meta.launcher_id:
+        return None
+    if allow_move:
+        return old
+    raise StoreError(f"run {meta.run_id!r} is already stored under launcher {old!r} and this run is of launcher "
+                     f"{meta.launcher_id!r}: refused (to move it to {meta.launcher_id!r} on purpose, ingest with "
+                     f"--move)", file=str(Path(source or run.path) / "run.json"), field="launcher_id")
 
 
 def validate(source: Path, config: PipelineConfig) -> Run:
@@ -128,6 +165,8 @@ def fail(catalog: Catalog, run_id: str, exc: BaseException) -> str:
         reason = f"unexpected {type(exc).__name__}: {exc}"
     else:
         reason = f"interrupted ({type(exc).__name__})"
+        catalog.interrupted(run_id, reason)
+        return reason
     catalog.failed(run_id, reason)
     return reason
 
@@ -142,7 +181,7 @@ def _versions() -> dict:
     return out
 
 
-def _write(store: BoreStore, results: processing.RunResults, source: Path) -> Path | str:
+def _write(store: BoreStore, results: processing.RunResults, source: Path, allow_move: bool = False) -> Path | str:
     """One run's tables, effective config and copies of run.json and the profile, into the store."""
     run = results.run
     config_doc = {
@@ -154,15 +193,19 @@ def _write(store: BoreStore, results: processing.RunResults, source: Path) -> Pa
              "run.json": (json.dumps(run.meta.raw, indent=2) + "\n").encode(),
              "profile.json": (json.dumps(run.profile.to_dict(), indent=2) + "\n").encode()}
     tables = results_to_tables(results, str(source))
-    return store.write_run(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, tables, files)
+    # allow_move: the store branch's BoreStore.write_run(..., allow_move) enforces the rule at write time too
+    return store.write_run(run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, tables, files,
+                           allow_move=allow_move)
 
 
 def store_run(store: BoreStore, catalog: Catalog, results: processing.RunResults, source: Path,
-              started: float, checks: Iterable[CheckResult] = ()) -> RunReport:
+              started: float, checks: Iterable[CheckResult] = (), allow_move: bool = False,
+              moved_from: str | None = None) -> RunReport:
     """Write the run to the store (atomic, replacing an earlier version) and mark it ingested.
-    ``started`` is the ``time.perf_counter()`` at which the attempt began."""
+    ``started`` is the ``time.perf_counter()`` at which the attempt began; ``allow_move``: the run_id
+    may be stored under another launcher (``moved_from``, :func:`check_launcher`), and moves."""
     source = Path(source).absolute()
-    where = _write(store, results, source)
+    where = _write(store, results, source, allow_move)
     run, reg = results.run, results.registration
     rms = float(np.nanmedian(reg.rms_um)) if reg.registered.any() else float("nan")
     seconds = time.perf_counter() - started
@@ -170,7 +213,8 @@ def store_run(store: BoreStore, catalog: Catalog, results: processing.RunResults
                      campaign=run.meta.raw.get("campaign"), n_frames=run.n_frames, n_frames_skipped=len(run.skipped),
                      rms_median_um=rms, store_path=str(where), timings_s=results.timings_s, config_hash=results.config.hash())
     return RunReport(source, run.meta.run_id, run.meta.launcher_id, run.meta.shot_count, "ingested", None,
-                     tuple(checks), run.n_frames, len(run.skipped), rms, where, results.warnings, seconds)
+                     tuple(checks), run.n_frames, len(run.skipped), rms, where, results.warnings, seconds,
+                     moved_from=moved_from)
 
 
 # ---------------------------------------------------------------------------- one run, a batch
@@ -183,9 +227,12 @@ def _failed(source: Path, run_id: str, reason: str, checks, seconds: float, tb: 
 
 
 def ingest_run(source: str | Path, store: BoreStore, catalog: Catalog, config: PipelineConfig = PipelineConfig(),
-               front_end: str = "cli", thresholds: CheckThresholds = CheckThresholds()) -> RunReport:
+               front_end: str = "cli", thresholds: CheckThresholds = CheckThresholds(),
+               allow_move: bool = False) -> RunReport:
     """Validate, process, check, store and record one run. Never raises for a bad run or a bug: the
-    report says ``failed`` with the reason (the catalog too), and the store is untouched."""
+    report says ``failed`` with the reason (the catalog too: a run already stored stays
+    ``ingested``, the failure is its latest attempt's), and the store is untouched. A run_id stored
+    under another launcher is refused before processing unless ``allow_move``."""
     t0 = time.perf_counter()
     source = Path(source).absolute()
     run_id = begin(catalog, source, config, front_end)
@@ -201,10 +248,11 @@ def ingest_run(source: str | Path, store: BoreStore, catalog: Catalog, config: P
     try:
         run = validate(source, config)
         t_read = time.perf_counter() - t0
+        moved_from = check_launcher(store, run, allow_move, source)
         gate(("validated_run",), run=run)
         results = processing.process_run(run, config, gate=gate)
         results.timings_s["read_s"] = t_read
-        return store_run(store, catalog, results, source, t0, checks)
+        return store_run(store, catalog, results, source, t0, checks, allow_move, moved_from)
     except RunRefused as exc:  # already recorded by apply_checks
         return _failed(source, run_id, str(exc), checks, time.perf_counter() - t0)
     except Exception as exc:
@@ -215,9 +263,18 @@ def ingest_run(source: str | Path, store: BoreStore, catalog: Catalog, config: P
         raise
 
 
-def refresh_fleet(store: BoreStore, launchers: Iterable[str], limits: MaintenanceLimits) -> dict[str, dict]:
-    """Recompute the fleet datasets of each launcher against ``limits``; counts per launcher."""
-    return {lid: refresh_launcher(store, lid, limits) for lid in launchers}
+def refresh_fleet(store: BoreStore, launchers: Iterable[str], limits: MaintenanceLimits) -> FleetRefresh:
+    """Recompute the fleet datasets of each launcher against ``limits`` (``freshness.refresh_one``:
+    with its refresh state); a launcher that fails is in ``.failed`` with its one-line message and
+    never stops the others."""
+    return freshness.refresh_launchers(store, launchers, limits)
+
+
+def refresh_stale(store: BoreStore) -> list[str]:
+    """The launchers whose fleet datasets an earlier command left stale and that should be refreshed
+    now (``freshness.needs_refresh``: not being refreshed by a live process, not failed on exactly
+    the runs stored now)."""
+    return [r["launcher_id"] for r in freshness.fleet_status(store) if freshness.needs_refresh(r)]
 
 
 def sync_alerts(store: BoreStore, catalog: Catalog, launchers: Iterable[str]) -> dict:
@@ -227,8 +284,10 @@ def sync_alerts(store: BoreStore, catalog: Catalog, launchers: Iterable[str]) ->
 
 
 def all_launchers(store: BoreStore) -> list[str]:
-    """Every launcher with a run in the store."""
-    return store.query("SELECT DISTINCT launcher_id FROM runs ORDER BY 1").column(0).to_pylist()
+    """Every launcher with a run or a refresh state in the store (one whose runs all moved away still
+    has fleet rows to clear)."""
+    return store.query("SELECT launcher_id FROM runs UNION SELECT launcher_id FROM fleet_state ORDER BY 1"
+                       ).column(0).to_pylist()
 
 
 Progress = Callable[[str, "RunReport | None", int, int], None]
@@ -237,28 +296,31 @@ Progress = Callable[[str, "RunReport | None", int, int], None]
 def ingest_runs(paths: Iterable[str | Path], store: BoreStore, catalog: Catalog,
                 config: PipelineConfig = PipelineConfig(), limits: MaintenanceLimits | None = None,
                 progress: Progress | None = None, front_end: str = "cli", refresh: bool = True,
-                thresholds: CheckThresholds = CheckThresholds()) -> BatchReport:
-    """Ingest runs (a folder of runs is expanded), then refresh the launchers touched and sync their
-    alerts. ``progress(event, report, i, n)`` is called with ``"start"`` (report None) before and
-    ``"done"`` after each run, and ``"refresh"`` before the refresh."""
+                thresholds: CheckThresholds = CheckThresholds(), allow_move: bool = False) -> BatchReport:
+    """Ingest runs (a folder of runs is expanded), then refresh the launchers touched (and those a
+    run was moved from, and those an earlier command left stale: :func:`refresh_stale`) and sync
+    their alerts. ``allow_move``: a run_id stored under another launcher moves (else it is refused).
+    ``progress(event, report, i, n)`` is called with ``"start"`` (report None) before and ``"done"``
+    after each run, and ``"refresh"`` before the refresh."""
     dirs = expand_run_dirs(paths)
     reports = []
     for i, d in enumerate(dirs, 1):
         if progress is not None:
             progress("start", None, i, len(dirs))
-        reports.append(ingest_run(d, store, catalog, config, front_end, thresholds))
+        reports.append(ingest_run(d, store, catalog, config, front_end, thresholds, allow_move))
         if progress is not None:
             progress("done", reports[-1], i, len(dirs))
-    touched = list(dict.fromkeys(r.launcher_id for r in reports if r.ok))
-    refreshed, synced, source = {}, {}, None
+    touched = list(dict.fromkeys([lid for r in reports if r.ok for lid in (r.launcher_id, r.moved_from) if lid]
+                                 + (refresh_stale(store) if refresh else [])))
+    done, synced, source = FleetRefresh(), {}, None
     if refresh and touched:
         if progress is not None:
             progress("refresh", None, len(dirs), len(dirs))
         lim = limits if limits is not None else load_limits(store.root)
-        refreshed = refresh_fleet(store, touched, lim)
-        synced = sync_alerts(store, catalog, touched)
+        done = refresh_fleet(store, touched, lim)
+        synced = sync_alerts(store, catalog, list(done.refreshed))
         source = lim.source
-    return BatchReport(tuple(reports), refreshed, synced, source)
+    return BatchReport(tuple(reports), done.refreshed, synced, source, done.failed)
 
 
 def expand_run_dirs(paths: Iterable[str | Path]) -> list[Path]:

@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 from analytics.errors import StoreError
 
 from .files import path_component
-from .fleet import FLEET_SCHEMAS, merge_launcher_rows
+from .fleet import FLEET_SCHEMAS, FLEET_VIEW_SQL, conform, merge_launcher_rows
 from .tables import DATASETS, SCHEMAS
 
 __all__ = ["BoreStore", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key", "parquet_bytes", "run_key",
@@ -34,7 +34,7 @@ __all__ = ["BoreStore", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key", "pa
 
 #: Views computed in SQL over the datasets, created after them (name -> SELECT). ``wear_trends`` and
 #: ``alerts`` are fleet datasets (storage/fleet.py), filled by pipelines/fleet.py after each ingest.
-VIEW_SQL: dict[str, str] = {}
+VIEW_SQL: dict[str, str] = dict(FLEET_VIEW_SQL)  # fleet_status (storage/fleet.py)
 
 #: One view per stored dataset, with exactly these columns: the per-run datasets, then the fleet ones.
 VIEW_SCHEMAS: dict[str, pa.Schema] = {**SCHEMAS, **FLEET_SCHEMAS}
@@ -136,9 +136,13 @@ class BoreStore(abc.ABC):
         return self._location(run_key(launcher_id, shot_count, run_id))
 
     def write_run(self, run_id: str, launcher_id: str, shot_count: int, tables: dict[str, pa.Table],
-                  files: dict[str, bytes]) -> Location:
+                  files: dict[str, bytes], allow_move: bool = False) -> Location:
         """Write one run's tables (every dataset of ``storage.tables.DATASETS``) and files, replacing
-        any earlier version of the run, atomically. Returns where the run now is."""
+        any earlier version of the run, atomically. Returns where the run now is.
+
+        ``allow_move``: PLACEHOLDER of the catalog branch (issue 11 item 1) for the store branch's
+        parameter of the same name (a run_id stored under another launcher is refused unless it is
+        True); accepted and not enforced here: pipelines/service.py refuses before processing."""
         missing = set(DATASETS) - set(tables)
         if missing:
             raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
@@ -169,7 +173,7 @@ class BoreStore(abc.ABC):
         if not self._exists(location):
             return None
         with self._open(location) as fh:
-            return pq.ParquetFile(fh).read().cast(FLEET_SCHEMAS[name])
+            return conform(name, pq.ParquetFile(fh).read())
 
     def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
         """Replace ``launcher_id``'s rows (or all rows) of fleet datasets: each dataset's file is
@@ -181,6 +185,11 @@ class BoreStore(abc.ABC):
                 old = self._read_fleet(name) if launcher_id is not None else None
                 self._put(self._location(fleet_key(name)),
                           parquet_bytes(merge_launcher_rows(name, old, launcher_id, table)))
+
+    def snapshot(self) -> ContextManager[None]:
+        """PLACEHOLDER of the catalog branch for the store branch's ``BoreStore.snapshot()`` (reads
+        inside it see one consistent state of the store): here a no-op."""
+        return nullcontext()
 
     # ------------------------------------------------------------------ views and queries
     def _view_statements(self, con) -> list[str]:

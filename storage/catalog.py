@@ -1,10 +1,25 @@
 """The run catalog: launchers, campaigns, inspection runs with their checks, and alerts (SQLAlchemy 2.x).
 
-One row per inspection run says what happened to it: ``received`` (seen complete in the inbox),
-``processing``, ``ingested`` or ``failed`` with the reason, with the effective config hash, the
-timings and the verdicts of its checks (:meth:`Catalog.record_checks`). Alerts are not evaluated
-here: the one alert engine is the limits file over each launcher's history (pipelines/fleet.py),
-mirrored into the catalog by :meth:`Catalog.sync_alerts`, where they are acknowledged.
+One row per inspection run says what happened to it. Its ``status`` is what the store holds:
+``received`` (seen complete in the inbox), ``processing``, ``ingested``, ``failed`` with the reason,
+or ``interrupted`` (the ingest died: killed, host lost); once a version is stored the run stays
+``ingested`` whatever later attempts do. Its **latest attempt** is told apart
+(``last_attempt_status``, ``last_attempt_reason``, ``last_attempt_started_at/finished_at``): a
+refused re-ingest of a stored run is a failed attempt of an ``ingested`` run. With them: the
+effective config hash, the timings and the verdicts of its checks (:meth:`Catalog.record_checks`).
+
+**An attempt that died.** An attempt in progress is held by an *owner* (``host:pid:start`` of the
+process, ``storage.lease``) and a *lease* (:data:`LEASE_S`, renewed by each of its catalog writes).
+Opening the catalog (every ``bore`` command that uses it, the Dagster sensors and assets) marks
+``interrupted`` each attempt whose owner process on this host is gone, or, for an owner this host
+cannot check (another host's, a Dagster run's separate step processes), whose lease has expired.
+
+**Concurrent writers** (two ingests of the same run at once) never fail: each write is one
+transaction that is run again when it lost a race (``storage.catalog_db.write_transaction``).
+
+Alerts are not evaluated here: the one alert engine is the limits file over each launcher's history
+(pipelines/fleet.py), mirrored into the catalog by :meth:`Catalog.sync_alerts`, where they are
+acknowledged.
 
 The database is the ``url`` argument, a SQLAlchemy URL such as ``postgresql+psycopg://user@host/bore``,
 or else SQLite inside the store folder (``STORE/catalog.sqlite``). Nothing here reads the environment
@@ -15,98 +30,32 @@ from __future__ import annotations
 
 import math
 import os
-from datetime import datetime, timezone
-from pathlib import Path
+from datetime import datetime, timedelta
 from typing import Any, Iterable, Optional
 
-from sqlalchemy import create_engine, event, select, update
-from sqlalchemy.engine import Engine
+from sqlalchemy import select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from analytics.errors import StoreError
 
+from .catalog_db import (HEAD_REVISION, MIGRATIONS, default_catalog_url, make_engine, upgrade, utc,
+                         utcnow, write_transaction)
 from .catalog_models import Alert, Base, Campaign, InspectionRun, Launcher
+from .lease import owner_alive, this_owner
 
-__all__ = ["Base", "CHECK_VERDICTS", "Catalog", "HEAD_REVISION", "MIGRATIONS", "STATUSES", "default_catalog_url",
-           "upgrade"]
+__all__ = ["ATTEMPT_STATUSES", "Base", "CHECK_VERDICTS", "Catalog", "HEAD_REVISION", "LEASE_S", "MIGRATIONS",
+           "STATUSES", "default_catalog_url", "upgrade"]
 
-STATUSES = ("received", "processing", "ingested", "failed")
+STATUSES = ("received", "processing", "ingested", "failed", "interrupted")
+ATTEMPT_STATUSES = ("processing", "ingested", "failed", "interrupted")
 CHECK_VERDICTS = ("pass", "warn", "fail")
 CHECK_FIELDS = ("name", "stage", "verdict", "blocking", "description")
-MIGRATIONS = Path(__file__).with_name("migrations")
-
-
-def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
-
-
-def _utc(value: Optional[datetime]) -> Optional[datetime]:
-    """SQLite hands timestamps back naive; they were written in UTC."""
-    if value is not None and value.tzinfo is None:
-        return value.replace(tzinfo=timezone.utc)
-    return value
-
-
-def default_catalog_url(store_root: str | os.PathLike | None) -> str:
-    """The catalog's URL when none is given: SQLite in the store folder (``STORE/catalog.sqlite``,
-    the folder is created). A store on object storage has no folder for it: the catalog then needs a
-    database URL (``$BORE_CATALOG_URL``)."""
-    if store_root is None:
-        raise StoreError("the catalog needs a database URL or a store folder", field="BORE_CATALOG_URL")
-    if str(store_root).startswith("s3:/"):
-        raise StoreError(f"a store on object storage ({store_root}) needs the catalog's database URL",
-                         field="BORE_CATALOG_URL")
-    root = Path(store_root).absolute()
-    root.mkdir(parents=True, exist_ok=True)
-    return f"sqlite:///{root / 'catalog.sqlite'}"
-
-
-def _sqlite_pragmas(dbapi_conn, _record) -> None:
-    cur = dbapi_conn.cursor()
-    cur.execute("PRAGMA journal_mode=WAL")
-    cur.execute("PRAGMA busy_timeout=30000")
-    cur.execute("PRAGMA foreign_keys=ON")
-    cur.close()
-
-
-#: The newest migration in storage/migrations/versions (a test checks it is Alembic's head). A
-#: catalog already there is opened without importing Alembic (a fifth of a second per CLI call).
-HEAD_REVISION = "0003"
-
-
-def _current_revision(engine: Engine) -> str | None:
-    from sqlalchemy import inspect as sa_inspect
-
-    with engine.connect() as conn:
-        if not sa_inspect(conn).has_table("alembic_version"):
-            return None
-        return conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
-
-
-def upgrade(engine: Engine) -> None:
-    """Apply the shipped Alembic migrations up to head (no-op when current)."""
-    if _current_revision(engine) == HEAD_REVISION:
-        return
-    from alembic import command
-    from alembic.config import Config
-    from alembic.runtime.migration import MigrationContext
-    from alembic.script import ScriptDirectory
-
-    cfg = Config()
-    cfg.set_main_option("script_location", str(MIGRATIONS))
-    head = ScriptDirectory.from_config(cfg).get_current_head()
-    with engine.connect() as conn:
-        if MigrationContext.configure(conn).get_current_revision() == head:
-            return
-    with engine.begin() as conn:
-        if conn.dialect.name == "postgresql":  # one migrator at a time across processes
-            conn.exec_driver_sql("SELECT pg_advisory_xact_lock(74616001)")
-        elif conn.dialect.name == "sqlite":
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
-        cfg.attributes["connection"] = conn
-        command.upgrade(cfg, "head")
-
+#: How long an attempt holds its run without a sign of life (renewed at every catalog write of the
+#: attempt: its start, each stage's checks). Decides only for owners this host cannot check (another
+#: host's process, a Dagster run whose steps run in separate processes).
+LEASE_S = 1800.0
+_utc = utc
 
 def _row(obj) -> dict:
     out = {c.key: getattr(obj, c.key) for c in obj.__table__.columns}
@@ -150,18 +99,19 @@ def _finite(x) -> Optional[float]:
 
 class Catalog:
     """The run catalog at SQLAlchemy ``url``; without one, SQLite in the store folder ``store_root``
-    (``default_catalog_url``: a store on ``s3://`` needs a ``url``)."""
+    (``default_catalog_url``: a store on ``s3://`` needs a ``url``).
 
-    def __init__(self, url: str | None = None, store_root: str | os.PathLike | None = None):
+    Opening it marks the attempts whose holder is gone ``interrupted`` (:meth:`mark_interrupted`),
+    so every command and sensor that opens the catalog tells the truth about ingests that died."""
+
+    def __init__(self, url: str | None = None, store_root: str | os.PathLike | None = None,
+                 mark_interrupted: bool = True):
         self.url = url or default_catalog_url(store_root)
         try:
-            kwargs: dict[str, Any] = {"future": True}
-            if self.url.startswith("sqlite"):
-                kwargs["connect_args"] = {"timeout": 30}
-            self.engine = create_engine(self.url, **kwargs)
-            if self.engine.dialect.name == "sqlite":
-                event.listen(self.engine, "connect", _sqlite_pragmas)
+            self.engine, self._write_engine = make_engine(self.url)
             upgrade(self.engine)
+            if mark_interrupted:
+                self.mark_interrupted()
         except SQLAlchemyError as exc:
             raise StoreError(f"cannot open the catalog: {str(exc).splitlines()[0]}",
                              file=self.engine.url.render_as_string(hide_password=True)
@@ -172,6 +122,10 @@ class Catalog:
 
     def _session(self) -> Session:
         return Session(self.engine, expire_on_commit=False)
+
+    def _write(self, fn):
+        """``fn(session)`` in one write transaction, run again if it lost a race (catalog_db)."""
+        return write_transaction(self._write_engine, fn)
 
     # ------------------------------------------------------------------ launchers, campaigns
     def _launcher(self, s: Session, launcher_id: Optional[str]) -> None:
@@ -204,11 +158,15 @@ class Catalog:
             return [_row(r) for r in s.scalars(q)]
 
     # ------------------------------------------------------------------ runs
+    # A run's ``status`` is what the store holds of it: ``ingested`` once a version is stored (and
+    # from then on, whatever later attempts do), else its latest attempt's (received, processing,
+    # failed, interrupted). ``last_attempt_*`` is the latest attempt; ``reason`` why a run that is
+    # not stored failed.
     def received(self, run_id: str, source_path: str, launcher_id: Optional[str] = None,
                  shot_count: Optional[int] = None, campaign: Optional[str] = None) -> bool:
         """Record that a complete run was seen. True if it is new to the catalog; a run seen before
         keeps its history (its source path is updated)."""
-        with self._session() as s, s.begin():
+        def tx(s: Session) -> bool:
             self._launcher(s, launcher_id)
             row = s.get(InspectionRun, run_id)
             if row is not None:
@@ -218,26 +176,43 @@ class Catalog:
                                 campaign_id=self._campaign(s, launcher_id, campaign),
                                 source_path=str(source_path), status="received", received_at=utcnow(), attempts=0))
             return True
+        return self._write(tx)
 
-    def started(self, run_id: str, source_path: str, config_hash: str, front_end: str) -> None:
-        """A processing attempt begins (creates the row when the run was never ``received``)."""
-        with self._session() as s, s.begin():
+    def started(self, run_id: str, source_path: str, config_hash: str, front_end: str,
+                owner: Optional[str] = "this process", lease_s: float = LEASE_S) -> None:
+        """A processing attempt begins (creates the row when the run was never ``received``). It is
+        held by ``owner`` (``storage.lease`` text; default this process; None: by the lease alone)
+        and a lease of ``lease_s`` seconds, renewed by every write of the attempt. A run already
+        stored stays ``ingested`` while it is re-ingested; its ``last_attempt_status`` says
+        ``processing``."""
+        owner = this_owner() if owner == "this process" else owner
+
+        def tx(s: Session) -> None:
             row = s.get(InspectionRun, run_id)
+            now = utcnow()
             if row is None:
-                row = InspectionRun(run_id=run_id, source_path=str(source_path), received_at=utcnow(), attempts=0)
+                row = InspectionRun(run_id=run_id, source_path=str(source_path), received_at=now, attempts=0)
                 s.add(row)
-            row.status, row.reason, row.config_hash, row.front_end = "processing", None, config_hash, front_end
-            row.started_at, row.finished_at, row.duration_s = utcnow(), None, None
+            if row.status != "ingested":
+                row.status, row.reason = "processing", None
+                row.started_at, row.finished_at, row.duration_s = now, None, None
+            row.config_hash, row.front_end = row.config_hash if row.status == "ingested" else config_hash, front_end
+            row.last_attempt_status, row.last_attempt_reason = "processing", None
+            row.last_attempt_started_at, row.last_attempt_finished_at = now, None
+            row.owner, row.lease_expires_at = owner, now + timedelta(seconds=lease_s)
             row.attempts = (row.attempts or 0) + 1
             row.checks = []  # this attempt's checks are recorded afresh
+        self._write(tx)
 
     def record_checks(self, run_id: str, checks: Iterable[dict]) -> list[dict]:
         """Merge check verdicts into the run's ``checks``, keyed by ``name``: a check recorded again
         replaces its earlier entry, in place; new ones are appended. Each is a dict with at least
         ``name``, ``stage``, ``verdict`` (pass, warn or fail), ``blocking`` and ``description``,
-        stored as given (made JSON-safe: NaN and infinities become None). Returns the merged list."""
+        stored as given (made JSON-safe: NaN and infinities become None). Returns the merged list.
+        Renews the lease of an attempt in progress."""
         new = [_check(doc, i) for i, doc in enumerate(checks)]
-        with self._session() as s, s.begin():
+
+        def tx(s: Session) -> list[dict]:
             row = s.get(InspectionRun, run_id)
             if row is None:
                 raise StoreError(f"run {run_id!r} is not in the catalog", field="run_id")
@@ -245,18 +220,34 @@ class Catalog:
             for c in new:
                 merged[c["name"]] = c  # dicts keep the first position of a key
             row.checks = list(merged.values())  # a new list: SQLAlchemy's JSON type tracks assignment only
+            self._renew(row)
             return row.checks
+        return self._write(tx)
+
+    @staticmethod
+    def _renew(row: InspectionRun, lease_s: float = LEASE_S) -> None:
+        if row.last_attempt_status == "processing":
+            row.lease_expires_at = utcnow() + timedelta(seconds=lease_s)
+
+    def renew(self, run_id: str, lease_s: float = LEASE_S) -> None:
+        """A sign of life of the attempt in progress: its lease runs ``lease_s`` seconds from now."""
+        def tx(s: Session) -> None:
+            row = s.get(InspectionRun, run_id)
+            if row is not None:
+                self._renew(row, lease_s)
+        self._write(tx)
 
     def ingested(self, run_id: str, *, launcher_id: str, shot_count: int, campaign: Optional[str] = None,
                  n_frames: int, n_frames_skipped: int, rms_median_um: float, store_path: str,
                  timings_s: Optional[dict] = None, config_hash: Optional[str] = None) -> None:
-        with self._session() as s, s.begin():
+        def tx(s: Session) -> None:
             self._launcher(s, launcher_id)
             row = s.get(InspectionRun, run_id)
-            if row is None:
-                row = InspectionRun(run_id=run_id, source_path=store_path, received_at=utcnow(), attempts=1)
-                s.add(row)
             now = utcnow()
+            if row is None:
+                row = InspectionRun(run_id=run_id, source_path=store_path, received_at=now, attempts=1,
+                                    last_attempt_started_at=now)
+                s.add(row)
             row.status, row.reason = "ingested", None
             row.launcher_id, row.shot_count = launcher_id, int(shot_count)
             if campaign:
@@ -266,18 +257,70 @@ class Catalog:
             row.timings_s = {k: float(v) for k, v in (timings_s or {}).items()}
             if config_hash:
                 row.config_hash = config_hash
-            row.finished_at = now
-            row.duration_s = (now - _utc(row.started_at)).total_seconds() if row.started_at else None
+            begun = _utc(row.last_attempt_started_at or row.started_at)
+            row.started_at, row.finished_at = begun, now
+            row.duration_s = (now - begun).total_seconds() if begun else None
+            row.last_attempt_status, row.last_attempt_reason, row.last_attempt_finished_at = "ingested", None, now
+            row.owner, row.lease_expires_at = None, None
+        self._write(tx)
+
+    def _ended(self, run_id: str, status: str, reason: str, source_path: Optional[str] = None) -> None:
+        def tx(s: Session) -> None:
+            row = s.get(InspectionRun, run_id)
+            now = utcnow()
+            if row is None:
+                row = InspectionRun(run_id=run_id, source_path=str(source_path or ""), received_at=now, attempts=1,
+                                    status=status)
+                s.add(row)
+            if row.status != "ingested":  # a stored run stays ingested: only its attempt failed
+                row.status, row.reason, row.finished_at = status, reason, now
+                row.duration_s = (now - _utc(row.started_at)).total_seconds() if row.started_at else None
+            row.last_attempt_status, row.last_attempt_reason, row.last_attempt_finished_at = status, reason, now
+            row.owner, row.lease_expires_at = None, None
+        self._write(tx)
 
     def failed(self, run_id: str, reason: str, source_path: Optional[str] = None) -> None:
-        with self._session() as s, s.begin():
-            row = s.get(InspectionRun, run_id)
-            if row is None:
-                row = InspectionRun(run_id=run_id, source_path=str(source_path or ""), received_at=utcnow(), attempts=1)
-                s.add(row)
-            now = utcnow()
-            row.status, row.reason, row.finished_at = "failed", reason, now
-            row.duration_s = (now - _utc(row.started_at)).total_seconds() if row.started_at else None
+        """The attempt failed (``reason``: one line naming the file and field). A run with a stored
+        version stays ``ingested``: the failure is its ``last_attempt_*``."""
+        self._ended(run_id, "failed", reason, source_path)
+
+    def interrupted(self, run_id: str, reason: str) -> None:
+        """The attempt was interrupted (killed, stopped); a stored run stays ``ingested``."""
+        self._ended(run_id, "interrupted", reason)
+
+    def mark_interrupted(self, now: Optional[datetime] = None) -> list[str]:
+        """Mark ``interrupted`` every attempt in progress whose holder is gone: its owner process on
+        this host no longer exists (``storage.lease.owner_alive``), or, when this host cannot tell
+        (another host's, or no owner), its lease expired. Returns the run ids marked."""
+        now = now or utcnow()
+        with self._session() as s:
+            candidates = [(r.run_id, r.owner) for r in s.scalars(
+                select(InspectionRun).where(InspectionRun.last_attempt_status == "processing"))]
+        marked = []
+        for run_id, owner in candidates:
+            alive = owner_alive(owner)
+
+            def tx(s: Session) -> bool:
+                row = s.get(InspectionRun, run_id, with_for_update=True)
+                if row is None or row.last_attempt_status != "processing" or row.owner != owner:
+                    return False  # finished, or a new attempt began, meanwhile
+                lease = _utc(row.lease_expires_at)
+                if alive or (alive is None and lease is not None and lease > now):
+                    return False
+                why = (f"the process {owner} that ingested it is gone" if alive is False
+                       else f"its lease expired at {lease.isoformat() if lease else 'start'} without a sign of life")
+                begun = _utc(row.last_attempt_started_at)
+                when = f", attempt started {begun.isoformat(timespec='seconds')}" if begun else ""
+                reason = f"interrupted: {why}{when}"
+                if row.status != "ingested":
+                    row.status, row.reason, row.finished_at = "interrupted", reason, now
+                row.last_attempt_status, row.last_attempt_reason, row.last_attempt_finished_at = \
+                    "interrupted", reason, now
+                row.owner, row.lease_expires_at = None, None
+                return True
+            if self._write(tx):
+                marked.append(run_id)
+        return marked
 
     def run(self, run_id: str) -> Optional[dict]:
         with self._session() as s:
@@ -305,7 +348,7 @@ class Catalog:
             return [_row(r) for r in s.scalars(q)]
 
     def acknowledge(self, alert_id: int, by: str) -> None:
-        with self._session() as s, s.begin():
+        with Session(self._write_engine) as s, s.begin():
             s.execute(update(Alert).where(Alert.alert_id == alert_id).values(acknowledged_at=utcnow(),
                                                                             acknowledged_by=by))
 
@@ -318,8 +361,9 @@ class Catalog:
         'cleared', 'active'}."""
         recs = list(records)
         launchers = set(launcher_ids)
-        raised = updated = cleared = 0
-        with self._session() as s, s.begin():
+
+        def tx(s: Session) -> dict:
+            raised = updated = cleared = 0
             known = {(a.launcher_id, a.region, a.metric, a.kind, a.raised_run_id): a
                      for a in s.scalars(select(Alert).where(Alert.source == "limits",
                                                             Alert.launcher_id.in_(launchers)))}
@@ -348,4 +392,5 @@ class Catalog:
                     a.cleared_at = utcnow()
                     cleared += 1
             active = sum(1 for a in known.values() if a.cleared_at is None)
-        return {"raised": raised, "updated": updated, "cleared": cleared, "active": active}
+            return {"raised": raised, "updated": updated, "cleared": cleared, "active": active}
+        return self._write(tx)

@@ -55,6 +55,15 @@ class InspectionRun(Base):
     front_end: Mapped[Optional[str]] = mapped_column(String(20))
     # migration 0003: the verdicts of the run's checks in its latest attempt (Catalog.record_checks)
     checks: Mapped[Optional[list]] = mapped_column(JSON)
+    # migration 0004: the latest attempt, apart from the run's status (a refused re-ingest of a stored
+    # run leaves it 'ingested'), and who holds an attempt in progress (storage/lease.py owner text,
+    # or None: held by the lease alone) until when
+    last_attempt_status: Mapped[Optional[str]] = mapped_column(String(20), index=True)
+    last_attempt_reason: Mapped[Optional[str]] = mapped_column(Text)
+    last_attempt_started_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
+    last_attempt_finished_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
+    owner: Mapped[Optional[str]] = mapped_column(String(300))
+    lease_expires_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True))
 
 
 class Alert(Base):

@@ -4,6 +4,14 @@
     STORE/fleet/alerts.parquet          one row per alert episode, open or cleared (view ``alerts``)
     STORE/fleet/findings.parquet        changes between consecutive inspections (view ``findings``)
     STORE/fleet/wear_rate_map.parquet   wear rate per (z, s) cell of the common grid (view ``wear_rate_map``)
+    STORE/fleet/epochs.parquet          one row per launcher and comparable epoch (view ``epochs``)
+    STORE/fleet/epoch_trends.parquet    the trends of every epoch (view ``epoch_trends``); ``wear_trends``
+                                        holds the current epoch's
+    STORE/fleet/fleet_state.parquet     one row per launcher: its last refresh, what it covered (view
+                                        ``fleet_state``; view ``fleet_status`` says whether it is stale)
+
+Comparable epochs (runs sharing design profile and contour bins) are pipelines/epochs.py's: trends,
+findings and the wear-rate map carry the ``epoch`` they belong to.
 
 Each file holds every launcher; ``BoreStore.write_fleet`` (storage/base.py) rewrites it whole with one
 launcher's rows replaced (:func:`merge_launcher_rows`), atomically: temp file + rename under the
@@ -14,18 +22,22 @@ from __future__ import annotations
 import pyarrow as pa
 import pyarrow.compute as pc
 
-F64, STR, I64 = pa.float64(), pa.string(), pa.int64()
+F64, STR, I64, TS = pa.float64(), pa.string(), pa.int64(), pa.timestamp("us", tz="UTC")
+
+_TRENDS = [
+    ("launcher_id", STR), ("region", STR), ("metric", STR), ("rate_um_per_shot", F64), ("n_runs", I64),
+    ("rate_low_um_per_shot", F64), ("rate_high_um_per_shot", F64), ("confidence", F64),
+    ("intercept_um", F64), ("residual_sd_um", F64), ("p_value", F64), ("significant", pa.bool_()),
+    ("first_shot_count", I64), ("last_shot_count", I64), ("latest_value_um", F64),
+    ("limit_level", STR), ("threshold_um", F64), ("forecast_shot_count", F64),
+    ("forecast_low_shot_count", F64), ("forecast_high_shot_count", F64), ("status", STR),
+    ("since_maintenance_shot_count", I64),
+    # the comparable epoch (pipelines/epochs.py) the trend is of
+    ("epoch", STR), ("profile_name", STR), ("bin_mm", F64), ("current_epoch", pa.bool_()),
+]
 
 FLEET_SCHEMAS: dict[str, pa.Schema] = {
-    "wear_trends": pa.schema([
-        ("launcher_id", STR), ("region", STR), ("metric", STR), ("rate_um_per_shot", F64), ("n_runs", I64),
-        ("rate_low_um_per_shot", F64), ("rate_high_um_per_shot", F64), ("confidence", F64),
-        ("intercept_um", F64), ("residual_sd_um", F64), ("p_value", F64), ("significant", pa.bool_()),
-        ("first_shot_count", I64), ("last_shot_count", I64), ("latest_value_um", F64),
-        ("limit_level", STR), ("threshold_um", F64), ("forecast_shot_count", F64),
-        ("forecast_low_shot_count", F64), ("forecast_high_shot_count", F64), ("status", STR),
-        ("since_maintenance_shot_count", I64),
-    ]),
+    "wear_trends": pa.schema(_TRENDS),
     "alerts": pa.schema([
         ("launcher_id", STR), ("run_id", STR), ("region", STR), ("metric", STR), ("level", STR),
         ("value", F64), ("threshold", F64), ("message", STR), ("kind", STR), ("status", STR),
@@ -37,21 +49,70 @@ FLEET_SCHEMAS: dict[str, pa.Schema] = {
         ("previous_shot_count", I64), ("kind", STR), ("region", STR),
         ("z_min_mm", F64), ("z_max_mm", F64), ("s_min_mm", F64), ("s_max_mm", F64),
         ("z_peak_mm", F64), ("s_peak_mm", F64), ("n_cells", I64), ("area_mm2", F64),
-        ("depth_um", F64), ("volume_mm3", F64), ("threshold_um", F64),
+        ("depth_um", F64), ("volume_mm3", F64), ("threshold_um", F64), ("epoch", STR),
     ]),
     "wear_rate_map": pa.schema([
         ("launcher_id", STR), ("z_mm", F64), ("s_mm", F64), ("region", STR),
-        ("rate_um_per_shot", F64), ("n_runs", I64), ("latest_um", F64),
+        ("rate_um_per_shot", F64), ("n_runs", I64), ("latest_um", F64), ("epoch", STR),
+    ]),
+    "epochs": pa.schema([
+        ("launcher_id", STR), ("epoch", STR), ("current", pa.bool_()), ("profile_name", STR),
+        ("profile_sha256", STR), ("bin_mm", F64), ("step_mm", F64), ("n_runs", I64),
+        ("first_run_id", STR), ("first_shot_count", I64), ("last_run_id", STR), ("last_shot_count", I64),
+        ("since_maintenance_shot_count", I64),
+    ]),
+    "epoch_trends": pa.schema(_TRENDS),
+    "fleet_state": pa.schema([
+        ("launcher_id", STR), ("state", STR), ("started_at", TS), ("finished_at", TS), ("owner", STR),
+        ("n_runs", I64), ("runs_fingerprint", STR), ("last_run_id", STR), ("current_epoch", STR),
+        ("n_epochs", I64), ("limits_source", STR), ("reason", STR),
     ]),
 }
+
+#: A launcher's stored runs in one text (count and an md5 of every run id with the time it was
+#: stored): what a refresh covered (``fleet_state.runs_fingerprint``) against what is stored now.
+#: The same SQL gives both, so they are equal exactly when no run was stored, replaced, moved or
+#: removed since.
+RUNS_FINGERPRINT_SQL = (
+    "SELECT launcher_id, count(*) AS n_runs, coalesce(md5(string_agg(run_id || '@' || "
+    "coalesce(CAST(epoch_us(ingested_at) AS VARCHAR), ''), ',' ORDER BY run_id)), '') AS runs_fingerprint, "
+    "arg_max(run_id, (shot_count, started_at, run_id)) AS last_run_id FROM runs GROUP BY launcher_id")
+
+#: Views over the fleet datasets (created after them, ``storage.base.VIEW_SQL``). ``fleet_status``:
+#: one row per launcher with runs or a refresh state; ``stale`` when its fleet datasets do not show
+#: its stored runs as they are now (``stale_reason`` says why), ``runs_changed`` when runs were
+#: stored, replaced, moved or removed since its last refresh.
+FLEET_VIEW_SQL: dict[str, str] = {
+    "fleet_status": (
+        f"SELECT coalesce(s.launcher_id, r.launcher_id) AS launcher_id, s.state, s.started_at, s.finished_at, "
+        f"s.owner, s.n_runs AS covered_n_runs, coalesce(r.n_runs, 0) AS n_runs, s.last_run_id AS covered_last_run_id, "
+        f"s.current_epoch, s.n_epochs, s.limits_source, "
+        f"(s.state IS DISTINCT FROM 'current' OR s.runs_fingerprint IS DISTINCT FROM coalesce(r.runs_fingerprint, '')) "
+        f"AS stale, (s.runs_fingerprint IS DISTINCT FROM coalesce(r.runs_fingerprint, '')) AS runs_changed, "
+        f"CASE WHEN s.state IS NULL THEN 'never refreshed' "
+        f"WHEN s.state = 'refreshing' THEN 'a refresh began at ' || CAST(s.started_at AS VARCHAR) || ' by ' || "
+        f"coalesce(s.owner, '?') || ' and has not finished' "
+        f"WHEN s.state = 'failed' THEN 'the last refresh failed: ' || coalesce(s.reason, '?') "
+        f"WHEN s.runs_fingerprint IS DISTINCT FROM coalesce(r.runs_fingerprint, '') THEN "
+        f"'runs were stored, replaced or removed since the last refresh (' || CAST(s.n_runs AS VARCHAR) || "
+        f"' covered, ' || CAST(coalesce(r.n_runs, 0) AS VARCHAR) || ' stored)' END AS stale_reason "
+        f"FROM fleet_state s FULL OUTER JOIN ({RUNS_FINGERPRINT_SQL}) r ON s.launcher_id = r.launcher_id"),
+}
+
+
+def conform(name: str, table: pa.Table) -> pa.Table:
+    """``table`` with fleet dataset ``name``'s columns, in order and type: columns the dataset gained
+    since the file was written (``epoch``, ...) are added empty, so a store written before still reads."""
+    schema = FLEET_SCHEMAS[name]
+    cols = [table[f.name] if f.name in table.column_names else pa.nulls(table.num_rows, f.type) for f in schema]
+    return pa.table(cols, schema=pa.schema([pa.field(f.name, c.type) for f, c in zip(schema, cols)])).cast(schema)
 
 
 def merge_launcher_rows(name: str, old: pa.Table | None, launcher_id: str | None, table: pa.Table) -> pa.Table:
     """Fleet dataset ``name`` with ``launcher_id``'s rows of ``old`` replaced by ``table`` (just
     ``table`` when ``launcher_id`` is None or there is no ``old``), cast to the dataset's schema."""
-    schema = FLEET_SCHEMAS[name]
-    table = table.select(schema.names).cast(schema)
+    table = conform(name, table)
     if launcher_id is None or old is None:
         return table
-    old = old.cast(schema)
+    old = conform(name, old)
     return pa.concat_tables([old.filter(pc.not_equal(old["launcher_id"], launcher_id)), table])

@@ -49,7 +49,7 @@ def load_config(path: Optional[Path]):
 
 
 def ingest_batch(paths: list[Path], store: Optional[Path], config: Optional[Path], limits: Optional[Path],
-                 front_end: str, refresh: bool = True, debug: bool = False):
+                 front_end: str, refresh: bool = True, debug: bool = False, allow_move: bool = False):
     """``service.ingest_runs`` of ``paths`` into the store of the options, printing each run as it is
     done, then the launchers refreshed and the totals; returns the BatchReport (the caller exits
     with its ``exit_code``)."""
@@ -67,7 +67,7 @@ def ingest_batch(paths: list[Path], store: Optional[Path], config: Optional[Path
             print_run(rep, i, n, debug)
 
     report = service.ingest_runs(paths, st, open_catalog(st), cfg, lim, progress=progress, front_end=front_end,
-                                 refresh=refresh)
+                                 refresh=refresh, allow_move=allow_move)
     print_batch_end(report, st.root)
     return report
 

@@ -104,9 +104,19 @@ def print_run(rep, i: int, n: int, debug: bool = False) -> None:
         typer.echo(f"{prefix}   warning: {w}")
 
 
-def print_batch_end(report, store_root) -> None:
-    """After the runs of ``bore ingest``: one line per launcher refreshed, then the totals."""
-    for lid, c in report.refreshed.items():
+def print_refresh(refreshed: dict, failed: dict, limits_source) -> None:
+    """One line per launcher refreshed (its trends, findings, alerts and comparable epochs), then one
+    line on stderr per launcher whose refresh failed (the message names it)."""
+    for lid, c in refreshed.items():
+        epochs = f", {c['epochs']} comparable epochs (current: {c['current_epoch']})" if c.get("epochs", 1) > 1 else ""
         typer.echo(f"launcher {lid}: {c['trends']} trends, {c['findings']} finding(s), "
-                   f"{c['open_alerts']} open alert(s) of {c['alerts']} (limits: {report.limits_source})")
-    typer.echo(f"{report.n_ingested} ingested, {report.n_failed} failed; store {store_root}")
+                   f"{c['open_alerts']} open alert(s) of {c['alerts']} (limits: {limits_source}){epochs}")
+    for message in failed.values():
+        typer.echo(f"FAILED {message}", err=True)
+
+
+def print_batch_end(report, store_root) -> None:
+    """After the runs of ``bore ingest``: one line per launcher refreshed (or failed), then the totals."""
+    print_refresh(report.refreshed, report.refresh_failed, report.limits_source)
+    failed = f", {len(report.refresh_failed)} launcher refresh(es) failed" if report.refresh_failed else ""
+    typer.echo(f"{report.n_ingested} ingested, {report.n_failed} failed{failed}; store {store_root}")

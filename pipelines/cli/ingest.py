@@ -20,13 +20,19 @@ def ingest(
     refresh: bool = typer.Option(True, "--refresh/--no-refresh",
                                  help="Recompute the touched launchers' trends and alerts afterwards (default); "
                                       "--no-refresh for a batch to be followed by one 'bore refresh'."),
+    move: bool = typer.Option(False, "--move",
+                              help="A run whose run_id is already stored under another launcher is moved to this "
+                                   "run's launcher (replacing it there; both launchers are refreshed). Without it "
+                                   "such a run is refused."),
 ):
     """Ingest runs: validate, register every profile, grid the deviation, compute straightness and
     region summaries, run the quality checks and write them to the store (re-ingesting a run
     replaces it). A run that fails is one FAILED line and the others still ingest (exit code 1).
     Then the trends, forecasts, findings, wear-rate map and alerts of each launcher touched are
-    recomputed."""
-    report = ingest_batch(run_dirs, store, config, limits, front_end="cli", refresh=refresh, debug=debug)
+    recomputed (and any launcher an earlier command left stale); a launcher whose refresh fails is one
+    line naming it (exit code 1) and the others are still refreshed."""
+    report = ingest_batch(run_dirs, store, config, limits, front_end="cli", refresh=refresh, debug=debug,
+                          allow_move=move)
     raise typer.Exit(report.exit_code)
 
 
@@ -36,17 +42,19 @@ def refresh(
     limits: Optional[Path] = typer.Option(None, help=LIMITS_HELP),
 ):
     """Recompute trends, forecasts, findings, the wear-rate map and alerts, and mirror the alerts into
-    the run catalog (after changing the limits)."""
+    the run catalog (after changing the limits, or to redo a refresh that did not finish). A launcher
+    whose refresh fails is one line naming it (exit code 1); the others are still refreshed."""
     from pipelines import service
+
+    from ._output import print_refresh
 
     st = open_store(store)
     lim = load_limits(st, limits)
     ids = launcher or service.all_launchers(st)
-    counts = service.refresh_fleet(st, ids, lim)
-    service.sync_alerts(st, open_catalog(st), ids)
-    for lid, c in counts.items():
-        typer.echo(f"launcher {lid}: {c['trends']} trends, {c['findings']} finding(s), "
-                   f"{c['open_alerts']} open alert(s) of {c['alerts']} (limits: {lim.source})")
+    done = service.refresh_fleet(st, ids, lim)
+    service.sync_alerts(st, open_catalog(st), list(done.refreshed))
+    print_refresh(done.refreshed, done.failed, lim.source)
+    raise typer.Exit(1 if done.failed else 0)
 
 
 def demo(

@@ -10,8 +10,9 @@ import typer
 from ._common import STORE_HELP, floats, open_catalog, open_store
 from ._output import Fmt, fail, print_table, rows_table
 
-RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "front_end", "attempts",
-               "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at"]
+RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "last_attempt_status", "last_attempt_reason",
+               "config_hash", "front_end", "attempts", "n_frames", "n_frames_skipped", "rms_median_um", "duration_s",
+               "received_at", "finished_at", "last_attempt_started_at"]
 
 
 def query(
@@ -20,19 +21,28 @@ def query(
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format."),
 ):
-    """Run SQL over the store and print the result."""
-    print_table(open_store(store).query(sql), format)
+    """Run SQL over the store and print the result. A query of a fleet view (wear_trends, alerts,
+    findings, ...) while some launcher's fleet datasets are stale (a refresh that did not finish or
+    failed, runs stored since) prints a warning line per such launcher on stderr."""
+    from pipelines.freshness import stale_note
+
+    st = open_store(store)
+    print_table(st.query(sql), format)
+    for line in stale_note(st, sql):
+        typer.echo(line, err=True)
 
 
 def runs(
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     launcher: Optional[str] = typer.Option(None, help="Only this launcher."),
-    status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed."),
+    status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed, "
+                                                    "interrupted."),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format."),
 ):
-    """List the run catalog: every inspection run seen, its state (received, processing, ingested or
-    failed with the reason), config hash and timings. The catalog is $BORE_CATALOG_URL, else
-    catalog.sqlite in the store."""
+    """List the run catalog: every inspection run seen, its state (received, processing, ingested,
+    failed with the reason, or interrupted: the ingest died), its latest attempt's state and reason
+    (a refused re-ingest of a stored run: status ingested, last attempt failed), config hash and
+    timings. The catalog is $BORE_CATALOG_URL, else catalog.sqlite in the store."""
     import pyarrow as pa
 
     from storage.catalog import STATUSES
@@ -51,9 +61,17 @@ def report(
 ):
     """Write one self-contained HTML report for a maintenance planner: open alerts first, findings since
     the last inspection, runs, the latest deviation map, straightness, trends with limits and forecasts."""
+    from pipelines.freshness import needs_refresh, fleet_status, refresh_launchers
     from pipelines.report import write_report
 
-    path = write_report(open_store(store), launcher, out or Path(f"report-{launcher}.html"))
+    from ._common import load_limits
+
+    st = open_store(store)
+    if any(needs_refresh(r) for r in fleet_status(st, [launcher])):  # refresh first (pipelines/freshness.py)
+        done = refresh_launchers(st, [launcher], load_limits(st, None))
+        for message in done.failed.values():
+            typer.echo(f"warning: {message}", err=True)
+    path = write_report(st, launcher, out or Path(f"report-{launcher}.html"))
     typer.echo(f"report written: {path.absolute()}")
 
 

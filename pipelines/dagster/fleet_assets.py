@@ -2,7 +2,9 @@
 and alerts recomputed against the maintenance limits file (``service.refresh_fleet``), then the
 store's alerts mirrored into the catalog (``service.sync_alerts``): the limits file is the one alert
 engine. Both take an optional ``launchers`` config (what the fleet sensor sets to the launchers whose
-runs were just stored); empty means every launcher in the store."""
+runs were just stored); empty means every launcher in the store. ``wear_trends`` also redoes every
+launcher an earlier refresh left stale (``service.refresh_stale``); a launcher whose refresh fails is
+logged as an error naming it and listed in the metadata, and never stops another's."""
 # no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
 import dagster as dg
 
@@ -34,8 +36,12 @@ def wear_trends(context: dg.AssetExecutionContext, config: FleetScope, bore: Bor
     stored runs against the limits file (``service.refresh_fleet``, as ``bore ingest`` does)."""
     store = bore.store()
     limits = service.load_limits(store.root, bore.limits_path)
-    launchers = _launchers(store, config)
-    counts = service.refresh_fleet(store, launchers, limits)
+    # and every launcher an earlier refresh left stale (killed, failed on other runs: pipelines/freshness.py)
+    launchers = sorted(set(_launchers(store, config)) | set(service.refresh_stale(store)))
+    done = service.refresh_fleet(store, launchers, limits)
+    counts = done.refreshed
+    for message in done.failed.values():  # one launcher's failure never stops another's refresh
+        context.log.error(message)
     rows = store.query("SELECT launcher_id, region, rate_um_per_shot, n_runs, forecast_shot_count FROM wear_trends "
                        "WHERE metric = 'p99_um' ORDER BY launcher_id, region").to_pylist()
     md = "\n".join(["| launcher | region | p99 rate_um_per_shot | n_runs | forecast_shot_count |",
@@ -46,7 +52,9 @@ def wear_trends(context: dg.AssetExecutionContext, config: FleetScope, bore: Bor
     return dg.MaterializeResult(metadata={
         "runs_in_store": int(n_runs), "launchers": len(launchers), "launcher_ids": ", ".join(launchers),
         **{k: sum(c.get(k, 0) for c in counts.values()) for k in ("trends", "findings", "alerts", "open_alerts")},
-        "limits": str(getattr(limits, "source", "")), "p99_rates": dg.MetadataValue.md(md)})
+        "limits": str(getattr(limits, "source", "")), "p99_rates": dg.MetadataValue.md(md),
+        "refresh_failed": ", ".join(done.failed) or "none",
+        "refresh_failures": dg.MetadataValue.md("\n".join(f"- {m}" for m in done.failed.values()) or "none")})
 
 
 @dg.asset(deps=[wear_trends], group_name=GROUP, retry_policy=RETRY)
@@ -55,7 +63,8 @@ def maintenance_alerts(context: dg.AssetExecutionContext, config: FleetScope,
     """The store's alerts (the limits file over each launcher's history) mirrored into the catalog:
     new episodes raised, open ones updated, cleared ones cleared; acknowledgements kept."""
     store = bore.store()
-    launchers = _launchers(store, config)
+    launchers = [r["launcher_id"] for r in service.freshness.fleet_status(store, _launchers(store, config))
+                 if not r["stale"]]  # a launcher whose refresh failed keeps its catalog alerts as they were
     counts = service.sync_alerts(store, bore.catalog(store), launchers)
     return dg.MaterializeResult(metadata={"launchers": len(launchers), **{f"limits_{k}": v for k, v in counts.items()}})
 

@@ -94,6 +94,7 @@ def validated_run(context: dg.AssetExecutionContext, bore: BoreResource):
             if begun != run_id:
                 service.fail(cat, begun, exc)
             raise exc
+        service.check_launcher(bore.store(), run, source=path)  # a run_id stored under another launcher: refused
         return ValidatedRun(run, config, path.absolute())
 
     vr = _guard(context, cat, run_id, load)

@@ -1,0 +1,152 @@
+"""The run catalog's database: the engine (SQLite or any SQLAlchemy URL), its schema migrations,
+and write transactions that never lose a race.
+
+**Concurrent writers.** Several ingests may write the same catalog rows at once (two ingests of the
+same new run, the Dagster sensors beside ``bore ingest``). Every write is one transaction run by
+:func:`write_transaction`:
+
+- on SQLite it begins ``BEGIN IMMEDIATE`` (the write lock is taken at the start, so a transaction
+  never fails half-way when another writer committed since it read) and waits up to 30 s for the
+  lock (``busy_timeout``); readers never wait (WAL);
+- on PostgreSQL an insert that lost a race (``UNIQUE`` violation: the other writer inserted the same
+  run, launcher or campaign first) or a serialisation failure or deadlock is rolled back and the
+  whole transaction is run again, seeing the winner's row — so "insert if missing" is an upsert;
+- the same retry covers SQLite's rare "database is locked" after the busy timeout.
+"""
+from __future__ import annotations
+
+import os
+import random
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Optional, TypeVar
+
+from sqlalchemy import create_engine, event
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.orm import Session
+
+from analytics.errors import StoreError
+
+__all__ = ["HEAD_REVISION", "MIGRATIONS", "default_catalog_url", "make_engine", "upgrade", "utcnow", "utc",
+           "write_transaction"]
+
+MIGRATIONS = Path(__file__).with_name("migrations")
+
+#: The newest migration in storage/migrations/versions (a test checks it is Alembic's head). A
+#: catalog already there is opened without importing Alembic (a fifth of a second per CLI call).
+HEAD_REVISION = "0004"
+
+#: How many times a write transaction that lost a race is run again.
+WRITE_RETRIES = 8
+
+T = TypeVar("T")
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def utc(value: Optional[datetime]) -> Optional[datetime]:
+    """SQLite hands timestamps back naive; they were written in UTC."""
+    if value is not None and value.tzinfo is None:
+        return value.replace(tzinfo=timezone.utc)
+    return value
+
+
+def default_catalog_url(store_root: str | os.PathLike | None) -> str:
+    """The catalog's URL when none is given: SQLite in the store folder (``STORE/catalog.sqlite``,
+    the folder is created). A store on object storage has no folder for it: the catalog then needs a
+    database URL (``$BORE_CATALOG_URL``)."""
+    if store_root is None:
+        raise StoreError("the catalog needs a database URL or a store folder", field="BORE_CATALOG_URL")
+    if str(store_root).startswith("s3:/"):
+        raise StoreError(f"a store on object storage ({store_root}) needs the catalog's database URL",
+                         field="BORE_CATALOG_URL")
+    root = Path(store_root).absolute()
+    root.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{root / 'catalog.sqlite'}"
+
+
+def _sqlite_connect(dbapi_conn, _record) -> None:
+    dbapi_conn.isolation_level = None  # the driver opens no transaction itself: _sqlite_begin does
+    cur = dbapi_conn.cursor()
+    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute("PRAGMA busy_timeout=30000")
+    cur.execute("PRAGMA foreign_keys=ON")
+    cur.close()
+
+
+def _sqlite_begin(conn) -> None:
+    conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("bore_write") else "BEGIN")
+
+
+def make_engine(url: str) -> tuple[Engine, Engine]:
+    """(engine, write engine) for ``url``: the write engine's transactions are the ones
+    :func:`write_transaction` runs (``BEGIN IMMEDIATE`` on SQLite)."""
+    kwargs: dict = {"future": True}
+    if url.startswith("sqlite"):
+        kwargs["connect_args"] = {"timeout": 30}
+    engine = create_engine(url, **kwargs)
+    if engine.dialect.name == "sqlite":
+        event.listen(engine, "connect", _sqlite_connect)
+        event.listen(engine, "begin", _sqlite_begin)
+    return engine, engine.execution_options(bore_write=True)
+
+
+def _lost_race(exc: DBAPIError) -> bool:
+    """An error that running the transaction again resolves: a duplicate insert, a serialisation
+    failure or deadlock (PostgreSQL), a locked database (SQLite)."""
+    if isinstance(exc, IntegrityError):
+        return True
+    code = getattr(getattr(exc, "orig", None), "sqlstate", None) or getattr(getattr(exc, "orig", None), "pgcode", None)
+    if code in ("40001", "40P01", "23505"):
+        return True
+    return isinstance(exc, OperationalError) and "locked" in str(exc).lower()
+
+
+def write_transaction(write_engine: Engine, fn: Callable[[Session], T]) -> T:
+    """Run ``fn(session)`` in one write transaction and commit; a transaction that lost a race to
+    another writer is rolled back and run again (up to :data:`WRITE_RETRIES` times)."""
+    for attempt in range(WRITE_RETRIES + 1):
+        try:
+            with Session(write_engine, expire_on_commit=False) as s, s.begin():
+                return fn(s)
+        except DBAPIError as exc:
+            if attempt == WRITE_RETRIES or not _lost_race(exc):
+                raise
+            time.sleep(random.uniform(0.005, 0.05) * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
+def _current_revision(engine: Engine) -> str | None:
+    from sqlalchemy import inspect as sa_inspect
+
+    with engine.connect() as conn:
+        if not sa_inspect(conn).has_table("alembic_version"):
+            return None
+        return conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
+
+
+def upgrade(engine: Engine) -> None:
+    """Apply the shipped Alembic migrations up to head (no-op when current). One migrator at a time:
+    an advisory lock on PostgreSQL, the write lock (``BEGIN IMMEDIATE``) on SQLite."""
+    if _current_revision(engine) == HEAD_REVISION:
+        return
+    from alembic import command
+    from alembic.config import Config
+    from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    head = ScriptDirectory.from_config(cfg).get_current_head()
+    with engine.connect() as conn:
+        if MigrationContext.configure(conn).get_current_revision() == head:
+            return
+    with engine.execution_options(bore_write=True).begin() as conn:
+        if conn.dialect.name == "postgresql":
+            conn.exec_driver_sql("SELECT pg_advisory_xact_lock(74616001)")
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "head")
