@@ -168,7 +168,7 @@ class Catalog:
         keeps its history (its source path is updated)."""
         def tx(s: Session) -> bool:
             self._launcher(s, launcher_id)
-            row = s.get(InspectionRun, run_id)
+            row = s.get(InspectionRun, run_id, with_for_update=True)
             if row is not None:
                 row.source_path = str(source_path)
                 return False
@@ -188,7 +188,7 @@ class Catalog:
         owner = this_owner() if owner == "this process" else owner
 
         def tx(s: Session) -> None:
-            row = s.get(InspectionRun, run_id)
+            row = s.get(InspectionRun, run_id, with_for_update=True)
             now = utcnow()
             if row is None:
                 row = InspectionRun(run_id=run_id, source_path=str(source_path), received_at=now, attempts=0)
@@ -213,7 +213,7 @@ class Catalog:
         new = [_check(doc, i) for i, doc in enumerate(checks)]
 
         def tx(s: Session) -> list[dict]:
-            row = s.get(InspectionRun, run_id)
+            row = s.get(InspectionRun, run_id, with_for_update=True)
             if row is None:
                 raise StoreError(f"run {run_id!r} is not in the catalog", field="run_id")
             merged = {c["name"]: c for c in (row.checks or [])}
@@ -232,7 +232,7 @@ class Catalog:
     def renew(self, run_id: str, lease_s: float = LEASE_S) -> None:
         """A sign of life of the attempt in progress: its lease runs ``lease_s`` seconds from now."""
         def tx(s: Session) -> None:
-            row = s.get(InspectionRun, run_id)
+            row = s.get(InspectionRun, run_id, with_for_update=True)
             if row is not None:
                 self._renew(row, lease_s)
         self._write(tx)
@@ -242,7 +242,7 @@ class Catalog:
                  timings_s: Optional[dict] = None, config_hash: Optional[str] = None) -> None:
         def tx(s: Session) -> None:
             self._launcher(s, launcher_id)
-            row = s.get(InspectionRun, run_id)
+            row = s.get(InspectionRun, run_id, with_for_update=True)
             now = utcnow()
             if row is None:
                 row = InspectionRun(run_id=run_id, source_path=store_path, received_at=now, attempts=1,
@@ -266,7 +266,7 @@ class Catalog:
 
     def _ended(self, run_id: str, status: str, reason: str, source_path: Optional[str] = None) -> None:
         def tx(s: Session) -> None:
-            row = s.get(InspectionRun, run_id)
+            row = s.get(InspectionRun, run_id, with_for_update=True)
             now = utcnow()
             if row is None:
                 row = InspectionRun(run_id=run_id, source_path=str(source_path or ""), received_at=now, attempts=1,
