@@ -5,6 +5,10 @@ inspections, and alerts against the limits. Load, call the pure core (analytics/
 Limits are read from, in order: the ``limits`` path given, ``STORE/limits.toml``, or the packaged
 example ``pipelines/limits.example.toml`` (example values; the alerts name the file they used).
 
+**Comparable epochs.** Runs of other design profiles or contour bins are never compared: trends,
+maintenance, findings, rate alerts and the wear-rate map are computed per epoch (pipelines/epochs.py,
+:func:`compute_launcher`); the refresh state and stale launchers are pipelines/freshness.py's.
+
 **Maintenance.** When the mean deviation of a rail drops by more than ``reset_drop_um`` between two
 consecutive inspections, the bore was maintained (re-profiled) in between: trends, forecasts and the
 wear-rate map use the inspections from that one on (``since_maintenance_shot_count``); alerts and

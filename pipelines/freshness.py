@@ -11,7 +11,8 @@
 A failure writes the state ``failed`` with a one-line reason naming the launcher and raises
 :class:`FleetRefreshError`; :func:`refresh_launchers` collects those, so one launcher's failure never
 stops another's refresh, and the stored runs are never touched. When runs of the launcher were
-stored while it was being refreshed (a store without snapshots), the refresh is done again.
+stored while it was being refreshed (a store without snapshots: a read failed, or read data older
+than what is stored now), the refresh is done again, up to :data:`RETRIES` times.
 
 **Stale** (view ``fleet_status``, :func:`fleet_status`): a launcher whose state is not ``current``
 (a refresh that died half-way, failed, or is running) or whose runs changed since its refresh (an
@@ -28,6 +29,7 @@ on exactly the runs stored now (it would fail again; ``bore refresh`` retries it
 from __future__ import annotations
 
 import re
+import time
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 
@@ -45,8 +47,9 @@ __all__ = ["FleetRefresh", "FleetRefreshError", "covered_runs", "fleet_status", 
 
 #: A refresh in progress whose owner this host cannot check is taken for dead after this long.
 REFRESH_LEASE = timedelta(hours=1)
-#: How many times a refresh is done again when runs were stored while it ran.
-RETRIES = 2
+#: How many times a refresh is done again when runs were stored while it ran (a store without
+#: snapshots: a file replaced under a query, or data read half before and half after).
+RETRIES = 3
 #: The fleet datasets' views; a query naming one is told when some launcher is stale.
 FLEET_VIEWS = tuple(FLEET_SCHEMAS)
 
@@ -95,6 +98,16 @@ def _reason(exc: BaseException) -> str:
     return text if isinstance(exc, BoreError) else f"unexpected {type(exc).__name__}: {text}"
 
 
+def _runs_changed(store, launcher_id: str, cover: dict | None) -> bool:
+    """Whether the launcher's runs are not (or may not be) the ones ``cover`` describes."""
+    if cover is None:
+        return True
+    try:
+        return covered_runs(store, launcher_id)["runs_fingerprint"] != cover["runs_fingerprint"]
+    except Exception:  # a run being written right now
+        return True
+
+
 def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig = FleetConfig()) -> dict:
     """Recompute and store one launcher's fleet datasets with its refresh state (module docstring).
     Returns the counts of ``pipelines.fleet.compute_launcher``; raises :class:`FleetRefreshError`."""
@@ -103,10 +116,17 @@ def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: Flee
     try:
         store.write_fleet({"fleet_state": _state(launcher_id, "refreshing", started)}, launcher_id)
         for attempt in range(RETRIES + 1):
-            with store.snapshot():
-                cover = covered_runs(store, launcher_id)
-                tables, counts = compute_launcher(store, launcher_id, limits, config)
-            if attempt == RETRIES or covered_runs(store, launcher_id)["runs_fingerprint"] == cover["runs_fingerprint"]:
+            cover = None
+            try:
+                with store.snapshot():
+                    cover = covered_runs(store, launcher_id)
+                    tables, counts = compute_launcher(store, launcher_id, limits, config)
+            except Exception:
+                if attempt == RETRIES or not _runs_changed(store, launcher_id, cover):
+                    raise
+                time.sleep(0.2 * (attempt + 1))  # a run was being stored while it was read: again
+                continue
+            if attempt == RETRIES or not _runs_changed(store, launcher_id, cover):
                 break  # what was read is what is stored (else runs were stored meanwhile: again)
         tables["fleet_state"] = _state(launcher_id, "current", started, cover, counts, limits.source)
         store.write_fleet(tables, launcher_id)  # the state row last (dicts keep their order)

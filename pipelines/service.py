@@ -113,10 +113,22 @@ def begin(catalog: Catalog, source: Path, config: PipelineConfig, front_end: str
     return run_id
 
 
+def _read(fn: Callable[[], object], tries: int = 4):
+    """``fn()``, read again when a query failed because a concurrent write replaced a file under it
+    (a store without snapshots; the store branch's read isolation makes this unneeded)."""
+    for attempt in range(tries):
+        try:
+            return fn()
+        except StoreError:
+            if attempt == tries - 1:
+                raise
+            time.sleep(0.1 * (attempt + 1))
+
+
 def stored_launcher(store: BoreStore, run_id: str) -> str | None:
     """The launcher ``run_id`` is stored under, or None. (The store branch's
     ``BoreStore.stored_launcher(run_id)`` replaces this query at merge.)"""
-    rows = store.query("SELECT launcher_id FROM runs WHERE run_id = ?", [run_id]).column(0).to_pylist()
+    rows = _read(lambda: store.query("SELECT launcher_id FROM runs WHERE run_id = ?", [run_id]).column(0).to_pylist())
     return rows[0] if rows else None
 
 
@@ -274,13 +286,17 @@ def refresh_stale(store: BoreStore) -> list[str]:
     """The launchers whose fleet datasets an earlier command left stale and that should be refreshed
     now (``freshness.needs_refresh``: not being refreshed by a live process, not failed on exactly
     the runs stored now)."""
-    return [r["launcher_id"] for r in freshness.fleet_status(store) if freshness.needs_refresh(r)]
+    try:
+        rows = _read(lambda: freshness.fleet_status(store))
+    except StoreError:  # unreadable right now: the next command redoes them
+        return []
+    return [r["launcher_id"] for r in rows if freshness.needs_refresh(r)]
 
 
 def sync_alerts(store: BoreStore, catalog: Catalog, launchers: Iterable[str]) -> dict:
     """Mirror the store's alerts of ``launchers`` into the catalog (the limits file is the one engine)."""
     ids = list(launchers)
-    return catalog.sync_alerts(alert_records(store), ids) if ids else {}
+    return catalog.sync_alerts(_read(lambda: alert_records(store)), ids) if ids else {}
 
 
 def all_launchers(store: BoreStore) -> list[str]:

@@ -132,7 +132,7 @@ def after_campaign_sweep(context: dg.ScheduleEvaluationContext, bore: BoreResour
     pending = []
     for rid, path, doc in complete_runs(Path(bore.inbox_dir)):
         row = cat.run(rid)
-        if row is None or row["status"] in ("received", "processing"):
+        if row is None or row["status"] in ("received", "processing", "interrupted"):
             _record_received(cat, rid, path, doc)
             pending.append(rid)
     if not pending:

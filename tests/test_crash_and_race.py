@@ -1,0 +1,181 @@
+"""`bore ingest` processes racing and dying (issue 11, item 5), in real subprocesses:
+
+- 6 pairs and 4 triples of concurrent ingests of the same new run: no "unexpected" error, every one
+  exits 0, one stored run, the catalog consistent (ingested, one attempt per process), nothing stale;
+- 20 random ``kill -9`` during ingests into a store with other runs: no stored data lost, no run left
+  ``processing`` after the next command, no stale trends shown as current (the refresh state tells).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipelines import service
+from pipelines.fleet import compute_launcher, load_limits
+from pipelines.freshness import fleet_status
+from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
+from storage.catalog import Catalog
+from storage.store import Store
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ScanConfig(n_frames=60, points_per_frame=600)
+DATASETS = ("runs", "poses", "deviation", "straightness", "region_summary")
+
+
+def bore(*args) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("BORE_CATALOG_URL", None)
+    return subprocess.Popen([sys.executable, "-m", "pipelines.cli", *map(str, args)], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def counts(store: Store) -> dict:
+    out = {}
+    for name in DATASETS:
+        for r in store.query(f"SELECT run_id, count(*) AS n FROM {name} GROUP BY run_id").to_pylist():
+            out[(name, r["run_id"])] = r["n"]
+    return out
+
+
+def _copy(run: Path, dest: Path, **meta) -> Path:
+    shutil.copytree(run, dest)
+    doc = json.loads((dest / "run.json").read_text())
+    doc.update(meta)
+    (dest / "run.json").write_text(json.dumps(doc))
+    return dest
+
+
+def _stale_shown_as_current(store: Store, limits) -> list[str]:
+    """Launchers whose state says current but whose stored trends are not what their runs give."""
+    bad = []
+    for s in fleet_status(store):
+        if s["stale"]:
+            continue
+        tables, _ = compute_launcher(store, s["launcher_id"], limits)
+
+        def key(r):
+            rate = r["rate_um_per_shot"]
+            return r["region"], r["metric"], r["n_runs"], r["epoch"], None if rate is None or rate != rate else rate
+        want = sorted(map(key, tables["wear_trends"].to_pylist()))
+        got = sorted(map(key, store.query("SELECT * FROM wear_trends WHERE launcher_id = ?",
+                                          [s["launcher_id"]]).to_pylist()))
+        if want != got:
+            bad.append(s["launcher_id"])
+    return bad
+
+
+def test_concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile):
+    store_dir = tmp_path / "store"
+    base = save_run(simulate_run(launcher, 300, np.random.default_rng(1), SMALL), tmp_path / "base")
+    other = save_run(simulate_run(LauncherModel.build("L02", profile, seed=12, bore_length_mm=2000.0), 0,
+                                  np.random.default_rng(2), SMALL), tmp_path / "other")
+    store = Store(store_dir)
+    assert service.ingest_runs([other], store, Catalog(store_root=store_dir)).exit_code == 0
+    rounds = [2] * 6 + [3] * 4
+    unexpected, bad_exit = [], []
+    for k, n in enumerate(rounds):
+        run = _copy(base, tmp_path / "runs" / f"race-{k}", run_id=f"L01-race-{k:02d}", shot_count=300 + k)
+        procs = [bore("ingest", run, "--store", store_dir) for _ in range(n)]
+        for p in procs:
+            out, err = p.communicate(timeout=600)
+            if "unexpected" in out + err or "Traceback" in out + err:
+                unexpected.append((k, err.strip()))
+            if p.returncode != 0:
+                bad_exit.append((k, p.returncode, err.strip()))
+    assert unexpected == [] and bad_exit == []
+    store = Store(store_dir)
+    got = counts(store)
+    for k in range(len(rounds)):
+        rid = f"L01-race-{k:02d}"
+        assert store.query("SELECT count(*) AS n FROM runs WHERE run_id = ?", [rid]).to_pylist() == [{"n": 1}]
+        assert got[("poses", rid)] == 60 and got[("runs", rid)] == 1
+    cat = Catalog(store_root=store_dir)
+    rows = {r["run_id"]: r for r in cat.runs(launcher_id="L01")}
+    assert [(r["status"], r["last_attempt_status"], r["attempts"]) for r in rows.values()] == \
+        [("ingested", "ingested", n) for n in rounds]
+    assert [r["launcher_id"] for r in cat.launchers()] == ["L01", "L02"]
+    assert not list((store_dir / ".staging").iterdir()) and not list((store_dir / ".trash").iterdir())
+    assert not any(s["stale"] for s in fleet_status(store))
+    assert _stale_shown_as_current(store, load_limits(store_dir)) == []
+
+
+def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
+    rng = np.random.default_rng(2026)
+    store_dir = tmp_path / "store"
+    scan = ScanConfig(n_frames=200, points_per_frame=1000)
+    sources = {}
+    for lid, model in (("L01", launcher), ("L02", LauncherModel.build("L02", profile, seed=12, bore_length_mm=2000.0))):
+        for shots in (0, 300, 600):
+            sim = simulate_run(model, shots, np.random.default_rng(shots + len(sources)), scan)
+            sources[f"{lid}-{shots:06d}-a"] = save_run(sim, tmp_path / "src" / f"{lid}-{shots:06d}-a")
+    first = [p for rid, p in sources.items() if not rid.endswith("600-a")]
+    store = Store(store_dir)
+    assert service.ingest_runs(first, store, Catalog(store_root=store_dir)).exit_code == 0
+    kept = counts(store)  # the data that must never be lost
+    # how long an uninterrupted ingest takes here (the kills are spread over it)
+    t0 = time.perf_counter()
+    p = bore("ingest", sources["L01-000600-a"], "--store", store_dir)
+    assert p.wait(600) == 0, p.stderr.read()
+    duration = time.perf_counter() - t0
+    kept = counts(Store(store_dir))
+    limits = load_limits(store_dir)
+    candidates = list(sources.values())
+    kills = finished = stale_flagged = processing_left = 0
+    after_kill: dict[str, int] = {}  # the killed run's latest attempt, as the next command sees it
+    lost, shown_as_current = [], []
+    new_runs = 0
+    while kills < 20:
+        if rng.random() < 0.4:  # a new run, else a re-ingest of a stored one
+            new_runs += 1
+            src = _copy(sources["L02-000600-a"], tmp_path / "new" / f"n{new_runs}",
+                        run_id=f"L02-new-{new_runs:02d}", shot_count=900 + 100 * new_runs)
+        else:
+            src = candidates[rng.integers(len(candidates))]
+        p = bore("ingest", src, "--store", store_dir)
+        time.sleep(rng.uniform(0.3, 1.05 * duration))
+        if p.poll() is not None:
+            finished += 1
+            p.communicate()
+        else:
+            os.kill(p.pid, signal.SIGKILL)
+            p.communicate()
+            kills += 1
+        # the next command opens the catalog
+        r = bore("runs", "--store", store_dir, "--format", "json")
+        out, err = r.communicate(timeout=300)
+        assert r.returncode == 0, err
+        runs = json.loads(out)
+        processing_left += sum(x["status"] == "processing" or x["last_attempt_status"] == "processing" for x in runs)
+        if p.returncode == -signal.SIGKILL:
+            rid = json.loads((src / "run.json").read_text())["run_id"]
+            state = next((f"{x['status']}/{x['last_attempt_status']}" for x in runs if x["run_id"] == rid), "not yet seen")
+            after_kill[state] = after_kill.get(state, 0) + 1
+        st = Store(store_dir)
+        now = counts(st)
+        lost += [k for k, n in kept.items() if now.get(k) != n]
+        stale_flagged += sum(bool(s["stale"]) for s in fleet_status(st))
+        shown_as_current += _stale_shown_as_current(st, limits)
+        for k, n in now.items():  # a new run that was stored whole is data too, from now on
+            kept.setdefault(k, n)
+    print(f"\nkill -9: {kills} kills ({finished} ingests finished before their kill), uninterrupted ingest "
+          f"{duration:.1f} s; lost {len(lost)}, left processing {processing_left}, killed runs after the next command "
+          f"(status/last attempt) {after_kill}, stale launchers flagged {stale_flagged}, stale shown as current "
+          f"{len(shown_as_current)}")
+    assert lost == [] and processing_left == 0 and shown_as_current == []
+    r = bore("refresh", "--store", store_dir)
+    out, err = r.communicate(timeout=600)
+    assert r.returncode == 0, err
+    st = Store(store_dir)
+    assert not any(s["stale"] for s in fleet_status(st))
+    assert _stale_shown_as_current(st, limits) == []
