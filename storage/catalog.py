@@ -28,7 +28,6 @@ the schema is managed by Alembic: the migrations ship in ``storage/migrations`` 
 """
 from __future__ import annotations
 
-import math
 import os
 from datetime import datetime, timedelta
 from typing import Any, Iterable, Optional
@@ -39,8 +38,8 @@ from sqlalchemy.orm import Session
 
 from analytics.errors import StoreError
 
-from .catalog_db import (HEAD_REVISION, MIGRATIONS, default_catalog_url, make_engine, upgrade, utc,
-                         utcnow, write_transaction)
+from .catalog_db import (HEAD_REVISION, MIGRATIONS, default_catalog_url, finite as _finite, json_safe as _json_safe,
+                         make_engine, upgrade, utc, utcnow, write_transaction)
 from .catalog_models import Alert, Base, Campaign, InspectionRun, Launcher
 from .lease import owner_alive, this_owner
 
@@ -64,22 +63,6 @@ def _row(obj) -> dict:
     return {k: _utc(v) if isinstance(v, datetime) else v for k, v in out.items()}
 
 
-def _json_safe(value: Any) -> Any:
-    """``value`` as JSON can hold it: NaN and infinities become None, NumPy scalars Python ones,
-    tuples lists, anything else unknown its ``str``."""
-    if value is None or isinstance(value, (bool, int, str)):
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):  # a NumPy scalar
-        return _json_safe(value.item())
-    return str(value)
-
-
 def _check(doc: Any, i: int) -> dict:
     """One check verdict, validated (``checks[i].<field>`` named when wrong) and made JSON-safe."""
     if not isinstance(doc, dict):
@@ -91,10 +74,6 @@ def _check(doc: Any, i: int) -> dict:
         raise StoreError(f"expected one of {', '.join(CHECK_VERDICTS)}, got {doc['verdict']!r}",
                          field=f"checks[{i}].verdict")
     return _json_safe(doc)
-
-
-def _finite(x) -> Optional[float]:
-    return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
 class Catalog:

@@ -15,12 +15,13 @@ same new run, the Dagster sensors beside ``bore ingest``). Every write is one tr
 """
 from __future__ import annotations
 
+import math
 import os
 import random
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Optional, TypeVar
+from typing import Any, Callable, Optional, TypeVar
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
@@ -29,8 +30,8 @@ from sqlalchemy.orm import Session
 
 from analytics.errors import StoreError
 
-__all__ = ["HEAD_REVISION", "MIGRATIONS", "default_catalog_url", "make_engine", "upgrade", "utcnow", "utc",
-           "write_transaction"]
+__all__ = ["HEAD_REVISION", "MIGRATIONS", "default_catalog_url", "finite", "json_safe", "make_engine", "upgrade",
+           "utcnow", "utc", "write_transaction"]
 
 MIGRATIONS = Path(__file__).with_name("migrations")
 
@@ -67,6 +68,26 @@ def default_catalog_url(store_root: str | os.PathLike | None) -> str:
     root = Path(store_root).absolute()
     root.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{root / 'catalog.sqlite'}"
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` as JSON can hold it: NaN and infinities become None, NumPy scalars Python ones,
+    tuples lists, anything else unknown its ``str``."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):  # a NumPy scalar
+        return json_safe(value.item())
+    return str(value)
+
+
+def finite(x) -> Optional[float]:
+    return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
 def _sqlite_connect(dbapi_conn, _record) -> None:

@@ -128,6 +128,7 @@ def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
     p = bore("ingest", sources["L01-000600-a"], "--store", store_dir)
     assert p.wait(600) == 0, p.stderr.read()
     duration = time.perf_counter() - t0
+    elapsed = [duration]
     kept = counts(Store(store_dir))
     limits = load_limits(store_dir)
     candidates = list(sources.values())
@@ -143,9 +144,13 @@ def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
         else:
             src = candidates[rng.integers(len(candidates))]
         p = bore("ingest", src, "--store", store_dir)
-        time.sleep(rng.uniform(0.3, 1.05 * duration))
+        t_start = time.perf_counter()
+        # half of the kills anywhere, half in the last part (store write, catalog, fleet refresh)
+        d = float(np.median(elapsed[-5:]))
+        time.sleep(rng.uniform(0.3, d) if rng.random() < 0.5 else rng.uniform(0.6 * d, 1.02 * d))
         if p.poll() is not None:
             finished += 1
+            elapsed.append(time.perf_counter() - t_start)  # how long an ingest takes now (the machine is shared)
             p.communicate()
         else:
             os.kill(p.pid, signal.SIGKILL)
