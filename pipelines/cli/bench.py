@@ -141,7 +141,7 @@ def fleet(
     run_fleet_bench(store, scale, repeat, echo=typer.echo, print_table=print_table)
 
 
-@bench_app.command("campaign")
+@bench_app.command("campaign", cls=BoreCommand)
 def campaign(
     workers: str = typer.Option("1,2", help="Worker counts to measure, comma-separated (one step at a time each)."),
     runs: int = typer.Option(6, min=1, help="Runs of the campaign (launchers of 3 runs at 0, 300, 600 shots)."),

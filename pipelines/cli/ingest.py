@@ -23,6 +23,10 @@ def ingest(
     refresh: bool = typer.Option(True, "--refresh/--no-refresh",
                                  help="Recompute the touched launchers' trends and alerts afterwards (default); "
                                       "--no-refresh for a batch to be followed by one 'bore refresh'."),
+    move: bool = typer.Option(False, "--move",
+                              help="A run whose run_id is already stored under another launcher is moved to this "
+                                   "run's launcher (replacing it there; both launchers are refreshed). Without it "
+                                   "such a run is refused."),
 ):
     """Ingest runs into the store, then refresh the launchers they touched.
 
@@ -31,8 +35,10 @@ def ingest(
     a run replaces it); a path that does not exist stops the command before anything is created. A
     run that fails is one FAILED line and the others still ingest (exit code 1).
     Then the trends, forecasts, findings, wear-rate map and alerts of each launcher touched are
-    recomputed."""
-    report = ingest_batch(run_dirs, store, config, limits, front_end="cli", refresh=refresh, debug=debug)
+    recomputed (and any launcher an earlier command left stale); a launcher whose refresh fails is one
+    line naming it (exit code 1) and the others are still refreshed."""
+    report = ingest_batch(run_dirs, store, config, limits, front_end="cli", refresh=refresh, debug=debug,
+                          allow_move=move)
     raise typer.Exit(report.exit_code)
 
 
@@ -41,19 +47,20 @@ def refresh(
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     limits: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, metavar="FILE", help=LIMITS_HELP),
 ):
-    """Recompute trends, forecasts, findings, the wear-rate map and alerts (after changing the limits).
-
-    The alerts are then mirrored into the run catalog."""
+    """Recompute trends, forecasts, findings, the wear-rate map and alerts, and mirror the alerts into
+    the run catalog (after changing the limits, or to redo a refresh that did not finish). A launcher
+    whose refresh fails is one line naming it (exit code 1); the others are still refreshed."""
     from pipelines import service
+
+    from ._output import print_refresh
 
     st = open_store(store, create=False)
     lim = load_limits(st, limits)
     ids = launcher or service.all_launchers(st)
-    counts = service.refresh_fleet(st, ids, lim)
-    service.sync_alerts(st, open_catalog(st), ids)
-    for lid, c in counts.items():
-        typer.echo(f"launcher {lid}: {c['trends']} trends, {c['findings']} finding(s), "
-                   f"{c['open_alerts']} open alert(s) of {c['alerts']} (limits: {lim.source})")
+    done = service.refresh_fleet(st, ids, lim)
+    service.sync_alerts(st, open_catalog(st), list(done.refreshed))
+    print_refresh(done.refreshed, done.failed, lim.source)
+    raise typer.Exit(1 if done.failed else 0)
 
 
 def demo(

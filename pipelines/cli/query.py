@@ -12,10 +12,12 @@ from ._common import STORE_HELP, floats, open_catalog, open_store, pick_launcher
 from ._help import BoreCommand
 from ._output import Fmt, fail, format_table, print_table, rows_table
 
-RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "front_end", "attempts",
-               "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at"]
+RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "last_attempt_status", "last_attempt_reason",
+               "config_hash", "front_end", "attempts", "n_frames", "n_frames_skipped", "rms_median_um", "duration_s",
+               "received_at", "finished_at", "last_attempt_started_at"]
 #: ``bore runs`` without ``--wide``: what fits 120 columns (the reason is cut to fit)
-RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "rms_median_um", "finished_at", "reason"]
+RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "last_attempt_status", "rms_median_um",
+                      "finished_at", "reason"]
 TABLE_WIDTH = 120
 
 
@@ -27,27 +29,39 @@ def query(
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format: table (numbers rounded to their unit's "
                                                            "precision), csv or json (full precision)."),
 ):
-    """Run SQL over the store and print the result."""
+    """Run SQL over the store and print the result.
+
+    A query of a fleet view (wear_trends, alerts, findings, ...) while some launcher's fleet datasets
+    are stale (a refresh that did not finish or failed, runs stored since) prints a warning line per
+    such launcher on stderr."""
+    from pipelines.freshness import stale_note
+
     if sql == "-":
         sql = sys.stdin.read()
         if not sql.strip():
             fail("SQL: '-' reads the query from stdin, and stdin was empty")
-    print_table(open_store(store, create=False).query(sql), format)
+    st = open_store(store, create=False)
+    print_table(st.query(sql), format)
+    for line in stale_note(st, sql):
+        typer.echo(line, err=True)
 
 
 def runs(
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     launcher: Optional[str] = typer.Option(None, help="Only this launcher."),
-    status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed."),
+    status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed, "
+                                                    "interrupted."),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format (csv and json: every column)."),
     wide: bool = typer.Option(False, "--wide", help="Every column in the table (default: run, launcher, shots, status, "
-                                                    "rms, finished, and the reason cut to fit 120 characters)."),
+                                                    "last attempt, rms, finished, and the reason cut to fit 120 "
+                                                    "characters)."),
 ):
     """List the run catalog: every inspection run seen, with its state and reason.
 
-    States are received, processing, ingested or failed (with the reason); --wide adds the config
-    hash, front end, attempts, skipped frames and times. The catalog is $BORE_CATALOG_URL, else
-    catalog.sqlite in the store."""
+    States are received, processing, ingested, failed (with the reason) or interrupted (the ingest
+    died); the last attempt's state and reason are shown beside it (a refused re-ingest of a stored
+    run: status ingested, last attempt failed); --wide adds the config hash, front end, attempts,
+    skipped frames and times. The catalog is $BORE_CATALOG_URL, else catalog.sqlite in the store."""
     import pyarrow as pa
 
     from storage.catalog import STATUSES
@@ -71,13 +85,22 @@ def report(
     """Write the maintenance planner's HTML report of a launcher.
 
     One self-contained file: open alerts first, findings since the last inspection, runs, the latest
-    deviation map, straightness, trends with limits and forecasts. Progress goes to stderr."""
+    deviation map, straightness, trends with limits and forecasts. A launcher whose fleet datasets
+    are stale is refreshed first. Progress goes to stderr."""
+    from pipelines.freshness import fleet_status, needs_refresh, refresh_launchers
+
+    from ._common import load_limits
     from ._output import Stages
 
     stages = Stages("report")
     stages("reading the store")
     st = open_store(store, create=False)
     launcher = pick_launcher(st, launcher)
+    if any(needs_refresh(r) for r in fleet_status(st, [launcher])):  # refresh first (pipelines/freshness.py)
+        stages("refreshing the launcher's trends (they were stale)")
+        done = refresh_launchers(st, [launcher], load_limits(st, None))
+        for message in done.failed.values():
+            typer.echo(f"warning: {message}", err=True)
     from pipelines.report import write_report
 
     path = write_report(st, launcher, out or Path(f"report-{launcher}.html"), progress=stages)
