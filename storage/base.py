@@ -3,21 +3,34 @@
 Two stores implement it: the folder store (``storage.store.Store``) and the S3 object store
 (``storage.objectstore.ObjectStore``). What they share lives here once: the run layout relative to
 the store's root, the required-tables check, serialising tables to Parquet, reading a run's files,
-the fleet-table merge, the views (their columns and :data:`VIEW_SQL`), and running a query. A store
-overrides only what differs: where a key is (:meth:`BoreStore._location`), how an object is
-written, opened and listed, how a run is made current or deleted, and what each view reads from
-(:meth:`BoreStore._view_sources`).
+the fleet-table merge, the views (their columns and :data:`VIEW_SQL`), snapshots, the cross-launcher
+guard and running a read-only query. A store overrides only what differs: where a key is
+(:meth:`BoreStore._location`), how an object is written and opened, what its last committed state is
+(:meth:`BoreStore._state`: which version of which run is current), how a run is made current or
+deleted, and what each view reads from (:meth:`BoreStore._view_sources`).
+
+**Identities.** Partition folders name ids by ``storage.ids.encode_id`` (reversible, injective); the
+views read ``run_id``, ``launcher_id`` and ``shot_count`` from the data files (``hive_partitioning =
+false``), never from folder names. A run_id is one run in the whole store: writing it under another
+launcher than the one it is stored under is refused (``write_run(..., allow_move=True)`` moves it).
+
+**Reading.** Every read works on one :class:`StoreState` (the set of current run versions), taken
+without any lock: each query (or, inside ``with store.snapshot():``, every query and
+``read_run_table`` of that block) sees one committed state whole. ``query`` runs ONE read-only
+statement on a sandboxed connection (``storage.sandbox``).
 
 Values reach SQL as bound parameters (``query(sql, params)``). The only literal built by hand is a
-file path in the views' DDL, through :func:`sql_string`.
+file path in the views' DDL, through :func:`sql_string` (and ``storage.sandbox.duckdb_path``).
 """
 from __future__ import annotations
 
 import abc
 import itertools
-from contextlib import nullcontext
+import threading
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, ContextManager, Iterable, Mapping, Sequence, Union
+from typing import Any, BinaryIO, ContextManager, Iterable, Iterator, Mapping, Sequence, Union
 
 import duckdb
 import pyarrow as pa
@@ -25,12 +38,13 @@ import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
 
-from .files import path_component
+from .ids import encode_id
 from .fleet import FLEET_SCHEMAS, merge_launcher_rows
+from .sandbox import read_only_statement, sandboxed_connection
 from .tables import DATASETS, SCHEMAS
 
-__all__ = ["BoreStore", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key", "parquet_bytes", "run_key",
-           "sql_string"]
+__all__ = ["BoreStore", "RunEntry", "check_move", "StoreState", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key",
+           "parquet_bytes", "run_key", "sql_string"]
 
 #: Views computed in SQL over the datasets, created after them (name -> SELECT). ``wear_trends`` and
 #: ``alerts`` are fleet datasets (storage/fleet.py), filled by pipelines/fleet.py after each ingest.
@@ -42,6 +56,30 @@ VIEW_SCHEMAS: dict[str, pa.Schema] = {**SCHEMAS, **FLEET_SCHEMAS}
 #: Where an object is: a ``Path`` in the folder store, a ``bucket/key`` string on S3.
 Location = Union[Path, str]
 
+@dataclass(frozen=True)
+class RunEntry:
+    """One stored run as a state lists it: its keys and where its current version is. ``files``: the
+    objects of that version (None: every dataset of ``storage.tables.DATASETS`` and the run's files)."""
+    launcher_id: str
+    shot_count: int
+    location: Location
+    files: tuple[str, ...] | None = None
+
+    def has(self, name: str) -> bool:
+        return self.files is None or name in self.files
+
+
+@dataclass(frozen=True)
+class StoreState:
+    """A committed state of a store: the current version of every run. ``token`` identifies it (two
+    states with equal tokens are the same); ``fleet``: where each fleet dataset is (None: not yet
+    written); ``cache``: what a store keeps with the state (the S3 store: the fleet tables read)."""
+    token: Any
+    runs: Mapping[str, RunEntry]
+    fleet: Mapping[str, Any]
+    cache: dict = field(default_factory=dict, compare=False)
+
+
 #: Query parameters: a list for ``?`` / ``$1`` placeholders, a dict for ``$name``.
 Params = Union[Sequence[Any], Mapping[str, Any], None]
 
@@ -52,15 +90,15 @@ def sql_string(value: Any) -> str:
     The ONE place in ``storage/`` that writes a value into SQL text. It exists for the views' DDL
     (``CREATE VIEW ... FROM read_parquet('<path>')``), which cannot take bound parameters; every
     other value goes to DuckDB or SQLAlchemy as a bound parameter. Glob characters (``*?[``) in a
-    path are not escaped here."""
+    path are not escaped here (``storage.sandbox.duckdb_path`` does that)."""
     return "'" + str(value).replace("'", "''") + "'"
 
 
 def run_key(launcher_id: str, shot_count: int, run_id: str) -> str:
-    """A run's folder relative to the store's root: partitioned by launcher and shot count. The S3
-    store puts each version of the run below it in ``v=<version>/``."""
-    return (f"runs/launcher_id={path_component(launcher_id)}/shot_count={int(shot_count)}"
-            f"/run_id={path_component(run_id)}")
+    """A run's folder relative to the store's root: partitioned by launcher and shot count, each id
+    encoded by ``storage.ids.encode_id``. Each version of the run is a folder ``v=<version>/`` below it."""
+    return (f"runs/launcher_id={encode_id(launcher_id)}/shot_count={int(shot_count)}"
+            f"/run_id={encode_id(run_id)}")
 
 
 def fleet_key(name: str) -> str:
@@ -76,6 +114,15 @@ def parquet_bytes(table: pa.Table) -> bytes:
     strings = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
     pq.write_table(table, buf, compression="zstd", use_dictionary=strings)
     return buf.getvalue().to_pybytes()
+
+
+def check_move(stored: str | None, run_id: str, launcher_id: str, allow_move: bool) -> None:
+    """Refuse (``StoreError`` naming both launchers) to store ``run_id`` under ``launcher_id`` when it
+    is ``stored`` under another launcher, unless ``allow_move``."""
+    if stored is not None and stored != launcher_id and not allow_move:
+        raise StoreError(f"run {run_id!r} is stored under launcher {stored!r}; refusing to store it under "
+                         f"launcher {launcher_id!r} (a run_id is one run in the whole store; move it on purpose "
+                         "with allow_move)")
 
 
 class BoreStore(abc.ABC):
@@ -104,14 +151,14 @@ class BoreStore(abc.ABC):
         """Write one object whole; readers see the old or the new content, never a part."""
 
     @abc.abstractmethod
-    def run_paths(self, run_id: str) -> list:
-        """Where the current version of ``run_id`` is: one location, or none."""
+    def _state(self) -> StoreState:
+        """The last committed state, read without any lock."""
 
     @abc.abstractmethod
     def _write_run(self, run_id: str, launcher_id: str, shot_count: int,
-                   objects: Iterable[tuple[str, bytes]]) -> Location:
-        """Make ``objects`` (file name, content) the current version of the run, atomically, and
-        return its location."""
+                   objects: Iterable[tuple[str, bytes]], allow_move: bool) -> Location:
+        """Make ``objects`` (file name, content) the current version of the run, atomically, after
+        :func:`check_move` against the state it replaces, and return its location."""
 
     @abc.abstractmethod
     def delete_run(self, run_id: str) -> bool:
@@ -122,30 +169,82 @@ class BoreStore(abc.ABC):
         """Remove what interrupted writes left behind; returns how many leftovers were removed."""
 
     @abc.abstractmethod
-    def _view_sources(self, con) -> dict[str, str]:
+    def _view_sources(self, con, state: StoreState) -> dict[str, str]:
         """For every view of :data:`VIEW_SCHEMAS`, the SQL it selects from on DuckDB connection
-        ``con`` (a ``read_parquet(...)`` call, or a relation the store registered on ``con``)."""
+        ``con`` for ``state`` (a ``read_parquet(...)`` call, or a relation registered on ``con``)."""
+
+    def _view_files(self, state: StoreState) -> list[str]:
+        """The local files the views of ``state`` read (the only files a query may open)."""
+        return []
 
     def _writing(self) -> ContextManager[None]:
         """Held around every write (the folder store's lock); none by default."""
         return nullcontext()
 
+    # ------------------------------------------------------------------ states and snapshots
+    def _pins(self) -> threading.local:
+        pins = self.__dict__.get("_pin_local")
+        if pins is None:
+            pins = self.__dict__.setdefault("_pin_local", threading.local())
+        return pins
+
+    def _read_state(self) -> StoreState:
+        """The state reads use: the snapshot's inside ``with self.snapshot():``, else the latest."""
+        pinned = getattr(self._pins(), "state", None)
+        return pinned if pinned is not None else self._state()
+
+    @contextmanager
+    def snapshot(self) -> Iterator[StoreState]:
+        """Inside the block, every ``query``, ``read_run_table``, ``read_run_bytes`` and ``run_paths``
+        of this store object (in this thread) reads the state committed when the block was entered,
+        whatever is written meanwhile. Nested blocks keep the outer snapshot. Writes are not affected:
+        they always start from the latest committed state. A snapshot is good for the store's grace
+        period (the folder store keeps replaced versions ``Store.grace_s`` seconds)."""
+        pins = self._pins()
+        if getattr(pins, "state", None) is not None:
+            yield pins.state
+            return
+        pins.state = self._state()
+        try:
+            yield pins.state
+        finally:
+            pins.state = None
+
     # ------------------------------------------------------------------ runs
     def run_path(self, launcher_id: str, shot_count: int, run_id: str) -> Location:
-        """Where a run with these keys is put (the S3 store adds a version below it)."""
+        """The folder below which a run with these keys is put (each version in its own subfolder)."""
         return self._location(run_key(launcher_id, shot_count, run_id))
 
+    def run_paths(self, run_id: str) -> list:
+        """Where the current version of ``run_id`` is: one location, or none."""
+        entry = self._read_state().runs.get(run_id)
+        return [entry.location] if entry else []
+
+    def stored_launcher(self, run_id: str) -> str | None:
+        """The launcher ``run_id`` is stored under in the last committed state, or None (cheap: no
+        query, the state's run list)."""
+        entry = self._state().runs.get(run_id)
+        return entry.launcher_id if entry else None
+
+
     def write_run(self, run_id: str, launcher_id: str, shot_count: int, tables: dict[str, pa.Table],
-                  files: dict[str, bytes]) -> Location:
+                  files: dict[str, bytes], allow_move: bool = False) -> Location:
         """Write one run's tables (every dataset of ``storage.tables.DATASETS``) and files, replacing
-        any earlier version of the run, atomically. Returns where the run now is."""
+        any earlier version of the run, atomically. Returns where the run now is. A run_id stored under
+        another launcher is refused (``StoreError`` naming both) unless ``allow_move``."""
         missing = set(DATASETS) - set(tables)
         if missing:
             raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
         # lazily, one table's Parquet bytes at a time
         objects = itertools.chain(((f"{name}.parquet", parquet_bytes(t)) for name, t in tables.items()),
                                   files.items())
-        return self._write_run(run_id, launcher_id, shot_count, objects)
+        return self._write_run(run_id, launcher_id, shot_count, objects, allow_move)
+
+    def write_runs(self, runs: Iterable[tuple[str, str, int, dict[str, pa.Table], dict[str, bytes]]],
+                   allow_move: bool = False) -> list[Location]:
+        """``write_run`` for each ``(run_id, launcher_id, shot_count, tables, files)``; the folder store
+        commits them at once (for bulk loads such as ``bore bench fleet``)."""
+        return [self.write_run(*run, allow_move=allow_move) for run in runs]
 
     def _run_file(self, run_id: str, name: str) -> str:
         paths = self.run_paths(run_id)
@@ -164,28 +263,34 @@ class BoreStore(abc.ABC):
             return fh.read()
 
     # ------------------------------------------------------------------ fleet datasets
-    def _read_fleet(self, name: str) -> pa.Table | None:
-        location = self._location(fleet_key(name))
-        if not self._exists(location):
+    def _read_fleet(self, name: str, state: StoreState | None = None) -> pa.Table | None:
+        """Fleet dataset ``name`` as ``state`` (default: the latest) has it, or None if never written."""
+        location = (state or self._state()).fleet.get(name)
+        if location is None or not self._exists(location):
             return None
         with self._open(location) as fh:
             return pq.ParquetFile(fh).read().cast(FLEET_SCHEMAS[name])
 
+    def _merged_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None,
+                      state: StoreState) -> Iterator[tuple[str, bytes]]:
+        """Each dataset of ``tables`` with ``launcher_id``'s rows (or all rows) replaced, as Parquet."""
+        for name, table in tables.items():
+            old = self._read_fleet(name, state) if launcher_id is not None else None
+            yield name, parquet_bytes(merge_launcher_rows(name, old, launcher_id, table))
+
     def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
-        """Replace ``launcher_id``'s rows (or all rows) of fleet datasets: each dataset's file is
-        rewritten whole, atomically. The folder store holds its lock and then rewrites
-        ``bore.duckdb``; on S3 there is no lock: one fleet refresh at a time per store (the Dagster
+        """Replace ``launcher_id``'s rows (or all rows) of fleet datasets, each dataset rewritten whole
+        from the latest committed state (never a snapshot). The folder store commits them at once
+        under its lock; on S3 there is no lock: one fleet refresh at a time per store (the Dagster
         fleet job is a single run)."""
         with self._writing():
-            for name, table in tables.items():
-                old = self._read_fleet(name) if launcher_id is not None else None
-                self._put(self._location(fleet_key(name)),
-                          parquet_bytes(merge_launcher_rows(name, old, launcher_id, table)))
+            for name, data in self._merged_fleet(tables, launcher_id, self._state()):
+                self._put(self._location(fleet_key(name)), data)
 
     # ------------------------------------------------------------------ views and queries
-    def _view_statements(self, con) -> list[str]:
+    def _view_statements(self, con, state: StoreState) -> list[str]:
         """The CREATE VIEW statements of every view (``con`` is where sources get registered, if any)."""
-        sources = self._view_sources(con)
+        sources = self._view_sources(con, state)
         out = []
         for name, schema in VIEW_SCHEMAS.items():
             cols = ", ".join(f'"{f.name}"' for f in schema)
@@ -193,46 +298,52 @@ class BoreStore(abc.ABC):
         out.extend(f"CREATE OR REPLACE VIEW {name} AS {sql}" for name, sql in VIEW_SQL.items())
         return out
 
-    def _create_views(self, con) -> None:
-        for stmt in self._view_statements(con):
-            con.execute(stmt)
+    def _sandbox(self, state: StoreState):
+        """A new sandboxed connection (``storage.sandbox``) with the views of ``state``."""
+        def setup(con):
+            for stmt in self._view_statements(con, state):
+                con.execute(stmt)
+        return sandboxed_connection(self._view_files(state), setup)
 
     def connect(self):
-        """An in-memory DuckDB connection with the store's views (yours to use and close)."""
-        con = duckdb.connect(":memory:")
-        self._create_views(con)
-        return con
+        """An in-memory DuckDB connection with the store's views (of the snapshot inside
+        ``snapshot()``), sandboxed like ``query``'s: it can read the views' files and nothing else,
+        write no file and change no setting (yours to use and close)."""
+        return self._sandbox(self._read_state())
 
-    #: The views' text decides whether a connection can be reused for the next query: a folder
-    #: store's views read globs that DuckDB expands at every query, so they stay current until a
-    #: dataset gets its first file (the text changes then). An S3 store's views are datasets of the
-    #: versions current when they were made: it connects afresh for every query.
+    #: Whether ``query`` may reuse a connection for the next query of the same state: the folder
+    #: store's views read files by path, valid as long as the state is (a cursor per query of a
+    #: cached connection, ~20 ms saved). The S3 store registers Arrow datasets on its connection,
+    #: which cursors do not see: it connects afresh for every query.
     reuse_connection: bool = False
 
-    def _views_connection(self):
-        """The connection ``query`` uses: reused while the views' text is unchanged (saves ~20 ms a
-        query), else new. Each query runs on its own cursor of it."""
+    def _views_connection(self, state: StoreState):
+        """The connection ``query`` uses for ``state``: a cursor of a cached connection while the state
+        is the same (the two latest states are kept, for a snapshot beside the latest), else new."""
         if not self.reuse_connection:
-            return self.connect()
-        stmts = tuple(self._view_statements(None))
-        cached = getattr(self, "_cached_views", None)
-        if cached is not None and cached[0] == stmts:
-            return cached[1].cursor()
-        con = duckdb.connect(":memory:")
-        for stmt in stmts:
-            con.execute(stmt)
-        if cached is not None:
-            cached[1].close()
-        self._cached_views = (stmts, con)
+            return self._sandbox(state)
+        lock = self.__dict__.setdefault("_cache_lock", threading.Lock())
+        with lock:
+            cache: dict = self.__dict__.setdefault("_connections", {})
+            con = cache.get(state.token)
+        if con is None:
+            con = self._sandbox(state)
+            with lock:
+                cache[state.token] = con
+                while len(cache) > 2:  # dropped, not closed: a query of another thread may be on a cursor
+                    cache.pop(next(iter(cache)))
         return con.cursor()
 
     def query(self, sql: str, params: Params = None) -> pa.Table:
-        """Run DuckDB SQL over the views; returns an Arrow table. ``params`` are bound to the
+        """Run ONE read-only DuckDB statement (``storage.sandbox.READ_ONLY_KINDS``) over the views of
+        the last committed state (of the snapshot inside ``snapshot()``); returns an Arrow table.
+        Anything else is refused with a one-line ``StoreError``. ``params`` are bound to the
         placeholders (``?`` or ``$1`` from a list, ``$name`` from a dict), never pasted into ``sql``:
         ``store.query("SELECT * FROM runs WHERE launcher_id = ?", [launcher_id])``."""
+        read_only_statement(sql)
         if params is not None and not isinstance(params, Mapping):
             params = list(params)
-        con = self._views_connection()
+        con = self._views_connection(self._read_state())
         try:
             rel = con.sql(sql, params=params)
             if rel is None:  # a statement without a result

@@ -1,4 +1,5 @@
-"""Small file helpers shared by the store and the run formats: atomic writes and safe path components.
+"""Small file helpers shared by the store and the run formats: atomic writes and safe path components
+(the latter is ``storage.ids.encode_id``, the one folder encoding).
 
 ``sensors.runformat`` (run directories), ``sensors.raw``, ``sensors.camera`` and the folder store
 (``storage.store``, ``storage.base``) all write through :func:`atomic_write_bytes`; ``storage`` does
@@ -42,10 +43,14 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+#: Characters outside this class are encoded by the OLD, lossy encoding (kept for what re-exports it;
+#: nothing in storage uses it).
 SAFE_ID = re.compile(r"[^A-Za-z0-9._-]")
 
 
 def path_component(value: str) -> str:
-    """A run or launcher id made safe as one path component (percent-encoding other characters)."""
-    out = SAFE_ID.sub(lambda m: "%%%02X" % ord(m.group(0)) if ord(m.group(0)) < 256 else "_", value)
-    return out if out not in (".", "..") else out.replace(".", "%2E")
+    """A run or launcher id as one path component: ``storage.ids.encode_id`` (reversible). Kept for
+    ``sensors.runformat``'s re-export; new code calls ``encode_id``."""
+    from .ids import encode_id
+
+    return encode_id(value)

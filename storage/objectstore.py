@@ -20,14 +20,20 @@ largest version wins. What is atomic here, and what is not:
   a half-written run (S3 PUTs are atomic per object and LIST is strongly consistent on AWS S3 and
   MinIO). Older versions and their pointers are deleted after the switch.
 * A crash before the pointer leaves only unreferenced objects under a new ``v=`` prefix, invisible
-  to readers and removed by ``vacuum()``. A crash after it leaves an older version that the next
-  write of the run (or ``vacuum()``) removes.
+  to readers and removed by ``vacuum()``.
+* A version replaced (or deleted) stays, with its pointer, :attr:`ObjectStore.grace_s` seconds (15
+  minutes) after the pointer that superseded it, for readers that listed the pointers before the
+  switch (a query, or ``with store.snapshot():``); the next write of the run or ``vacuum()`` removes
+  it after that.
 * Two writers of DIFFERENT runs never touch the same object. Two writers of the SAME run at once:
   the later version (by the writers' clocks) wins; both write complete versions, so the store stays
   consistent, but which one wins depends on clock skew. The deployment serialises store writes with
   the Dagster pool ``bore_store``; there is no cross-host lock on S3 itself.
-* A reader that started a query before a replacement may fail on a deleted old object (it does
-  not read mixed data); retrying the query reads the new version.
+* Pointer keys name the run by ``storage.ids.encode_id``; the pointer's content holds the exact ids
+  (pointers of the older, lossy encoding are read alike: their content is what counts). A run_id is
+  one run in the whole store: ``write_run`` refuses one stored under another launcher unless
+  ``allow_move`` (checked against the pointers listed just before; there is no lock on S3).
+* Inside ``snapshot()`` the fleet tables are read once, at the first query, and kept with the snapshot.
 """
 from __future__ import annotations
 
@@ -38,12 +44,13 @@ from dataclasses import dataclass
 from typing import Iterable, Optional
 from urllib.parse import urlparse
 
+import pyarrow as pa
 import pyarrow.fs as pafs
 
 from analytics.errors import StoreError
 
-from .base import BoreStore
-from .files import path_component
+from .base import BoreStore, RunEntry, StoreState, check_move, fleet_key
+from .ids import encode_id
 from .fleet import FLEET_SCHEMAS
 from .tables import DATASETS, SCHEMAS
 
@@ -82,8 +89,12 @@ class ObjectStore(BoreStore):
     """A store at ``s3://bucket/prefix`` (see the module docstring). ``endpoint`` and ``region`` go to
     :func:`s3_filesystem` unless a ``filesystem`` is given."""
 
+    grace_s: float = 900.0
+
     def __init__(self, url: str, *, endpoint: Optional[str] = None, region: str = "us-east-1",
-                 filesystem: Optional[pafs.FileSystem] = None):
+                 filesystem: Optional[pafs.FileSystem] = None, grace_s: Optional[float] = None):
+        if grace_s is not None:
+            self.grace_s = float(grace_s)
         u = urlparse(url)
         if u.scheme != "s3" or not u.netloc:
             raise StoreError(f"expected a store URL like s3://bucket/prefix, got {url!r}", field="store")
@@ -121,7 +132,7 @@ class ObjectStore(BoreStore):
 
     # ------------------------------------------------------------------ pointers
     def _pointer_key(self, run_id: str, version: str) -> str:
-        return self._location(f"_current/run_id={path_component(run_id)}/{version}.json")
+        return self._location(f"_current/run_id={encode_id(run_id)}/{version}.json")
 
     def _pointers(self) -> dict[str, list[_Pointer]]:
         """Every pointer object, by run id, newest version first (one LIST, then a GET per pointer)."""
@@ -144,9 +155,23 @@ class ObjectStore(BoreStore):
     def _current(self) -> dict[str, _Pointer]:
         return {rid: ps[0] for rid, ps in self._pointers().items() if ps[0].path}
 
-    def run_paths(self, run_id: str) -> list[str]:
-        cur = self._current().get(run_id)
-        return [cur.path] if cur else []
+    def _state(self) -> StoreState:
+        """The current pointers (one LIST); the fleet objects are read when first needed and kept."""
+        current = self._current()
+        runs = {rid: RunEntry(p.launcher_id, p.shot_count, p.path) for rid, p in current.items()}
+        fleet = {name: self._location(fleet_key(name)) for name in FLEET_SCHEMAS}
+        return StoreState(tuple(sorted((rid, p.version) for rid, p in current.items())), runs, fleet)
+
+    def _fleet_table(self, name: str, state: StoreState) -> pa.Table:
+        if name not in state.cache:
+            table = self._read_fleet(name, state)
+            state.cache[name] = table if table is not None else FLEET_SCHEMAS[name].empty_table()
+        return state.cache[name]
+
+    def _expired(self, pointers: list[_Pointer]) -> list[_Pointer]:
+        """The older pointers of one run (newest first) superseded more than ``grace_s`` ago."""
+        cutoff = time.time_ns() - int(self.grace_s * 1e9)
+        return [old for newer, old in zip(pointers, pointers[1:]) if int(newer.version[:20]) < cutoff]
 
     def _drop(self, pointers: list[_Pointer]) -> None:
         for p in pointers:
@@ -159,39 +184,43 @@ class ObjectStore(BoreStore):
 
     # ------------------------------------------------------------------ writes
     def _write_run(self, run_id: str, launcher_id: str, shot_count: int,
-                   objects: Iterable[tuple[str, bytes]]) -> str:
-        """Write one run under a fresh version, switch its pointer, then delete older versions."""
+                   objects: Iterable[tuple[str, bytes]], allow_move: bool) -> str:
+        """Write one run under a fresh version, switch its pointer, then delete the versions
+        superseded more than ``grace_s`` ago."""
+        before = self._pointers().get(run_id, [])
+        check_move(before[0].launcher_id if before and before[0].path else None, run_id, launcher_id, allow_move)
         version = _version()
         folder = f"{self.run_path(launcher_id, shot_count, run_id)}/v={version}"
         try:
             for name, data in objects:
                 self._put(f"{folder}/{name}", data)
-            old = self._pointers().get(run_id, [])
             self._put(self._pointer_key(run_id, version), json.dumps(
                 {"run_id": run_id, "path": folder, "launcher_id": launcher_id, "shot_count": int(shot_count)}).encode())
         except OSError as exc:
             self._delete_dir(folder)
             raise StoreError(f"writing run {run_id} failed: {str(exc).splitlines()[0]}", file=self.url) from None
-        self._drop(old)
+        self._drop(self._expired([_Pointer(run_id, version, "", folder, launcher_id, shot_count)] + before))
         return f"s3://{folder}"
 
     def delete_run(self, run_id: str) -> bool:
         """Remove a run: a deletion pointer first (readers stop seeing it), then its objects."""
         old = self._pointers().get(run_id, [])
         present = bool(old and old[0].path)
-        if old:
-            self._put(self._pointer_key(run_id, _version()), json.dumps({"run_id": run_id, "path": None}).encode())
-            self._drop(old)
+        if present:
+            version = _version()
+            self._put(self._pointer_key(run_id, version), json.dumps({"run_id": run_id, "path": None}).encode())
+            self._drop(self._expired([_Pointer(run_id, version, "", None, None, None)] + old))
         return present
 
     def vacuum(self) -> int:
-        """Delete what no pointer references: versions older than the current one and leftovers of
-        writes that crashed before their pointer (only those older than one hour, so a write in
-        progress is never touched). Returns the number of version folders removed."""
+        """Delete versions superseded more than ``grace_s`` ago and leftovers of writes that crashed
+        before their pointer (only those older than one hour, so a write in progress is never
+        touched). Returns the number of version folders removed."""
         ptrs = self._pointers()
-        keep = {ps[0].path for ps in ptrs.values() if ps[0].path}
         for ps in ptrs.values():
-            self._drop(ps[1:])
+            self._drop(self._expired(ps))
+        ptrs = self._pointers()
+        keep = {p.path for ps in ptrs.values() for p in ps if p.path}
         cutoff = time.time_ns() - 3600 * 10**9
         removed = 0
         sel = pafs.FileSelector(self._location("runs"), recursive=True, allow_not_found=True)
@@ -204,21 +233,19 @@ class ObjectStore(BoreStore):
         return removed
 
     # ------------------------------------------------------------------ views
-    def _view_sources(self, con) -> dict[str, str]:
+    def _view_sources(self, con, state: StoreState) -> dict[str, str]:
         """pyarrow datasets of the current version of every run, and the fleet tables, registered on
         ``con`` (DuckDB pushes projections and filters down into the dataset scans)."""
         import pyarrow.dataset as ds
 
-        current = self._current()
         out = {}
         for name in DATASETS:
-            files = [f"{p.path}/{name}.parquet" for p in current.values()]
+            files = [f"{e.location}/{name}.parquet" for e in state.runs.values()]
             dset = ds.dataset(files, schema=SCHEMAS[name], format="parquet", filesystem=self.fs) if files \
                 else ds.dataset(SCHEMAS[name].empty_table())
             con.register(f"_ds_{name}", dset)
             out[name] = f"_ds_{name}"
-        for name, schema in FLEET_SCHEMAS.items():
-            table = self._read_fleet(name)
-            con.register(f"_fleet_{name}", table if table is not None else schema.empty_table())
+        for name in FLEET_SCHEMAS:
+            con.register(f"_fleet_{name}", self._fleet_table(name, state))
             out[name] = f"_fleet_{name}"
         return out

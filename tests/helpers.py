@@ -2,6 +2,7 @@
 ``analytics.metrics``, ``SimulatedRun.padded`` and ``pipelines.bench.targets.ACCEPTANCE``)."""
 from __future__ import annotations
 
+import hashlib
 import tempfile
 from pathlib import Path
 
@@ -32,3 +33,11 @@ def ingest_ok(path, store, **kw) -> service.RunReport:
     report = ingest(path, store, **kw)
     assert report.ok, f"{path}: {report.reason}"
     return report
+
+
+def store_tree(root) -> dict[str, str]:
+    """Every file of a folder store (not the catalog kept beside it, not the lock) and a hash of its
+    bytes: equal before and after means the store is byte-for-byte unchanged."""
+    root = Path(root)
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock" and not p.name.startswith("catalog.")}

@@ -17,7 +17,7 @@ def test_synthetic_fleet_has_the_real_schemas_and_layout(tmp_path):
     store = Store(tmp_path / "fleet")
     out = synthesise(store, spec)
     assert out["runs"] == 8 and out["cells"] == 8 * 12 * out["n_bins"]
-    runs = sorted(store.root.glob("runs/launcher_id=*/shot_count=*/run_id=*"))
+    runs = sorted(store.root.glob("runs/launcher_id=*/shot_count=*/run_id=*/v=*"))  # one version each
     assert len(runs) == 8
     for r in runs:
         for name, schema in SCHEMAS.items():

@@ -110,6 +110,11 @@ def test_reingest_replaces_and_old_objects_go(s3_env, tmp_path, launcher):
     n = store.query("SELECT count(*) AS n FROM deviation").column("n")[0].as_py()
     assert n == store.query("SELECT count(*) AS n FROM deviation WHERE run_id = 'L01-000600-a'").column("n")[0].as_py()
     fs, base = store.fs, store.base
+    # the replaced version stays for the grace period (readers that listed the pointers before the
+    # switch), then a write of the run or vacuum removes it
+    assert fs.get_file_info(first.removeprefix("s3://")).type == pafs.FileType.Directory
+    store.grace_s = 0
+    store.vacuum()
     assert fs.get_file_info(first.removeprefix("s3://")).type == pafs.FileType.NotFound
     assert fs.get_file_info(second.removeprefix("s3://")).type == pafs.FileType.Directory
     pointers = fs.get_file_info(pafs.FileSelector(f"{base}/_current", recursive=True))

@@ -92,20 +92,24 @@ def test_failed_write_leaves_the_store_as_it_was(tmp_path, small_run, monkeypatc
     assert not any((store.root / ".staging").iterdir())
 
 
-def test_interrupted_swap_is_undone_on_open(tmp_path, small_run):
+def test_interrupted_write_is_undone_by_the_next_writer(tmp_path, small_run):
     store = Store(tmp_path / "s")
     rep = ingest_ok(small_run, store)
     before = counts(store)
-    # crash after the old version was moved aside and before the new one was renamed in
-    entry = store.root / ".trash" / "crashed"
-    entry.mkdir()
-    (entry / "origin.json").write_text(json.dumps({"run_id": rep.run_id, "path": str(rep.store_path)}))
-    os.replace(rep.store_path, entry / "data")
-    (store.root / ".staging" / "half-written").mkdir()
-    assert Store(store.root).run_paths(rep.run_id) == [rep.store_path]
+    manifest = (store.root / "manifest.json").read_bytes()
+    # a writer killed after recording its intent and writing part of a new version, before the commit
+    half = rep.store_path.parent / "v=99999999999999999999-dead"
+    half.mkdir()
+    (half / "runs.parquet").write_bytes(b"PAR1 half")
+    (store.root / ".staging" / "99999999999999999999-dead.intent").write_text(
+        half.relative_to(store.root).as_posix() + "\n")
+    (store.root / ".staging" / "half-written.duckdb").write_bytes(b"")
+    reader = Store(store.root)  # opening to read repairs nothing and needs no lock
+    assert reader.run_paths(rep.run_id) == [rep.store_path] and counts(reader) == before
+    assert half.exists() and (store.root / "manifest.json").read_bytes() == manifest
+    assert store.vacuum() == 2  # what the next writer does first
+    assert not half.exists() and not any((store.root / ".staging").iterdir())
     assert counts(Store(store.root)) == before
-    assert not any((store.root / ".trash").iterdir())
-    assert not any((store.root / ".staging").iterdir())
 
 
 def test_query_error_is_one_line(tmp_path):
@@ -147,7 +151,7 @@ def test_both_stores_implement_the_interface(tmp_path):
     assert isinstance(store, Store) and isinstance(store, BoreStore) and issubclass(ObjectStore, BoreStore)
     for cls in (Store, ObjectStore):
         assert not cls.__abstractmethods__
-    assert {"_location", "_exists", "_open", "_put", "run_paths", "_write_run", "delete_run", "vacuum",
+    assert {"_location", "_exists", "_open", "_put", "_state", "_write_run", "delete_run", "vacuum",
             "_view_sources"} == set(BoreStore.__abstractmethods__)
 
     class Half(BoreStore):  # forgot everything but where keys are

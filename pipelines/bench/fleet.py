@@ -2,7 +2,7 @@
 
 The synthesis skips the trolley and the registration: it writes, for every launcher and inspection,
 the five datasets of a real ingest with the SAME schemas (``storage.tables.SCHEMAS``), in the SAME
-layout (``Store.run_path``), so the timed queries go through the store's real DuckDB views.
+layout (``Store.write_runs``), so the timed queries go through the store's real DuckDB views.
 
 Deviation model per launcher (um, + = wear): rail wear growing with shot count
 (``rate_um_per_shot`` drawn per launcher, larger near the breech), a few pits that deepen with
@@ -13,16 +13,15 @@ profile (1 mm bins: ~250 for the example profile).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from analytics.deviation import ContourBins
 from analytics.errors import StoreError
@@ -124,41 +123,37 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
 
 
 def synthesise(store, spec: FleetSpec, progress=None) -> dict:
-    """Write the fleet into ``store`` (a ``storage.store.Store``) run by run, in the store's layout, with
-    the same Parquet settings as ``Store.write_run``; the views are rebuilt once at the end."""
+    """Write the fleet into ``store`` (a ``storage.store.Store``) run by run, with the same Parquet
+    settings as ``Store.write_run``, committed once at the end (``Store.write_runs``)."""
     profile, bins = _bins()
     rng = np.random.default_rng(spec.seed)
     t0 = time.perf_counter()
-    n_cells, n_runs = 0, 0
-    for li in range(spec.launchers):
-        for k in range(spec.inspections):
-            tables = synth_run_tables(spec, li, k, bins, profile, rng)
-            meta = tables["runs"].slice(0, 1).to_pylist()[0]
-            final = store.run_path(meta["launcher_id"], meta["shot_count"], meta["run_id"])
-            tmp = final.with_name(final.name + ".tmp")
-            tmp.mkdir(parents=True, exist_ok=True)
-            for name, table in tables.items():
-                pq.write_table(table, tmp / f"{name}.parquet", compression="zstd")
-            (tmp / "config.json").write_text(json.dumps({"config": "synthetic", "config_hash": "synthetic"}) + "\n")
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-            n_cells += tables["deviation"].num_rows
-            n_runs += 1
-            if progress:
-                progress(n_runs, spec.launchers * spec.inspections)
-    store._write_database()
-    return {"runs": n_runs, "cells": n_cells, "n_bins": bins.n_bins, "seconds": time.perf_counter() - t0}
+    totals = {"cells": 0, "runs": 0}
+    config = (json.dumps({"config": "synthetic", "config_hash": "synthetic"}) + "\n").encode()
+
+    def runs():
+        for li in range(spec.launchers):
+            for k in range(spec.inspections):
+                tables = synth_run_tables(spec, li, k, bins, profile, rng)
+                meta = tables["runs"].slice(0, 1).to_pylist()[0]
+                yield meta["run_id"], meta["launcher_id"], meta["shot_count"], tables, {"config.json": config}
+                totals["cells"] += tables["deviation"].num_rows
+                totals["runs"] += 1
+                if progress:
+                    progress(totals["runs"], spec.launchers * spec.inspections)
+    store.write_runs(runs())
+    return {"runs": totals["runs"], "cells": totals["cells"], "n_bins": bins.n_bins,
+            "seconds": time.perf_counter() - t0}
 
 
 def storage_per_run(store) -> dict:
     """Bytes on disk per inspection, by dataset (mean over the store's runs)."""
     out: dict[str, float] = {}
-    runs = sorted(store.root.glob("runs/*/*/run_id=*"))
-    for r in runs:
-        for f in r.iterdir():
+    run_ids = store.query("SELECT run_id FROM runs").column(0).to_pylist()
+    for run_id in run_ids:
+        for f in Path(store.run_paths(run_id)[0]).iterdir():
             out[f.stem] = out.get(f.stem, 0) + f.stat().st_size
-    return {k: v / max(len(runs), 1) for k, v in out.items()}
+    return {k: v / max(len(run_ids), 1) for k, v in out.items()}
 
 
 QUERIES = {
