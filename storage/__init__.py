@@ -3,7 +3,10 @@
 Modules, by what they hold:
 
 * :mod:`storage.base` the store interface ``BoreStore`` and the code both stores share
-* :mod:`storage.store` the folder store ``Store``; :mod:`storage.objectstore` the S3 store ``ObjectStore``
+* :mod:`storage.store` the folder store ``Store`` (its committed state in :mod:`storage.manifest`, its
+  ``bore.duckdb`` in :mod:`storage.userdb`); :mod:`storage.objectstore` the S3 store ``ObjectStore``
+* :mod:`storage.sandbox` read-only SQL: the statements allowed and the locked-down DuckDB connection
+* :mod:`storage.ids` the id policy and the reversible folder encoding
 * :mod:`storage.open` ``open_store(location)``: the one or the other, by location
 * :mod:`storage.tables`, :mod:`storage.fleet` the datasets' Arrow schemas
 * :mod:`storage.files` atomic file writes and safe path components

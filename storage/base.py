@@ -288,9 +288,10 @@ class BoreStore(abc.ABC):
                 self._put(self._location(fleet_key(name)), data)
 
     # ------------------------------------------------------------------ views and queries
-    def _view_statements(self, con, state: StoreState) -> list[str]:
-        """The CREATE VIEW statements of every view (``con`` is where sources get registered, if any)."""
-        sources = self._view_sources(con, state)
+    def _view_statements(self, con, state: StoreState | None, sources: dict[str, str] | None = None) -> list[str]:
+        """The CREATE VIEW statements of every view over ``sources`` (default: :meth:`_view_sources` of
+        ``state``; ``con`` is where sources get registered, if any)."""
+        sources = sources if sources is not None else self._view_sources(con, state)
         out = []
         for name, schema in VIEW_SCHEMAS.items():
             cols = ", ".join(f'"{f.name}"' for f in schema)

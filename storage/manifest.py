@@ -34,7 +34,6 @@ import pyarrow.parquet as pq
 from analytics.errors import StoreError
 
 from .base import check_move, run_key
-from .files import atomic_write_bytes
 
 __all__ = ["FORMAT", "MANIFEST", "Changes", "Manifest", "legacy_manifest", "legacy_origin", "new_version"]
 
@@ -139,7 +138,7 @@ class Changes:
 
     def _intend(self, version: str, rel: str) -> Path:
         intent = self.root / ".staging" / f"{version}.intent"
-        atomic_write_bytes(intent, (rel + "\n").encode("utf-8"))
+        intent.write_bytes((rel + "\n").encode("utf-8"))  # one small write: whole or absent after a kill
         self.intents.append(intent)
         return self.root / rel
 

@@ -12,7 +12,7 @@ Layout (every run version in its own immutable folder, partitioned by launcher a
           run.json profile.json   (copies of the run's own metadata and design profile)
       fleet/<dataset>/<version>.parquet  (storage/fleet.py)
       _schema/<dataset>.parquet   (empty files giving each dataset's columns)
-      bore.duckdb                 (the views of the last commit, for opening with DuckDB directly)
+      bore.duckdb, _current.parquet   (the views for opening with DuckDB directly, storage/userdb.py)
       .lock                       (one writer at a time; readers never take it)
       .staging/                   (intents of writes in progress)
 
@@ -34,8 +34,8 @@ of reads (``storage.base.BoreStore.snapshot``).
 **Crash safety.** A ``kill -9`` at any moment leaves the last committed manifest, which names only
 complete versions. Before writing its files a writer records an intent (``.staging/<version>.intent``,
 the paths it will create); the next writer (any write, or :meth:`Store.vacuum`) removes the paths of
-intents that no manifest names, and rewrites ``bore.duckdb`` if the crash came between the commit
-and its rewrite. Data files are written without fsync (a process crash cannot lose them once
+intents that no manifest names, and brings ``bore.duckdb`` up to date if the crash came between
+the commit and its refresh. Data files are written without fsync (a process crash cannot lose them once
 written; after a power loss the file system's ordering decides); the manifest is fsynced.
 
 **Stores of the old layout** (run files directly in ``run_id=<lossy encoding>/``, no manifest) keep
@@ -50,18 +50,17 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
-import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
 
-import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
 
+from . import userdb
 from .base import VIEW_SCHEMAS, VIEW_SQL, BoreStore, RunEntry, StoreState, parquet_bytes, sql_string
 from .files import atomic_write_bytes
 from .fleet import FLEET_SCHEMAS
@@ -168,7 +167,7 @@ class Store(BoreStore):
                 intent.unlink(missing_ok=True)
 
     def _commit(self, txn: "Changes") -> Manifest:
-        """Replace ``manifest.json`` (the switch), then rewrite ``bore.duckdb``. Versions retired more
+        """Replace ``manifest.json`` (the switch), then refresh ``bore.duckdb`` (storage/userdb.py). Versions retired more
         than ``grace_s`` ago are deleted first (only a snapshot held longer than that still reads them)."""
         now = time.time()
         old = txn.base
@@ -178,7 +177,7 @@ class Store(BoreStore):
         retired = [r for r in old.retired if r not in expired] + [{"path": p, "since": now} for p in txn.retire]
         new = Manifest(old.generation + 1, new_version(), txn.runs, txn.fleet, retired)
         atomic_write_bytes(self.root / MANIFEST, new.dumps())
-        self._write_database(new)
+        userdb.refresh(self, new)
         return new
 
     def _remove(self, rel: str) -> None:
@@ -231,9 +230,8 @@ class Store(BoreStore):
             n += 1
         if counts is not None:
             counts.append(n)
-        stamp = self.root / "bore.duckdb.views"
-        if not (self.root / "bore.duckdb").exists() or not stamp.exists() or stamp.read_text().strip() != man.commit:
-            self._write_database(man)
+        if not userdb.up_to_date(self.root, man):
+            userdb.refresh(self, man)
         return man
 
     def _migrate(self) -> Manifest:
@@ -271,7 +269,7 @@ class Store(BoreStore):
                 new = Manifest(man.generation + 1, new_version(), man.runs, man.fleet,
                                [r for r in man.retired if r not in expired])
                 atomic_write_bytes(self.root / MANIFEST, new.dumps())
-                self._write_database(new)
+                userdb.refresh(self, new)
             return n + len(expired) + len(stray)
 
     # ------------------------------------------------------------------ runs
@@ -326,22 +324,3 @@ class Store(BoreStore):
     def _view_files(self, state: StoreState) -> list[str]:
         files = [f for fs in self._dataset_files(state).values() for f in fs]
         return files + [str(self._schema_file(name)) for name in VIEW_SCHEMAS]
-
-    def _write_database(self, man: Manifest) -> None:
-        """(Re)write ``bore.duckdb`` with the views of ``man``, atomically; ``bore.duckdb.views`` holds
-        the commit it shows (written after the database)."""
-        target = self.root / "bore.duckdb"
-        fd, tmp = tempfile.mkstemp(dir=self.root / ".staging", suffix=".duckdb")
-        os.close(fd)
-        os.unlink(tmp)
-        try:
-            con = duckdb.connect(tmp)
-            for stmt in self._view_statements(None, self._to_state(man)):
-                con.execute(stmt)
-            con.close()
-            os.replace(tmp, target)
-            atomic_write_bytes(self.root / "bore.duckdb.views", (man.commit + "\n").encode())
-        finally:
-            for p in (tmp, tmp + ".wal"):
-                if os.path.exists(p):
-                    os.unlink(p)

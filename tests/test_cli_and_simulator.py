@@ -138,7 +138,7 @@ def test_profile_path_in_run_json_and_config_file(tmp_path, small_run, profile):
     cfg.write_text(json.dumps({"registration": {"method": "icp"}, "deviation": {"bin_mm": 2.0}}))
     r = cli("ingest", run, "--store", tmp_path / "s", "--config", cfg)
     assert r.exit_code == 0, r.output
-    stored = next((tmp_path / "s").glob("runs/*/*/*/config.json"))
+    stored = next((tmp_path / "s").glob("runs/*/*/*/v=*/config.json"))
     doc = json.loads(stored.read_text())
     assert doc["config"]["registration"]["method"] == "icp" and doc["config"]["deviation"]["bin_mm"] == 2.0
     q = cli("query", "--store", tmp_path / "s", "--format", "csv", "SELECT DISTINCT s_mm FROM deviation ORDER BY s_mm LIMIT 2")

@@ -93,7 +93,7 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
     got = store.query("SELECT run_id, shot_count FROM runs ORDER BY shot_count").to_pylist()
     assert [r["shot_count"] for r in got] == shots
     assert sorted(r["run_id"] for r in got) == sorted(p.name for p in paths)
-    assert not any((store_dir / ".staging").iterdir()) and not any((store_dir / ".trash").iterdir())
+    assert not any((store_dir / ".staging").iterdir())
     assert len(list(store_dir.glob("runs/*/*/run_id=*"))) == N_RUNS
     # each run complete and equal to a sequential ingest of the same folder
     ref = Store(tmp_path / "reference")
@@ -106,7 +106,7 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
         a = store.query(f"SELECT {cols} FROM {name}").sort_by([(k, "ascending") for k in keys])
         b = ref.query(f"SELECT {cols} FROM {name}").sort_by([(k, "ascending") for k in keys])
         assert a.num_rows == b.num_rows > 0 and a.equals(b), name
-    for f in store_dir.glob("runs/*/*/*/*.parquet"):
+    for f in store_dir.glob("runs/*/*/*/v=*/*.parquet"):
         pq.read_table(f)  # every file whole
     rows = {r["run_id"]: r for r in cat.runs()}
     assert set(rows) == {p.name for p in paths}

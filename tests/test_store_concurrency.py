@@ -131,10 +131,10 @@ def test_a_writer_killed_leaves_the_last_committed_state(tmp_path, where):
                 return real(self, run_id, launcher_id, shot_count, half(), allow_move)
             m.Changes.add_run = dying
         else:
-            real = Store._write_database
-            def dying(self, man):
+            import storage.userdb as u
+            def dying(store, man):
                 os.kill(os.getpid(), signal.SIGKILL)
-            Store._write_database = dying
+            u.refresh = dying
         store.write_run(RUN, "L01", 200, _tables(17, 1), {{}})
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

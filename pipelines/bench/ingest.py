@@ -119,7 +119,7 @@ def size_rows(sizes=(5000,), points: int = 2000, repeats: int = 1, workdir: Path
             measure(base)  # warm the numba cache
             for refresh in (True, False):
                 wall, rss = best_of(base + ([] if refresh else ["--no-refresh"]), repeats)
-                cfg = json.loads(next(store.glob("runs/*/*/*/config.json")).read_text())
+                cfg = json.loads(max(store.glob("runs/*/*/*/v=*/config.json")).read_text())  # the newest version
                 target = BENCH_TARGETS.get(f"ingest_{n}_peak_rss_mb")
                 rows.append({"frames": n, "points_per_frame": points, "refresh": refresh, "wall_s": round(wall, 3),
                              "peak_rss_mb": round(rss, 1), "rss_target": target.text() if target else "",

@@ -15,12 +15,16 @@ RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "confi
 
 
 def query(
-    sql: str = typer.Argument(..., help="DuckDB SQL over the views: runs, poses, deviation, straightness, "
-                                        "region_summary, wear_trends, alerts, findings, wear_rate_map."),
+    sql: str = typer.Argument(..., help="One read-only DuckDB statement (SELECT, WITH, VALUES, TABLE, FROM, "
+                                        "DESCRIBE, SHOW, SUMMARIZE or EXPLAIN) over the views: runs, poses, "
+                                        "deviation, straightness, region_summary, wear_trends, alerts, findings, "
+                                        "wear_rate_map."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format."),
 ):
-    """Run SQL over the store and print the result."""
+    """Run one read-only SQL statement over the store and print the result. It reads the last committed
+    state without waiting for a writer; anything that would write a file, attach a database, load an
+    extension, change a setting or read a file outside the store is refused (exit code 2)."""
     print_table(open_store(store).query(sql), format)
 
 
