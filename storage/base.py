@@ -34,6 +34,7 @@ from typing import Any, BinaryIO, ContextManager, Iterable, Iterator, Mapping, S
 
 import duckdb
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
@@ -43,7 +44,7 @@ from .fleet import FLEET_SCHEMAS, merge_launcher_rows
 from .sandbox import read_only_statement, sandboxed_connection
 from .tables import DATASETS, SCHEMAS
 
-__all__ = ["BoreStore", "RunEntry", "check_move", "StoreState", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key",
+__all__ = ["BoreStore", "RunEntry", "check_move", "check_tables", "StoreState", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key",
            "parquet_bytes", "run_key", "sql_string"]
 
 #: Views computed in SQL over the datasets, created after them (name -> SELECT). ``wear_trends`` and
@@ -123,6 +124,20 @@ def check_move(stored: str | None, run_id: str, launcher_id: str, allow_move: bo
         raise StoreError(f"run {run_id!r} is stored under launcher {stored!r}; refusing to store it under "
                          f"launcher {launcher_id!r} (a run_id is one run in the whole store; move it on purpose "
                          "with allow_move)")
+
+
+def check_tables(run_id: str, launcher_id: str, shot_count: int, tables: Mapping[str, pa.Table]) -> None:
+    """Refuse a run's tables unless every dataset is there and its key columns hold exactly the run's
+    ids (the views read the ids from the data: they must be the ones the run is stored under)."""
+    missing = set(DATASETS) - set(tables)
+    if missing:
+        raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
+    for name, table in tables.items():
+        for col, want in (("run_id", run_id), ("launcher_id", launcher_id), ("shot_count", int(shot_count))):
+            if col in table.column_names and table.num_rows:
+                got = pc.unique(table.column(col)).to_pylist()
+                if got != [want]:
+                    raise StoreError(f"run {run_id!r}: table {name} has {col} {got[:3]!r}, expected {want!r}")
 
 
 class BoreStore(abc.ABC):
@@ -232,9 +247,7 @@ class BoreStore(abc.ABC):
         """Write one run's tables (every dataset of ``storage.tables.DATASETS``) and files, replacing
         any earlier version of the run, atomically. Returns where the run now is. A run_id stored under
         another launcher is refused (``StoreError`` naming both) unless ``allow_move``."""
-        missing = set(DATASETS) - set(tables)
-        if missing:
-            raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
+        check_tables(run_id, launcher_id, shot_count, tables)
         # lazily, one table's Parquet bytes at a time
         objects = itertools.chain(((f"{name}.parquet", parquet_bytes(t)) for name, t in tables.items()),
                                   files.items())

@@ -120,7 +120,8 @@ def legacy_manifest(root: Path) -> Manifest:
                         "files": sorted(f.name for f in folder.iterdir() if f.is_file())}
     fleet = {p.stem: p.relative_to(root).as_posix() for p in sorted((root / "fleet").glob("*.parquet"))} \
         if (root / "fleet").is_dir() else {}
-    stamp = repr([(p, os.stat(root / p).st_mtime_ns) for p in [r["path"] for r in runs.values()] + list(fleet.values())])
+    paths = [r["path"] for r in runs.values()] + list(fleet.values())
+    stamp = repr([(p, os.stat(root / p).st_mtime_ns) for p in paths])
     return Manifest(0, "legacy-" + hashlib.sha256(stamp.encode()).hexdigest()[:16], runs, fleet, [])
 
 

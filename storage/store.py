@@ -55,13 +55,14 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
 
+import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
 
 from . import userdb
-from .base import VIEW_SCHEMAS, VIEW_SQL, BoreStore, RunEntry, StoreState, parquet_bytes, sql_string
+from .base import VIEW_SCHEMAS, VIEW_SQL, BoreStore, RunEntry, StoreState, check_tables, parquet_bytes, sql_string
 from .files import atomic_write_bytes
 from .fleet import FLEET_SCHEMAS
 from .manifest import MANIFEST, Changes, Manifest, legacy_manifest, legacy_origin, new_version
@@ -167,8 +168,9 @@ class Store(BoreStore):
                 intent.unlink(missing_ok=True)
 
     def _commit(self, txn: "Changes") -> Manifest:
-        """Replace ``manifest.json`` (the switch), then refresh ``bore.duckdb`` (storage/userdb.py). Versions retired more
-        than ``grace_s`` ago are deleted first (only a snapshot held longer than that still reads them)."""
+        """Replace ``manifest.json`` (the switch), then refresh ``bore.duckdb`` (storage/userdb.py; if
+        that fails, the run is stored all the same and the next writer refreshes it). Versions retired
+        more than ``grace_s`` ago are deleted first (only a snapshot held longer still reads them)."""
         now = time.time()
         old = txn.base
         expired = [r for r in old.retired if now - float(r["since"]) > self.grace_s]
@@ -177,7 +179,10 @@ class Store(BoreStore):
         retired = [r for r in old.retired if r not in expired] + [{"path": p, "since": now} for p in txn.retire]
         new = Manifest(old.generation + 1, new_version(), txn.runs, txn.fleet, retired)
         atomic_write_bytes(self.root / MANIFEST, new.dumps())
-        userdb.refresh(self, new)
+        try:
+            userdb.refresh(self, new)
+        except (OSError, duckdb.Error):
+            pass  # bore.duckdb is derived: its stamp still names the old commit, so _recover redoes it
         return new
 
     def _remove(self, rel: str) -> None:
@@ -283,9 +288,7 @@ class Store(BoreStore):
         out = []
         with self._transaction() as txn:
             for run_id, launcher_id, shot_count, tables, files in runs:
-                missing = set(DATASETS) - set(tables)
-                if missing:
-                    raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
+                check_tables(run_id, launcher_id, shot_count, tables)
                 objects = [(f"{name}.parquet", parquet_bytes(t)) for name, t in tables.items()] + list(files.items())
                 out.append(txn.add_run(run_id, launcher_id, shot_count, objects, allow_move))
         return out

@@ -203,3 +203,37 @@ def test_dagster_assets_store_on_s3(s3_env, tmp_path, launcher, monkeypatch):
     store = _open(s3_env, "dagster")
     assert store.query("SELECT count(*) AS n FROM runs").column("n")[0].as_py() == 1
     assert bore.catalog().run(path.name)["status"] == "ingested"
+
+
+def test_ids_are_exact_and_a_run_id_is_one_run_on_s3(s3_env, tmp_path, launcher):
+    """X-Ω and X-Ж (one folder each in the old, lossy encoding: X-_) are two runs; a run_id stored
+    under another launcher is refused unless moved; a snapshot reads one state."""
+    import pyarrow as pa
+
+    from analytics.errors import StoreError
+    from tests.test_store_concurrency import _tables
+
+    def tables(run_id, launcher_id):
+        out = {}
+        for name, t in _tables(6, 0).items():
+            for col, v in (("run_id", run_id), ("launcher_id", launcher_id)):
+                t = t.set_column(t.schema.get_field_index(col), col, pa.array([v] * t.num_rows, pa.string()))
+            out[name] = t
+        return out
+
+    store = _open(s3_env, "ids")
+    for rid in ("X-Ω", "X-Ж"):
+        store.write_run(rid, "L01", 200, tables(rid, "L01"), {})
+    assert sorted(store.query("SELECT run_id FROM runs").column(0).to_pylist()) == sorted(["X-Ж", "X-Ω"])
+    assert store.stored_launcher("X-Ω") == "L01" and store.stored_launcher("X-_") is None
+    with pytest.raises(StoreError, match="'L01'.*'G01'"):
+        store.write_run("X-Ω", "G01", 200, tables("X-Ω", "G01"), {})
+    with pytest.raises(StoreError, match="table runs has launcher_id"):
+        store.write_run("X-Ω", "L01", 200, tables("X-Ω", "G01"), {})
+    with store.snapshot():
+        store.write_run("X-Ω", "G01", 200, tables("X-Ω", "G01"), {}, allow_move=True)
+        assert store.query("SELECT count(*) FROM runs").column(0).to_pylist() == [2]
+        assert store.stored_launcher("X-Ω") == "G01"  # the latest state, not the snapshot's
+    assert store.query("SELECT count(*) FROM runs").column(0).to_pylist() == [2]
+    with pytest.raises(StoreError, match="refused"):
+        store.query("SELECT * FROM read_text('/etc/hostname'); SELECT 1")

@@ -114,7 +114,8 @@ def test_any_store_path_works_end_to_end(tmp_path, small_run, name):
     assert store.query("SELECT count(DISTINCT launcher_id) FROM wear_trends").column(0)[0].as_py() == 1
     assert store.query("SELECT count(*) FROM poses").column(0)[0].as_py() == 60
     assert store.read_run_table(rep.run_id, "runs", ["run_id"]).column(0).to_pylist() == [rep.run_id]
-    r = CliRunner().invoke(app, ["query", "--store", str(root), "--format", "csv", "SELECT count(*) AS n FROM deviation"])
+    r = CliRunner().invoke(app, ["query", "--store", str(root), "--format", "csv",
+                                 "SELECT count(*) AS n FROM deviation"])
     assert r.exit_code == 0 and int(r.stdout.splitlines()[1]) > 0, r.output
     con = duckdb.connect(str(root / "bore.duckdb"), read_only=True)
     assert con.execute("SELECT count(*) FROM runs").fetchone()[0] == 1
