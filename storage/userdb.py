@@ -82,8 +82,8 @@ def up_to_date(root, man) -> bool:
 def refresh(store, man) -> None:
     """Write ``_current.parquet`` for ``man``, and ``bore.duckdb`` when its views' text changed."""
     root = store.root
-    atomic_write_bytes(root / CURRENT, parquet_bytes(pa.table({"file": pa.array(_current_files(root, man),
-                                                                                 pa.string())})))
+    files = pa.table({"file": pa.array(_current_files(root, man), pa.string())})
+    atomic_write_bytes(root / CURRENT, parquet_bytes(files), fsync=False)  # derived: rebuilt by the next writer
     sources = _sources(store, man)
     stmts = store._view_statements(None, None, sources)
     digest = hashlib.sha256("\n".join(stmts).encode()).hexdigest()
@@ -102,4 +102,4 @@ def refresh(store, man) -> None:
             for p in (tmp, tmp + ".wal"):
                 if os.path.exists(p):
                     os.unlink(p)
-    atomic_write_bytes(root / STAMP, f"{digest} {man.commit}\n".encode())
+    atomic_write_bytes(root / STAMP, f"{digest} {man.commit}\n".encode(), fsync=False)
