@@ -1,4 +1,5 @@
-"""Small file helpers shared by the store and the run formats: atomic writes and safe path components.
+"""Small file helpers shared by the store and the run formats: atomic writes and safe path components
+(the latter is ``storage.ids.encode_id``, the one folder encoding).
 
 ``sensors.runformat`` (run directories), ``sensors.raw``, ``sensors.camera`` and the folder store
 (``storage.store``, ``storage.base``) all write through :func:`atomic_write_bytes`; ``storage`` does
@@ -25,8 +26,10 @@ def _umask() -> int:
     return 0o022
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file atomically: a temporary file in the same folder, then rename."""
+def atomic_write_bytes(path: Path, data: bytes, fsync: bool = True) -> None:
+    """Write a file atomically: a temporary file in the same folder, then rename. ``fsync=False`` for
+    files that can be rebuilt (readers still see the old or the new content whole after a process
+    crash; only a power loss could leave the new one empty)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -34,7 +37,8 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
-            os.fsync(fh.fileno())
+            if fsync:
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -42,10 +46,14 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+#: Characters outside this class are encoded by the OLD, lossy encoding (kept for what re-exports it;
+#: nothing in storage uses it).
 SAFE_ID = re.compile(r"[^A-Za-z0-9._-]")
 
 
 def path_component(value: str) -> str:
-    """A run or launcher id made safe as one path component (percent-encoding other characters)."""
-    out = SAFE_ID.sub(lambda m: "%%%02X" % ord(m.group(0)) if ord(m.group(0)) < 256 else "_", value)
-    return out if out not in (".", "..") else out.replace(".", "%2E")
+    """A run or launcher id as one path component: ``storage.ids.encode_id`` (reversible). Kept for
+    ``sensors.runformat``'s re-export; new code calls ``encode_id``."""
+    from .ids import encode_id
+
+    return encode_id(value)

@@ -142,7 +142,7 @@ def test_profile_path_in_run_json_and_config_file(tmp_path, small_run, profile):
     cfg.write_text(json.dumps({"registration": {"method": "tricp"}, "deviation": {"bin_mm": 2.0}}))
     r = cli("ingest", run, "--store", tmp_path / "s", "--config", cfg)
     assert r.exit_code == 0, r.output
-    stored = next((tmp_path / "s").glob("runs/*/*/*/config.json"))
+    stored = next((tmp_path / "s").glob("runs/*/*/*/v=*/config.json"))
     doc = json.loads(stored.read_text())
     assert doc["config"]["registration"]["method"] == "tricp" and doc["config"]["deviation"]["bin_mm"] == 2.0
     icp = tmp_path / "icp.json"

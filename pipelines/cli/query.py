@@ -22,18 +22,22 @@ TABLE_WIDTH = 120
 
 
 def query(
-    sql: str = typer.Argument(..., metavar="SQL", help="DuckDB SQL over the views: runs, poses, deviation, straightness, "
-                                                       "region_summary, wear_trends, alerts, findings, wear_rate_map; "
+    sql: str = typer.Argument(..., metavar="SQL", help="One read-only DuckDB statement (SELECT, WITH, VALUES, TABLE, "
+                                                       "FROM, DESCRIBE, SHOW, SUMMARIZE or EXPLAIN) over the views: "
+                                                       "runs, poses, deviation, straightness, region_summary, "
+                                                       "wear_trends, alerts, findings, events, wear_rate_map, ...; "
                                                        "'-' reads it from stdin."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format: table (numbers rounded to their unit's "
                                                            "precision), csv or json (full precision)."),
 ):
-    """Run SQL over the store and print the result.
+    """Run one read-only SQL statement over the store and print the result.
 
-    A query of a fleet view (wear_trends, alerts, findings, ...) while some launcher's fleet datasets
-    are stale (a refresh that did not finish or failed, runs stored since) prints a warning line per
-    such launcher on stderr."""
+    It reads the last committed state without waiting for a writer; anything that would write a file,
+    attach a database, load an extension, change a setting or read a file outside the store is
+    refused (exit code 2). A query of a fleet view (wear_trends, alerts, findings, ...) while some
+    launcher's fleet datasets are stale (a refresh that did not finish or failed, runs stored since)
+    prints a warning line per such launcher on stderr."""
     from pipelines.freshness import stale_note
 
     if sql == "-":
