@@ -137,7 +137,7 @@ def registered_points(run: StoredRun, run_dir: Path | None = None, deviation: st
     else:
         bins = ContourBins.for_profile(run.profile, run.bin_mm)
         c = run.cells
-        dev = cell_lookup(c["frame"], c["bin"], c["deviation_um"], frames, bins.index(closest.s_mm))
+        dev = cell_lookup(c["frame"], c["bin"], c["deviation_um"], frames, bins.index(closest.segment, closest.s_mm))
     return PointCloud(xyz, frames, dev, src)
 
 

@@ -68,15 +68,17 @@ def test_points_ply_are_the_stored_poses_and_recover_the_stored_grid(stored, tmp
     assert np.abs(xyz - truth).max() < 1 * UM
     dev = pc.point.deviation_um.numpy().ravel()
     # the median of the points' own deviations per (frame, bin) is the stored grid cell
-    s = run.profile.closest(np.ascontiguousarray(xyz[:, :2])).s_mm
-    bins = ContourBins.for_profile(run.profile, run.bin_mm).index(s)
+    near = run.profile.closest(np.ascontiguousarray(xyz[:, :2]))
+    bins = ContourBins.for_profile(run.profile, run.bin_mm).index(near.segment, near.s_mm)
     zu, zi = np.unique(np.round(xyz[:, 2], 6), return_inverse=True)
     key = zi * 10_000 + bins
-    cells = store.query("SELECT z_mm, bin, deviation_um FROM deviation WHERE run_id = ?", [RUN]).to_pydict()
+    cells = store.query("SELECT z_mm, bin, deviation_um, n_points FROM deviation WHERE run_id = ?", [RUN]).to_pydict()
     ckey = np.searchsorted(zu, np.round(cells["z_mm"], 6)) * 10_000 + np.asarray(cells["bin"])
-    med = {k: np.median(dev[key == k]) for k in ckey[:400]}
-    got = np.array([med[k] for k in ckey[:400]])
-    assert np.abs(got - np.asarray(cells["deviation_um"][:400])).max() < 0.05  # um (float32 points vs kernel)
+    # cells that dropped no glint (all their points count in n_points): the median of every point
+    whole = [i for i, k in enumerate(ckey[:400]) if np.count_nonzero(key == k) == cells["n_points"][i]]
+    assert len(whole) >= 0.9 * 400
+    got = np.array([np.median(dev[key == ckey[i]]) for i in whole])
+    assert np.abs(got - np.asarray(cells["deviation_um"])[whole]).max() < 0.05  # um (float32 points vs kernel)
     assert dev.min() < -4000 and np.abs(dev).min() < 50  # the foreign body and the worn bore, both there
     # colours: the stated map (matplotlib's RdBu_r) of the deviation, over the run's range
     rgb = pc.point.colors.numpy()
