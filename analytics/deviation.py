@@ -22,7 +22,7 @@ import numpy as np
 
 from ._kernels import ENGINES, by_engine, load
 from .errors import ConfigError
-from .frames import PaddedFrames, apply_pose
+from .frames import PaddedFrames, RaggedFrames, apply_pose, block_bounds
 from .profile import BoreProfile
 from .registration_types import RegistrationResult
 
@@ -131,7 +131,7 @@ def point_deviation(profile: BoreProfile, xy_bore: np.ndarray, engine: str = "nu
     return 1000.0 * c.distance_mm, c.s_mm
 
 
-def deviation_grid(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+def deviation_grid(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
                    config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
     """Median signed deviation per frame and contour bin of the registered points of every frame.
 
@@ -144,20 +144,25 @@ def deviation_grid(frames: PaddedFrames, registration: RegistrationResult, profi
     return run(frames, registration, profile, config)
 
 
-def deviation_grid_compiled(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+def deviation_grid_compiled(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
                             config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
     """:func:`deviation_grid` by the compiled kernel (:func:`analytics._kernels.grid.grid_batch`)."""
     bins = ContourBins.for_profile(profile, config.bin_mm)
-    med, cnt = load("grid").grid_batch(np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
-                                       np.ascontiguousarray(registration.roll_rad, float),
-                                       np.ascontiguousarray(registration.t_mm), profile.segment_table,
-                                       profile.perimeter_mm, float(config.bin_mm), bins.n_bins)
-    fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
-    return DeviationGrid(fpos.astype(np.int64), b.astype(np.int64), med[fpos, b], cnt[fpos, b], bins,
-                         frames.n_frames)
+    roll, t = np.ascontiguousarray(registration.roll_rad, float), np.ascontiguousarray(registration.t_mm)
+    parts = []
+    for start, stop in block_bounds(frames.counts, config.chunk_frames):  # each block padded to its own largest
+        sub = frames.chunk(start, stop)
+        med, cnt = load("grid").grid_batch(np.ascontiguousarray(sub.xy), sub.counts.astype(np.int64),
+                                           roll[start:stop], t[start:stop], profile.segment_table,
+                                           profile.perimeter_mm, float(config.bin_mm), bins.n_bins)
+        fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
+        parts.append((fpos.astype(np.int64) + start, b.astype(np.int64), med[fpos, b], cnt[fpos, b]))
+    fpos, b, med, cnt = (np.concatenate([p[i] for p in parts]) for i in range(4)) if parts else \
+        (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
+    return DeviationGrid(fpos, b, med, cnt, bins, frames.n_frames)
 
 
-def deviation_grid_reference(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+def deviation_grid_reference(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
                              config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
     """NumPy reference of :func:`deviation_grid`: points of ``config.chunk_frames`` frames at a time,
     closest points by :meth:`BoreProfile.closest_reference`, medians by :func:`group_median`."""

@@ -1,11 +1,22 @@
-"""Batching helpers: a run's long-format points as padded per-frame arrays."""
+"""Batching helpers: a run's points, packed frame after frame (:class:`RaggedFrames`, what a run
+holds: memory scales with the points), and padded per-frame blocks (:class:`PaddedFrames`, what the
+kernels take: (F, M, 2) with M the block's largest frame).
+
+A run is processed in blocks (:func:`block_bounds`): at most ``max_frames`` frames, and only as many
+as keep the padded block within twice its points (or 65,536 cells), so one 20,000-point frame among
+60-point ones is padded alone instead of padding every frame of the run to 20,000."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PaddedFrames", "pad_frames", "pad_frames_xy", "rotate", "apply_pose"]
+__all__ = ["PaddedFrames", "RaggedFrames", "block_bounds", "pack_frames_xy", "pad_frames", "pad_frames_xy",
+           "rotate", "apply_pose"]
+
+#: a block is padded to at most ``max(BLOCK_SLACK x its points, BLOCK_MIN_CELLS)`` cells
+BLOCK_SLACK = 2.0
+BLOCK_MIN_CELLS = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -35,6 +46,104 @@ class PaddedFrames:
         counts = self.counts[start:stop]
         m = int(counts.max()) if counts.size else 0
         return PaddedFrames(self.xy[start:stop, :m], self.mask[start:stop, :m], counts)
+
+
+def block_bounds(counts: np.ndarray, max_frames: int) -> list[tuple[int, int]]:
+    """Consecutive blocks ``(start, stop)`` covering all frames: each of at most ``max_frames``
+    frames, and ended before padding it to its largest frame would exceed
+    ``max(BLOCK_SLACK * points in it, BLOCK_MIN_CELLS)`` cells (a block holds at least one frame)."""
+    c = np.asarray(counts, dtype=np.int64)
+    out, start, f = [], 0, c.size
+    while start < f:
+        seg = c[start:min(f, start + max_frames)]
+        cells = np.maximum.accumulate(seg) * np.arange(1, seg.size + 1)
+        over = np.flatnonzero(cells > np.maximum(BLOCK_SLACK * np.cumsum(seg), BLOCK_MIN_CELLS))
+        n = max(int(over[0]) if over.size else seg.size, 1)
+        out.append((start, start + n))
+        start += n
+    return out
+
+
+@dataclass(frozen=True)
+class RaggedFrames:
+    """Points of F frames packed frame after frame: ``points_mm`` (N, 2) float64, frame i's points
+    are ``points_mm[offsets[i]:offsets[i + 1]]``; ``counts`` (F,) int64. The same interface as
+    :class:`PaddedFrames` for the stages (``n_frames``, ``counts``, ``chunk``, ``subset``), each
+    block padded on demand; ``padded()`` pads the whole run (F x max points: for small runs)."""
+
+    points_mm: np.ndarray
+    offsets: np.ndarray
+    counts: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.counts.size)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.offsets[-1])
+
+    def frame(self, i: int) -> np.ndarray:
+        """The points (k, 2) of the frame at position ``i`` (a view)."""
+        return self.points_mm[self.offsets[i]:self.offsets[i + 1]]
+
+    def subset(self, rows: np.ndarray) -> PaddedFrames:
+        """The frames at positions ``rows``, padded to their own longest frame."""
+        rows = np.asarray(rows, dtype=np.int64)
+        counts = self.counts[rows]
+        idx = np.repeat(np.arange(rows.size), counts)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        src = np.arange(idx.size) - starts[idx] + self.offsets[rows][idx]
+        return _padded(self.points_mm[src], idx, counts)
+
+    def chunk(self, start: int, stop: int) -> PaddedFrames:
+        """The frames at positions ``start`` to ``stop - 1``, padded to their own longest frame (a
+        view, without a copy, when they all have the same number of points)."""
+        counts = self.counts[start:stop]
+        a, b = int(self.offsets[start]), int(self.offsets[stop])
+        m = int(counts.max()) if counts.size else 0
+        if counts.size and (counts == m).all():
+            return PaddedFrames(self.points_mm[a:b].reshape(counts.size, m, 2),
+                                np.ones((counts.size, m), dtype=bool), counts)
+        idx = np.repeat(np.arange(counts.size), counts)
+        return _padded(self.points_mm[a:b], idx, counts)
+
+    def padded(self) -> PaddedFrames:
+        """Every frame, padded to the largest (F x M x 2: mind the memory of a large run)."""
+        return self.chunk(0, self.n_frames)
+
+
+def _padded(points: np.ndarray, idx: np.ndarray, counts: np.ndarray) -> PaddedFrames:
+    """Points (N, 2) grouped by frame, ``idx`` (N,) their block-local frame, into a padded block."""
+    f = counts.size
+    m = int(counts.max()) if f else 0
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    flat = np.arange(idx.size) + (idx * m - starts[idx])
+    out = np.zeros((f * m, 2))
+    out[flat] = points
+    mask = np.arange(m)[None, :] < counts[:, None]
+    return PaddedFrames(out.reshape(f, m, 2), mask, counts)
+
+
+def pack_frames_xy(frame_index: np.ndarray, x: np.ndarray, y: np.ndarray, n_frames: int) -> RaggedFrames:
+    """Long-format points (frame positions in [0, n_frames), coordinates of any float type) packed
+    frame after frame as float64; points keep their order within a frame (points already grouped by
+    frame, the usual order of a run's points, are packed without a sort)."""
+    idx = np.asarray(frame_index)
+    if idx.ndim != 1 or np.shape(x) != idx.shape or np.shape(y) != idx.shape:
+        raise ValueError(f"expected frame_index, x and y of shape (N,), got {idx.shape}, {np.shape(x)}, {np.shape(y)}")
+    if idx.size and (idx.min() < 0 or idx.max() >= n_frames):
+        raise ValueError(f"frame_index must lie in [0, {n_frames}), got [{idx.min()}, {idx.max()}]")
+    pts = np.empty((idx.size, 2))
+    if idx.size > 1 and not (idx[1:] >= idx[:-1]).all():
+        order = np.argsort(idx, kind="stable")
+        idx = idx[order]
+        pts[:, 0], pts[:, 1] = np.asarray(x)[order], np.asarray(y)[order]
+    else:
+        pts[:, 0], pts[:, 1] = x, y
+    counts = np.bincount(idx, minlength=n_frames).astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return RaggedFrames(pts, offsets, counts)
 
 
 def pad_frames(frame_index: np.ndarray, xy: np.ndarray, n_frames: int) -> PaddedFrames:

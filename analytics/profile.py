@@ -18,6 +18,8 @@ import numpy as np
 from ._kernels import by_engine, load
 from ._kernels.layout import segment_table
 from .errors import ProfileError
+from .plausibility import DEFAULT_BOUNDS, InputBounds
+from .profile_checks import check_contour
 from .tolerances import CONTINUITY_MM, MIN_CONTOUR_AREA_MM2
 
 __all__ = ["FORMAT", "RAIL_REGIONS", "Segment", "RailGeometry", "Closest", "BoreProfile"]
@@ -142,12 +144,13 @@ class BoreProfile:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_dict(cls, doc: Mapping[str, Any]) -> "BoreProfile":
+    def from_dict(cls, doc: Mapping[str, Any], bounds: InputBounds = DEFAULT_BOUNDS) -> "BoreProfile":
         """Validate a parsed ``bore-profile/1`` document and build the profile.
 
         Raises :class:`ProfileError` naming the field when the document is malformed, the contour is
-        not closed or not counter-clockwise, or it does not have exactly one ``upper_rail`` and one
-        ``lower_rail`` arc.
+        not closed or not counter-clockwise, it does not have exactly one ``upper_rail`` and one
+        ``lower_rail`` arc, or it is implausible (:func:`analytics.profile_checks.check_contour`:
+        degenerate segments, absurd radii or extent, self-intersection).
         """
         if not isinstance(doc, Mapping):
             raise ProfileError("expected a JSON object")
@@ -213,6 +216,7 @@ class BoreProfile:
             if len(arcs) != 1:
                 raise ProfileError(f"expected exactly one arc with region '{rail}', found {len(arcs)}",
                                    field="segments")
+        check_contour(segments, bounds)  # before any sampling: a 1e6-scaled contour would take GBs
         profile = cls(name, segments, doc)
         if profile.area_mm2 <= MIN_CONTOUR_AREA_MM2:
             raise ProfileError(

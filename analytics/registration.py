@@ -13,7 +13,9 @@ Settings and results (:class:`RegistrationConfig`, :class:`RegistrationResult`,
 the stages, so that callers import everything about registration from this module.
 
 Everything is batched over frames: padded (F, M, 2) arrays, no loop over points; frames are
-processed in chunks of ``chunk_frames`` so memory is bounded by a chunk, not by the run.
+processed in blocks of at most ``chunk_frames`` (:func:`analytics.frames.block_bounds`), each padded to
+its own largest frame, so memory is bounded by the run's points, not by its largest frame times its
+frames.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from ._kernels import PARALLEL_MIN_FRAMES
 from .coarse import coarse_register, coarse_register_reference, fit_circles, fit_parabolas
 from .errors import DegenerateFitError
 from .fine import fine_register, fine_register_reference
-from .frames import PaddedFrames, pad_frames
+from .frames import PaddedFrames, RaggedFrames, block_bounds, pad_frames
 from .profile import BoreProfile
 from .registration_types import (COARSE_METHODS, METHODS, STATUS_NOT_CONVERGED, STATUS_OK, CoarseResult,
                                  RegistrationConfig, RegistrationResult)
@@ -36,10 +38,11 @@ __all__ = ["RegistrationConfig", "RegistrationResult", "CoarseResult", "FramePos
            "fine_register_reference", "fit_circles", "fit_parabolas"]
 
 
-def register_frames(frames: PaddedFrames, profile: BoreProfile,
+def register_frames(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
                     config: RegistrationConfig = RegistrationConfig(),
                     rng: np.random.Generator | None = None) -> RegistrationResult:
-    """Coarse then fine registration of every frame, in chunks of ``config.chunk_frames``.
+    """Coarse then fine registration of every frame, in blocks of at most ``config.chunk_frames``
+    frames (:func:`analytics.frames.block_bounds`: a block is padded to its own largest frame).
 
     ``rng`` is used only by the RANSAC coarse variants."""
     f = frames.n_frames
@@ -48,8 +51,7 @@ def register_frames(frames: PaddedFrames, profile: BoreProfile,
     conv = np.zeros(f, dtype=bool)
     status = np.full(f, STATUS_OK, dtype=object)
     coarse_ok = np.zeros(f, dtype=bool)
-    for start in range(0, f, config.chunk_frames):
-        stop = min(f, start + config.chunk_frames)
+    for start, stop in block_bounds(frames.counts, config.chunk_frames):
         rows = np.arange(start, stop)
         sub = frames.chunk(start, stop)
         if config.coarse != "none":

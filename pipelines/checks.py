@@ -9,6 +9,11 @@ verdicts in the catalog.
 ``registration_rms`` is a warning, not a refusal: the median trimmed RMS is the distance to the
 *design* profile, so it grows with wear (5 um on a new bore, ~25 um at 1,800 shots) and would refuse
 exactly the worn inspections that matter most.
+
+``contour_distance`` is blocking: after registration, the median distance of each frame's points to
+the design contour is at most ``InputBounds.max_frame_median_distance_mm`` (3 mm, six times the example
+wear limit). Flipped bits, another launcher's profile or points of no bore read tens of mm to 1e20 mm;
+the frames beyond the bound are named.
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from analytics.errors import BoreError
+from analytics.plausibility import DEFAULT_BOUNDS, InputBounds, frame_median_distance_mm
 
 from .processing import frame_z_mm
 
@@ -36,6 +42,7 @@ class CheckThresholds:
     min_coverage_median: float = 0.30      # deviation grid: median fraction of contour bins filled per frame
     #                                        (600 points a frame fill ~0.49, 2000 fill more; a half-blind laser less)
     min_spot_fraction: float = 0.90        # straightness: frames with a visible spot (warning)
+    bounds: InputBounds = DEFAULT_BOUNDS   # plausibility at the door (contour_distance uses one of them)
 
 
 @dataclass(frozen=True)
@@ -90,6 +97,9 @@ CHECKS: tuple[CheckSpec, ...] = (
               lambda t: f"median trimmed RMS <= {t.max_rms_median_um:g} um (grows with wear: a warning)"),
     CheckSpec("registration_converged", "registered_poses", True,
               lambda t: f"at least {t.min_converged_fraction:.0%} of frames converged"),
+    CheckSpec("contour_distance", "registered_poses", True,
+              lambda t: f"every registered frame's points lie within a median "
+                        f"{t.bounds.max_frame_median_distance_mm:g} mm of the design contour"),
     CheckSpec("contour_coverage", "deviation_grid", True,
               lambda t: f"median per-frame coverage of the contour >= {t.min_coverage_median:.0%}"),
     CheckSpec("spot_visibility", "straightness", False,
@@ -139,6 +149,40 @@ def check_registered_poses(reg, t: CheckThresholds) -> list[CheckResult]:
     ]
 
 
+#: points per frame the contour_distance check measures (evenly spread; the median of 64 is within
+#: a few percent of the frame's)
+DISTANCE_SAMPLE_POINTS = 64
+
+
+def frame_distances_mm(run, reg) -> np.ndarray:
+    """Median distance (mm) of each kept frame's points to the design contour under its pose (F,),
+    from at most ``DISTANCE_SAMPLE_POINTS`` evenly spread points a frame; NaN without a pose."""
+    pts = run.points
+    counts = pts.counts
+    k = np.minimum(counts, DISTANCE_SAMPLE_POINTS)
+    fpos = np.repeat(np.arange(counts.size), k)
+    local = np.arange(fpos.size) - np.repeat(np.cumsum(k) - k, k)
+    rows = pts.offsets[fpos] + (local * counts[fpos]) // np.maximum(k[fpos], 1)
+    return frame_median_distance_mm(pts.points_mm[rows], fpos, counts.size, reg.roll_rad, reg.t_mm,
+                                    lambda p: run.profile.closest(p).distance_mm)
+
+
+def check_contour_distance(run, reg, t: CheckThresholds) -> CheckResult:
+    d = frame_distances_mm(run, reg)
+    bound = t.bounds.max_frame_median_distance_mm
+    with np.errstate(invalid="ignore"):
+        far = np.flatnonzero(d > bound)
+    worst = _f(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
+    if far.size:
+        frames = ", ".join(str(int(f)) for f in run.frame[far[:5]]) + (", ..." if far.size > 5 else "")
+        text = (f"{far.size} of {d.size} frames lie farther than a median {bound:g} mm from the design contour "
+                f"'{run.profile.name}' (frames {frames}; up to {worst:.4g} mm): not this profile's bore")
+    else:
+        text = f"median distance to the design contour at most {worst:.3g} mm a frame (limit {bound:g} mm)"
+    return _result("contour_distance", far.size == 0, text,
+                   {"max_frame_median_distance_mm": worst, "frames_beyond": int(far.size)})
+
+
 def check_deviation_grid(grid, t: CheckThresholds) -> list[CheckResult]:
     coverage = grid.coverage()
     cov = _f(np.median(coverage)) if coverage.size else 0.0
@@ -155,12 +199,13 @@ def check_straightness(run, t: CheckThresholds) -> list[CheckResult]:
 def run_checks(stage: str, *, run=None, registration=None, grid=None,
                thresholds: CheckThresholds = CheckThresholds()) -> list[CheckResult]:
     """The checks of ``stage``: ``validated_run`` and ``straightness`` need the run, ``registered_poses``
-    the registration, ``deviation_grid`` the grid."""
+    the registration (and the run, for ``contour_distance``), ``deviation_grid`` the grid."""
     specs_for(stage)  # validates the name
     if stage == "validated_run":
         return check_validated_run(run, thresholds)
     if stage == "registered_poses":
-        return check_registered_poses(registration, thresholds)
+        out = check_registered_poses(registration, thresholds)
+        return out if run is None else out + [check_contour_distance(run, registration, thresholds)]
     if stage == "deviation_grid":
         return check_deviation_grid(grid, thresholds)
     return check_straightness(run, thresholds)

@@ -22,6 +22,7 @@ from storage.files import atomic_write_bytes
 
 from .camera import CameraModel, read_image
 from .extraction import ExtractionConfig, extract_frame
+from .inputfiles import read_json
 from .runformat import RUN_FORMAT, load_profile, read_meta, write_run
 
 RAW_FORMAT = "bore-raw-run/1"
@@ -37,11 +38,11 @@ def image_name(frame: int) -> str:
 
 def is_raw_run(path: str | os.PathLike) -> bool:
     """True if ``path`` is a folder whose run.json says ``bore-raw-run/1``."""
-    p = Path(path) / "run.json"
     try:
-        return json.loads(p.read_text()).get("format") == RAW_FORMAT
-    except (OSError, ValueError, AttributeError):
+        doc = read_json(Path(path) / "run.json", RunFormatError)  # bounded: no /dev/zero, no RecursionError
+    except BoreError:
         return False
+    return isinstance(doc, dict) and doc.get("format") == RAW_FORMAT
 
 
 @dataclass(frozen=True)
@@ -67,12 +68,7 @@ def read_raw_run(path: str | os.PathLike, require_done: bool = True) -> RawRun:
     if require_done and not (d / "DONE").exists():
         raise RunFormatError("run is incomplete: the DONE marker is missing (it is written last)", file=str(d / "DONE"))
     file = str(d / "run.json")
-    try:
-        doc = json.loads((d / "run.json").read_text())
-    except FileNotFoundError:
-        raise RunFormatError("file not found", file=file) from None
-    except (OSError, ValueError) as exc:
-        raise RunFormatError(f"not readable as JSON: {exc}", file=file) from None
+    doc = read_json(d / "run.json", RunFormatError)
     if not isinstance(doc, dict) or doc.get("format") != RAW_FORMAT:
         raise RunFormatError(f"expected '{RAW_FORMAT}', got {doc.get('format') if isinstance(doc, dict) else doc!r}",
                              file=file, field="format")

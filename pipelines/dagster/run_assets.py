@@ -116,7 +116,7 @@ def registered_poses(context: dg.AssetExecutionContext, bore: BoreResource, vali
                                    "converged_fraction": float(reg.converged.mean()) if reg.n_frames else 0.0,
                                    "iterations_mean": _f(reg.iterations.mean()) if reg.n_frames else 0.0,
                                    "register_s": time.perf_counter() - t0})
-    yield from _checked(bore, cat, run_id, "registered_poses", registration=reg)
+    yield from _checked(bore, cat, run_id, "registered_poses", run=validated_run.run, registration=reg)
 
 
 @_asset(check_specs=check_specs("deviation_grid"))
