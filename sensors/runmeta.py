@@ -119,12 +119,13 @@ def read_meta(run_dir: Path, bounds: InputBounds = DEFAULT_BOUNDS) -> RunMeta:
     if not isinstance(tr, dict):
         raise RunFormatError(f"expected an object, got {tr!r}"[:200], file=file, field="trolley")
     tid = tr.get("id")
-    if tid is not None and not (isinstance(tid, (str, int)) and not isinstance(tid, bool) and len(str(tid)) <= 256):
-        raise RunFormatError(f"expected a string of at most 256 characters, got {tid!r}"[:200], file=file,
-                             field="trolley.id")
+    if isinstance(tid, int) and not isinstance(tid, bool) and abs(tid) < 10**18:
+        tid = str(tid)
+    if tid is not None:
+        _id(tid, file, "trolley.id")
     b = bounds
     trolley = Trolley(
-        id=str(tid) if tid is not None else None,
+        id=tid,
         wheelbase_mm=_number(_require(tr, "wheelbase_mm", file, "trolley."), file, "trolley.wheelbase_mm",
                              b.min_wheelbase_mm, b.max_wheelbase_mm),
         step_mm=_number(_require(tr, "step_mm", file, "trolley."), file, "trolley.step_mm", b.min_step_mm, b.max_step_mm),

@@ -32,7 +32,7 @@ pytestmark = pytest.mark.dagster
 
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 CHECK_NAMES = {"z_strictly_increasing", "frames_skipped", "registration_rms", "registration_converged",
-               "contour_coverage", "spot_visibility"}
+               "contour_coverage", "spot_visibility", "contour_distance"}
 
 
 def write_run(launcher, inbox, shots, repeat=0, done=True):
@@ -389,7 +389,8 @@ def test_in_process_run_of_an_inbox(tmp_path, launcher, monkeypatch):
     for shots in (0, 300, 600):
         write_run(launcher, inbox, shots)
     lines = list(run_inbox_in_process(inbox, tmp_path / "store", home))
-    assert sum("ingested, checks 6/6 passed" in x for x in lines) == 3, lines
+    n = len(checks.CHECKS)
+    assert sum(f"ingested, checks {n}/{n} passed" in x for x in lines) == 3, lines
     assert lines[-1] == "fleet_job (wear_trends, maintenance_alerts): ok"
     with dg.DagsterInstance.from_config(str(home)) as inst:
         assert inst.get_runs_count(dg.RunsFilter(job_name="ingest_run_job", statuses=[dg.DagsterRunStatus.SUCCESS])) == 3
