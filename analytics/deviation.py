@@ -150,7 +150,9 @@ def deviation_grid_compiled(frames: PaddedFrames | RaggedFrames, registration: R
     bins = ContourBins.for_profile(profile, config.bin_mm)
     roll, t = np.ascontiguousarray(registration.roll_rad, float), np.ascontiguousarray(registration.t_mm)
     parts = []
-    for start, stop in block_bounds(frames.counts, config.chunk_frames):  # each block padded to its own largest
+    blocks = [(0, frames.n_frames)] if isinstance(frames, PaddedFrames) else \
+        block_bounds(frames.counts, config.chunk_frames)  # packed frames: blocks padded to their own largest
+    for start, stop in blocks:
         sub = frames.chunk(start, stop)
         med, cnt = load("grid").grid_batch(np.ascontiguousarray(sub.xy), sub.counts.astype(np.int64),
                                            roll[start:stop], t[start:stop], profile.segment_table,

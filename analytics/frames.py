@@ -4,15 +4,17 @@ kernels take: (F, M, 2) with M the block's largest frame).
 
 A run is processed in blocks (:func:`block_bounds`): at most ``max_frames`` frames, and only as many
 as keep the padded block within twice its points (or 65,536 cells), so one 20,000-point frame among
-60-point ones is padded alone instead of padding every frame of the run to 20,000."""
+60-point ones is padded alone instead of padding every frame of the run to 20,000.
+:func:`frames_from_columns` keeps a run padded when that costs at most twice its points (the usual
+run: the stages then take views, no copies) and packed otherwise."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PaddedFrames", "RaggedFrames", "block_bounds", "pack_frames_xy", "pad_frames", "pad_frames_xy",
-           "rotate", "apply_pose"]
+__all__ = ["PaddedFrames", "RaggedFrames", "block_bounds", "frames_from_columns", "pack_frames_xy", "pad_frames",
+           "pad_frames_xy", "sample_points", "rotate", "apply_pose"]
 
 #: a block is padded to at most ``max(BLOCK_SLACK x its points, BLOCK_MIN_CELLS)`` cells
 BLOCK_SLACK = 2.0
@@ -144,6 +146,32 @@ def pack_frames_xy(frame_index: np.ndarray, x: np.ndarray, y: np.ndarray, n_fram
     counts = np.bincount(idx, minlength=n_frames).astype(np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     return RaggedFrames(pts, offsets, counts)
+
+
+def frames_from_columns(frame_index: np.ndarray, x: np.ndarray, y: np.ndarray, n_frames: int,
+                        counts: np.ndarray | None = None) -> "PaddedFrames | RaggedFrames":
+    """Long-format points as :class:`PaddedFrames` when padding every frame to the largest costs at
+    most ``max(BLOCK_SLACK x the points, BLOCK_MIN_CELLS)`` cells, else as :class:`RaggedFrames`
+    (memory follows the points either way). ``counts`` (points per frame), if known, saves a count."""
+    if counts is None:
+        counts = np.bincount(np.asarray(frame_index), minlength=n_frames)
+    m = int(counts.max()) if counts.size else 0
+    if n_frames * m <= max(BLOCK_SLACK * counts.sum(), BLOCK_MIN_CELLS):
+        return pad_frames_xy(frame_index, x, y, n_frames)
+    return pack_frames_xy(frame_index, x, y, n_frames)
+
+
+def sample_points(frames: "PaddedFrames | RaggedFrames", k: int) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``k`` evenly spread points of each frame: points (S, 2) mm and their frame
+    positions (S,), grouped by frame."""
+    counts = np.asarray(frames.counts, dtype=np.int64)
+    n = np.minimum(counts, k)
+    fpos = np.repeat(np.arange(counts.size), n)
+    local = np.arange(fpos.size) - np.repeat(np.cumsum(n) - n, n)
+    idx = (local * counts[fpos]) // np.maximum(n[fpos], 1)
+    if isinstance(frames, RaggedFrames):
+        return frames.points_mm[frames.offsets[fpos] + idx], fpos
+    return frames.xy[fpos, idx], fpos
 
 
 def pad_frames(frame_index: np.ndarray, xy: np.ndarray, n_frames: int) -> PaddedFrames:

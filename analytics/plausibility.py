@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["InputBounds", "DEFAULT_BOUNDS", "scale_problem", "far_points", "sample_rows", "frame_median_distance_mm"]
+__all__ = ["InputBounds", "DEFAULT_BOUNDS", "scale_problem", "far_points", "frame_median_distance_mm"]
 
 
 @dataclass(frozen=True)
@@ -95,21 +95,14 @@ class InputBounds:
 DEFAULT_BOUNDS = InputBounds()
 
 
-def sample_rows(n: int, k: int) -> np.ndarray:
-    """At most ``k`` evenly spread indices of ``range(n)`` (all of them when n <= k)."""
-    if n <= k:
-        return np.arange(n)
-    return (np.arange(k) * n) // k
-
-
 def scale_problem(x: np.ndarray, y: np.ndarray, profile_box_mm: tuple[float, float],
                   bounds: InputBounds = DEFAULT_BOUNDS) -> tuple[float, float] | None:
     """``(points' extent mm, profile's extent mm)`` when the points' scale does not fit the
     profile's, else None. The extent is the larger side of the box between the 1st and 99th
-    percentiles of x and y (so outliers and a few flipped bits do not count), over at most 200,000
+    percentiles of x and y (so outliers and a few flipped bits do not count), over at most ~100,000
     evenly spread points of finite ``x``, ``y`` (mm)."""
-    rows = sample_rows(x.size, 200_000)
-    xs, ys = np.asarray(x[rows], float), np.asarray(y[rows], float)
+    step = max(1, x.size // 50_000)  # a strided view: at most ~100,000 points, no copy
+    xs, ys = np.asarray(x[::step], float), np.asarray(y[::step], float)
     if xs.size == 0:
         return None
     px = np.percentile(xs, [1, 99])
@@ -127,7 +120,11 @@ def far_points(x: np.ndarray, y: np.ndarray, centre_mm: tuple[float, float], rad
     ``centre_mm`` along x or y (non-finite points are not far: they are dropped elsewhere)."""
     lim = bounds.max_extent_factor * radius_mm
     with np.errstate(invalid="ignore"):
-        return (np.abs(x - centre_mm[0]) > lim) | (np.abs(y - centre_mm[1]) > lim)
+        # the usual case: four reductions, no mask (a NaN makes min/max NaN and takes the long way)
+        if x.size == 0 or (centre_mm[0] - lim <= x.min() and x.max() <= centre_mm[0] + lim
+                           and centre_mm[1] - lim <= y.min() and y.max() <= centre_mm[1] + lim):
+            return np.zeros(x.size, dtype=bool)
+        return (np.abs(x - centre_mm[0]) > lim) | (np.abs(y - centre_mm[1]) > lim)  # NaN compares False
 
 
 def frame_median_distance_mm(xy: np.ndarray, frame_pos: np.ndarray, n_frames: int, roll_rad: np.ndarray,

@@ -24,6 +24,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from analytics.errors import BoreError
+from analytics.frames import sample_points
 from analytics.plausibility import DEFAULT_BOUNDS, InputBounds, frame_median_distance_mm
 
 from .processing import frame_z_mm
@@ -157,13 +158,8 @@ DISTANCE_SAMPLE_POINTS = 64
 def frame_distances_mm(run, reg) -> np.ndarray:
     """Median distance (mm) of each kept frame's points to the design contour under its pose (F,),
     from at most ``DISTANCE_SAMPLE_POINTS`` evenly spread points a frame; NaN without a pose."""
-    pts = run.points
-    counts = pts.counts
-    k = np.minimum(counts, DISTANCE_SAMPLE_POINTS)
-    fpos = np.repeat(np.arange(counts.size), k)
-    local = np.arange(fpos.size) - np.repeat(np.cumsum(k) - k, k)
-    rows = pts.offsets[fpos] + (local * counts[fpos]) // np.maximum(k[fpos], 1)
-    return frame_median_distance_mm(pts.points_mm[rows], fpos, counts.size, reg.roll_rad, reg.t_mm,
+    xy, fpos = sample_points(run.points, DISTANCE_SAMPLE_POINTS)
+    return frame_median_distance_mm(xy, fpos, run.n_frames, reg.roll_rad, reg.t_mm,
                                     lambda p: run.profile.closest(p).distance_mm)
 
 

@@ -5,8 +5,9 @@ The contract is ``shared/spec/run-format.md``. A run that cannot be trusted is r
 ``min_points_per_frame`` finite points, or no finite range) is skipped and reported, not fatal.
 What cannot be a real inspection is refused too, within the bounds of
 :class:`analytics.plausibility.InputBounds` (file sizes, counts, geometry, scale): ``run.json`` in
-:mod:`sensors.runmeta`, the tables in :mod:`sensors.runtables`. A run's points are held packed
-(:class:`analytics.frames.RaggedFrames`): memory follows the points, not the largest frame.
+:mod:`sensors.runmeta`, the tables in :mod:`sensors.runtables`. A run's points are held padded when
+that costs at most twice the points, else packed (:class:`analytics.frames.RaggedFrames`): memory
+follows the points, not the largest frame times the frames.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analytics.errors import BoreError, ProfileError, RunFormatError
-from analytics.frames import RaggedFrames, pack_frames_xy
+from analytics.frames import PaddedFrames, RaggedFrames, frames_from_columns
 from analytics.plausibility import DEFAULT_BOUNDS, InputBounds
 from analytics.profile import BoreProfile
 from analytics.profile_checks import contour_polyline
@@ -49,7 +50,8 @@ class SkippedFrame:
 @dataclass(frozen=True)
 class Run:
     """A validated run. ``frame`` (F,) are the frame numbers of the frames kept, in increasing
-    order; ``points`` holds their profile points packed frame after frame (laser-plane mm);
+    order; ``points`` holds their profile points (laser-plane mm), padded per frame when that costs
+    at most twice the points, else packed frame after frame (:func:`analytics.frames.frames_from_columns`);
     ``skipped`` lists the frames left out and why."""
 
     path: Path
@@ -59,7 +61,7 @@ class Run:
     range_mm: np.ndarray
     spot_xy_mm: np.ndarray
     t_s: np.ndarray
-    points: RaggedFrames
+    points: PaddedFrames | RaggedFrames
     skipped: tuple[SkippedFrame, ...]
     n_frames_total: int
     n_points_total: int
@@ -188,10 +190,10 @@ def read_run(path: str | os.PathLike, min_points_per_frame: int = MIN_POINTS_PER
     sel = finite & keep[pos]
     n_sel = int(sel.sum())
     if n_sel == sel.size and keep.all():
-        points = pack_frames_xy(pos, x, y, frame.size)
+        points = frames_from_columns(pos, x, y, frame.size, per_frame)
     else:
         new_pos = (np.cumsum(keep) - 1)[pos[sel]]
-        points = pack_frames_xy(new_pos, x[sel], y[sel], int(keep.sum()))
+        points = frames_from_columns(new_pos, x[sel], y[sel], int(keep.sum()), per_frame[keep])
     del pframe, pos, x, y, finite, sel
     return Run(run_dir, meta, profile, frame[keep], range_mm[keep], spot[keep], t_s[keep], points,
                tuple(skipped), int(frame.size), n_sel)

@@ -389,8 +389,7 @@ def test_in_process_run_of_an_inbox(tmp_path, launcher, monkeypatch):
     for shots in (0, 300, 600):
         write_run(launcher, inbox, shots)
     lines = list(run_inbox_in_process(inbox, tmp_path / "store", home))
-    n = len(checks.CHECKS)
-    assert sum(f"ingested, checks {n}/{n} passed" in x for x in lines) == 3, lines
+    assert sum(f"ingested, checks {len(checks.CHECKS)}/{len(checks.CHECKS)} passed" in x for x in lines) == 3, lines
     assert lines[-1] == "fleet_job (wear_trends, maintenance_alerts): ok"
     with dg.DagsterInstance.from_config(str(home)) as inst:
         assert inst.get_runs_count(dg.RunsFilter(job_name="ingest_run_job", statuses=[dg.DagsterRunStatus.SUCCESS])) == 3

@@ -47,7 +47,8 @@ def bench_run(run_dir=None, n_frames: int = 833, points: int = 2000, shots: int 
             t = pq.read_table(tf).to_pydict()
             keep = np.isin(np.asarray(t["frame"]), run.frame)
             truth = {k: np.asarray(v)[keep] for k, v in t.items()}
-        return BenchRun(run.points, run.profile, truth, str(run_dir))
+        frames = run.points if isinstance(run.points, PaddedFrames) else run.points.padded()
+        return BenchRun(frames, run.profile, truth, str(run_dir))
     sim = simulated(n_frames, points, shots, seed)
     tr = sim.truth
     truth = {"roll_rad": tr.roll_rad, "tx_mm": tr.tx_mm, "ty_mm": tr.ty_mm}
