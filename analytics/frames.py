@@ -36,6 +36,10 @@ class PaddedFrames:
     def n_frames(self) -> int:
         return int(self.xy.shape[0])
 
+    def flat(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every point (N, 2) mm and its frame position (N,), grouped by frame."""
+        return self.xy[self.mask], np.nonzero(self.mask)[0]
+
     def subset(self, rows: np.ndarray) -> "PaddedFrames":
         """The frames at positions ``rows`` (trimmed to their own longest frame)."""
         counts = self.counts[rows]
@@ -113,6 +117,21 @@ class RaggedFrames:
     def padded(self) -> PaddedFrames:
         """Every frame, padded to the largest (F x M x 2: mind the memory of a large run)."""
         return self.chunk(0, self.n_frames)
+
+    @property
+    def xy(self) -> np.ndarray:
+        """:attr:`PaddedFrames.xy` of :meth:`padded` (for callers written for padded frames; pads the
+        whole run on every access: prefer :meth:`flat` or :meth:`chunk`)."""
+        return self.padded().xy
+
+    @property
+    def mask(self) -> np.ndarray:
+        """:attr:`PaddedFrames.mask` of :meth:`padded` (see :attr:`xy`)."""
+        return np.arange(int(self.counts.max()) if self.counts.size else 0)[None, :] < self.counts[:, None]
+
+    def flat(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every point (N, 2) mm and its frame position (N,), grouped by frame (views, no padding)."""
+        return self.points_mm, np.repeat(np.arange(self.n_frames), self.counts)
 
 
 def _padded(points: np.ndarray, idx: np.ndarray, counts: np.ndarray) -> PaddedFrames:

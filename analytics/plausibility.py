@@ -135,22 +135,26 @@ def frame_median_distance_mm(xy: np.ndarray, frame_pos: np.ndarray, n_frames: in
     (``R(roll) @ p + t``); ``distance_mm(points (K, 2)) -> (K,)`` is the signed distance to the
     contour (e.g. ``lambda p: profile.closest(p).distance_mm``)."""
     out = np.full(n_frames, np.nan)
-    roll = roll_rad[frame_pos]
-    ok = np.isfinite(roll) & np.isfinite(t_mm[frame_pos]).all(axis=1)
+    posed = np.isfinite(roll_rad) & np.isfinite(t_mm).all(axis=1)
+    ok = posed[frame_pos]
     if not ok.any():
         return out
-    p, f, a = xy[ok], frame_pos[ok], roll[ok]
-    c, s = np.cos(a), np.sin(a)
-    bore = np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]], axis=1) + t_mm[f]
-    d = np.abs(np.asarray(distance_mm(bore), float))
+    p, f = (xy, frame_pos) if ok.all() else (xy[ok], frame_pos[ok])
     if f.size > 1 and not (f[1:] >= f[:-1]).all():
         order = np.argsort(f, kind="stable")
-        f, d = f[order], d[order]
+        p, f = p[order], f[order]
+    c, s = np.cos(roll_rad)[f], np.sin(roll_rad)[f]
+    bore = np.empty((f.size, 2))
+    bore[:, 0] = c * p[:, 0] - s * p[:, 1] + t_mm[f, 0]
+    bore[:, 1] = s * p[:, 0] + c * p[:, 1] + t_mm[f, 1]
+    d = np.abs(np.asarray(distance_mm(bore), float))
     counts = np.bincount(f, minlength=n_frames)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    starts = np.cumsum(counts) - counts
     m = int(counts.max())
-    pad = np.full((n_frames, m), np.nan)
+    pad = np.full((n_frames, m), np.inf)  # sorted, the padding goes last: the median is at (k-1)//2, k//2
     pad[f, np.arange(f.size) - starts[f]] = d
-    has = counts > 0
-    out[has] = np.nanmedian(pad[has], axis=1)
+    pad.sort(axis=1)
+    has = np.flatnonzero(counts)
+    k = counts[has]
+    out[has] = 0.5 * (pad[has, (k - 1) // 2] + pad[has, k // 2])
     return out

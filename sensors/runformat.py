@@ -156,7 +156,8 @@ def read_run(path: str | os.PathLike, min_points_per_frame: int = MIN_POINTS_PER
         bad = np.unique(pframe[unknown])
         raise RunFormatError(f"points of {bad.size} frame(s) that frames.parquet lacks: {examples(bad)}",
                              file=str(pfile), field="frame")
-    check_point_counts(frame, np.bincount(pos, minlength=frame.size), str(pfile), bounds)
+    counts_all = np.bincount(pos, minlength=frame.size)
+    check_point_counts(frame, counts_all, str(pfile), bounds)
     x, y = pt.pop("x_mm"), pt.pop("y_mm")
     finite = np.isfinite(x) & np.isfinite(y)
     all_finite = bool(finite.all())
@@ -167,7 +168,7 @@ def read_run(path: str | os.PathLike, min_points_per_frame: int = MIN_POINTS_PER
         return frame[(fpos if fpos is not None else pos[finite])[k]]
     check_point_extent(frames_of, fx, fy, profile, box_mm, radius_mm, (str(pfile), str(prof_path)), bounds)
     del fx, fy
-    per_frame = np.bincount(pos[finite], minlength=frame.size)
+    per_frame = counts_all if all_finite else np.bincount(pos[finite], minlength=frame.size)
 
     skipped = []
     bad_range = ~np.isfinite(range_mm)

@@ -267,3 +267,34 @@ def test_refused_ids_fall_back_to_the_folder_name(tmp_path, base_run):
     shutil.copytree(base_run, run)
     _set_meta(run, run_id="R" * 300)
     assert peek_run_id(run) == "folder-name"
+
+
+def test_packed_and_padded_frames_give_the_same_results(launcher):
+    """Registration and the deviation grid of a run with one large frame: packed (processed in
+    blocks padded to their own largest frame) and padded to the largest give identical numbers."""
+    from analytics.deviation import deviation_grid
+    from analytics.frames import PaddedFrames, RaggedFrames, block_bounds, frames_from_columns
+    from analytics.registration import register_frames
+
+    sim = simulate_run(launcher, 300, np.random.default_rng(9), ScanConfig(n_frames=50, points_per_frame=400))
+    f, x, y = (np.asarray(sim.points[c]) for c in ("frame", "x_mm", "y_mm"))
+    big = np.flatnonzero(f == 20)
+    f, x, y = (np.concatenate([a, np.repeat(a[big], 40)]) for a in (f, x, y))
+    packed = frames_from_columns(f, x, y, 50)
+    padded = packed.padded()
+    assert isinstance(packed, RaggedFrames) and isinstance(padded, PaddedFrames)
+    blocks = block_bounds(packed.counts, 1024)
+    assert len(blocks) >= 2
+    cells = [(b - a) * packed.counts[a:b].max() for a, b in blocks]
+    assert max(cells) <= max(2 * packed.counts.sum(), 1 << 16)
+    ra, rb = register_frames(packed, launcher.profile), register_frames(padded, launcher.profile)
+    np.testing.assert_array_equal(ra.roll_rad, rb.roll_rad)
+    np.testing.assert_array_equal(ra.t_mm, rb.t_mm)
+    ga, gb = deviation_grid(packed, ra, launcher.profile), deviation_grid(padded, rb, launcher.profile)
+    np.testing.assert_array_equal(ga.frame_pos, gb.frame_pos)
+    np.testing.assert_array_equal(ga.deviation_um, gb.deviation_um)
+    xa, fa = packed.flat()
+    xb, fb = padded.flat()
+    np.testing.assert_array_equal(xa, xb)
+    np.testing.assert_array_equal(fa, fb)
+    np.testing.assert_array_equal(packed.xy[packed.mask], xb)
