@@ -150,9 +150,11 @@ def check_registered_poses(reg, t: CheckThresholds) -> list[CheckResult]:
     ]
 
 
-#: points per frame the contour_distance check measures (evenly spread; the median of 64 is within
-#: a few percent of the frame's)
-DISTANCE_SAMPLE_POINTS = 64
+#: points per frame the contour_distance check measures (evenly spread). Real frames read <= 0.05 mm
+#: against a 3 mm bound and broken ones tens of mm or more, so the median of 16 decides as well as
+#: that of all; their distances come from the NumPy reference (~10 ms for 833 frames): the compiled
+#: contour kernel is not otherwise loaded by an ingest, and loading it costs ~0.3-0.5 s a process.
+DISTANCE_SAMPLE_POINTS = 16
 
 
 def frame_distances_mm(run, reg) -> np.ndarray:
@@ -160,7 +162,7 @@ def frame_distances_mm(run, reg) -> np.ndarray:
     from at most ``DISTANCE_SAMPLE_POINTS`` evenly spread points a frame; NaN without a pose."""
     xy, fpos = sample_points(run.points, DISTANCE_SAMPLE_POINTS)
     return frame_median_distance_mm(xy, fpos, run.n_frames, reg.roll_rad, reg.t_mm,
-                                    lambda p: run.profile.closest(p).distance_mm)
+                                    lambda p: run.profile.closest_reference(p).distance_mm)
 
 
 def check_contour_distance(run, reg, t: CheckThresholds) -> CheckResult:

@@ -167,7 +167,6 @@ def classify(report, before: dict, after: dict) -> str:
     return "refused" if one_line and named else "unexpected"
 
 
-@pytest.mark.slow
 def test_fuzzed_runs_are_ingested_or_refused_in_one_line(tmp_path, launcher):
     sim = simulate_run(launcher, 300, np.random.default_rng(SEED), ScanConfig(n_frames=24, points_per_frame=600))
     base = tmp_path / "base" / "L01-000300-a"
