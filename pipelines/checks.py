@@ -151,10 +151,11 @@ def check_registered_poses(reg, t: CheckThresholds) -> list[CheckResult]:
 
 
 #: points per frame the contour_distance check measures (evenly spread). Real frames read <= 0.05 mm
-#: against a 3 mm bound and broken ones tens of mm or more, so the median of 16 decides as well as
-#: that of all; their distances come from the NumPy reference (~10 ms for 833 frames): the compiled
-#: contour kernel is not otherwise loaded by an ingest, and loading it costs ~0.3-0.5 s a process.
-DISTANCE_SAMPLE_POINTS = 16
+#: against the 3 mm bound and broken ones tens of mm or more, so the median of 8 decides as the median
+#: of all would unless more than ~40 % of a frame is off; their distances come from the NumPy
+#: reference (~6 ms for 833 frames; 16 points took ~13 ms, 3 % of a warm ingest): the compiled
+#: contour kernel is not otherwise loaded by an ingest, and loading it costs 0.3-0.5 s a process.
+DISTANCE_SAMPLE_POINTS = 8
 
 
 def frame_distances_mm(run, reg) -> np.ndarray:
