@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
+from pipelines.checks import CHECKS
 from pipelines.demo import run_demo
 from pipelines.settings import Settings, open_catalog, open_store
 from storage.tables import DATASETS
@@ -66,7 +67,7 @@ def test_the_store_is_the_same_whichever_door(three_stores):
 def test_catalog_rows_alerts_and_verdicts_are_the_same(three_stores):
     ref_runs, ref_alerts = _catalog(three_stores["cli"])
     assert [r["status"] for r in ref_runs] == ["ingested"] * len(SHOTS)
-    assert all(len(r["checks"]) == 6 for r in ref_runs), ref_runs
+    assert all(len(r["checks"]) == len(CHECKS) for r in ref_runs), ref_runs
     for door in ("demo", "dagster"):
         runs, alerts = _catalog(three_stores[door])
         assert runs == ref_runs, f"catalog of {door} differs from bore ingest"
