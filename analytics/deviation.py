@@ -149,19 +149,20 @@ def deviation_grid_compiled(frames: PaddedFrames | RaggedFrames, registration: R
     """:func:`deviation_grid` by the compiled kernel (:func:`analytics._kernels.grid.grid_batch`)."""
     bins = ContourBins.for_profile(profile, config.bin_mm)
     roll, t = np.ascontiguousarray(registration.roll_rad, float), np.ascontiguousarray(registration.t_mm)
-    parts = []
-    blocks = [(0, frames.n_frames)] if isinstance(frames, PaddedFrames) else \
-        block_bounds(frames.counts, config.chunk_frames)  # packed frames: blocks padded to their own largest
+    # packed frames: blocks padded to their own largest frame; the kernel's (F, ...) outputs are joined
+    blocks = [(0, frames.n_frames)] if isinstance(frames, PaddedFrames) else block_bounds(frames.counts,
+                                                                                         config.chunk_frames)
+    outs = []
     for start, stop in blocks:
         sub = frames.chunk(start, stop)
-        med, cnt = load("grid").grid_batch(np.ascontiguousarray(sub.xy), sub.counts.astype(np.int64),
-                                           roll[start:stop], t[start:stop], profile.segment_table,
-                                           profile.perimeter_mm, float(config.bin_mm), bins.n_bins)
-        fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
-        parts.append((fpos.astype(np.int64) + start, b.astype(np.int64), med[fpos, b], cnt[fpos, b]))
-    fpos, b, med, cnt = (np.concatenate([p[i] for p in parts]) for i in range(4)) if parts else \
-        (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
-    return DeviationGrid(fpos, b, med, cnt, bins, frames.n_frames)
+        outs.append(load("grid").grid_batch(np.ascontiguousarray(sub.xy), sub.counts.astype(np.int64),
+                                            roll[start:stop], t[start:stop], profile.segment_table,
+                                            profile.perimeter_mm, float(config.bin_mm), bins.n_bins))
+    med, cnt = (np.concatenate(o) for o in zip(*outs)) if outs else \
+        (np.zeros((0, bins.n_bins)), np.zeros((0, bins.n_bins), np.int64))
+    fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
+    return DeviationGrid(fpos.astype(np.int64), b.astype(np.int64), med[fpos, b], cnt[fpos, b], bins,
+                         frames.n_frames)
 
 
 def deviation_grid_reference(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
