@@ -34,7 +34,7 @@ import numpy as np
 from ._kernels import ENGINES, by_engine, load
 from .bins import ContourBins
 from .errors import ConfigError
-from .frames import PaddedFrames, apply_pose
+from .frames import PaddedFrames, RaggedFrames, apply_pose, block_bounds
 from .profile import BoreProfile
 from .registration_types import RegistrationResult
 
@@ -157,7 +157,7 @@ def point_deviation(profile: BoreProfile, xy_bore: np.ndarray, engine: str = "nu
     return 1000.0 * c.distance_mm, c.s_mm
 
 
-def deviation_grid(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+def deviation_grid(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
                    config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
     """Median signed deviation per frame and contour bin of the registered points of every frame,
     glints dropped, with each cell's support (``n_points``, ``spread_um``, ``trusted``).
@@ -177,15 +177,26 @@ def _grid(fpos, b, med, cnt, spread, glints, bins, n_frames, config) -> Deviatio
                          n_glints=glints.astype(np.int64))
 
 
-def deviation_grid_compiled(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+def deviation_grid_compiled(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
                             config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
     """:func:`deviation_grid` by the compiled kernel (:func:`analytics._kernels.grid.grid_batch`)."""
     bins = ContourBins.for_profile(profile, config.bin_mm)
-    med, cnt, spread, glints = load("grid").grid_batch(
-        np.ascontiguousarray(frames.xy), frames.counts.astype(np.int64),
-        np.ascontiguousarray(registration.roll_rad, float), np.ascontiguousarray(registration.t_mm),
-        profile.segment_table, profile.perimeter_mm, float(config.bin_mm), bins.first_bin, bins.n_bins_of_segment,
-        bins.n_bins, float(config.glint_um), float(config.glint_reach_mm), int(config.glint_neighbours))
+    roll, t = np.ascontiguousarray(registration.roll_rad, float), np.ascontiguousarray(registration.t_mm)
+    # packed frames: blocks padded to their own largest frame; the kernel's (F, ...) outputs are joined
+    blocks = [(0, frames.n_frames)] if isinstance(frames, PaddedFrames) else block_bounds(frames.counts,
+                                                                                         config.chunk_frames)
+    outs = []
+    for start, stop in blocks:
+        sub = frames.chunk(start, stop)
+        outs.append(load("grid").grid_batch(
+            np.ascontiguousarray(sub.xy), sub.counts.astype(np.int64), roll[start:stop], t[start:stop],
+            profile.segment_table, profile.perimeter_mm, float(config.bin_mm), bins.first_bin, bins.n_bins_of_segment,
+            bins.n_bins, float(config.glint_um), float(config.glint_reach_mm), int(config.glint_neighbours)))
+    if outs:
+        med, cnt, spread, glints = (np.concatenate(o) for o in zip(*outs))
+    else:
+        med, spread = np.zeros((0, bins.n_bins)), np.zeros((0, bins.n_bins))
+        cnt, glints = np.zeros((0, bins.n_bins), np.int64), np.zeros(0, np.int64)
     fpos, b = np.nonzero(cnt >= config.min_points_per_bin)
     return _grid(fpos, b, med[fpos, b], cnt[fpos, b], spread[fpos, b], glints, bins, frames.n_frames, config)
 
@@ -213,7 +224,7 @@ def glint_mask(frame: np.ndarray, s_mm: np.ndarray, dev_um: np.ndarray, perimete
     return near & ~agree
 
 
-def deviation_grid_reference(frames: PaddedFrames, registration: RegistrationResult, profile: BoreProfile,
+def deviation_grid_reference(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
                              config: DeviationConfig = DeviationConfig()) -> DeviationGrid:
     """NumPy reference of :func:`deviation_grid`: points of ``config.chunk_frames`` frames at a time,
     closest points by :meth:`BoreProfile.closest_reference`, contour order by a sort on (frame, bin,

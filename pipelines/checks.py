@@ -22,6 +22,11 @@ that matter most (it is still stored in ``poses``, for information). Instead, at
   R65 rails for R60: 8 % (then a warning).
 * ``registration_noise`` (warning): the median per-frame spread of the points about their own
   cell's level (7.5 um new, 8.3 um at 3,000 shots).
+
+``contour_distance`` is blocking: after registration, the median distance of each frame's points to
+the design contour is at most ``InputBounds.max_frame_median_distance_mm`` (3 mm, six times the example
+wear limit). Flipped bits, another launcher's profile or points of no bore read tens of mm to 1e20 mm;
+the frames beyond the bound are named.
 """
 from __future__ import annotations
 
@@ -32,6 +37,8 @@ from typing import Callable, Literal
 import numpy as np
 
 from analytics.errors import BoreError
+from analytics.frames import sample_points
+from analytics.plausibility import DEFAULT_BOUNDS, InputBounds, frame_median_distance_mm
 from analytics.quality import registration_quality
 
 from .processing import frame_z_mm
@@ -53,6 +60,7 @@ class CheckThresholds:
     min_coverage_median: float = 0.30      # deviation grid: median fraction of contour bins filled per frame
     #                                        (600 points a frame fill ~0.49, 2000 fill more; a half-blind laser less)
     min_spot_fraction: float = 0.90        # straightness: frames with a visible spot (warning)
+    bounds: InputBounds = DEFAULT_BOUNDS   # plausibility at the door (contour_distance uses one of them)
 
 
 @dataclass(frozen=True)
@@ -105,6 +113,9 @@ CHECKS: tuple[CheckSpec, ...] = (
               lambda t: f"at most {t.max_skipped_fraction:.0%} of frames skipped"),
     CheckSpec("registration_converged", "registered_poses", True,
               lambda t: f"at least {t.min_converged_fraction:.0%} of frames converged"),
+    CheckSpec("contour_distance", "registered_poses", True,
+              lambda t: f"every registered frame's points lie within a median "
+                        f"{t.bounds.max_frame_median_distance_mm:g} mm of the design contour"),
     CheckSpec("contour_coverage", "deviation_grid", True,
               lambda t: f"median per-frame coverage of the contour >= {t.min_coverage_median:.0%}"),
     CheckSpec("pose_consistency", "deviation_grid", False,
@@ -158,6 +169,38 @@ def check_registered_poses(reg, t: CheckThresholds) -> list[CheckResult]:
     ]
 
 
+#: points per frame the contour_distance check measures (evenly spread). Real frames read <= 0.05 mm
+#: against the 3 mm bound and broken ones tens of mm or more, so the median of 8 decides as the median
+#: of all would unless more than ~40 % of a frame is off; their distances come from the NumPy
+#: reference (~6 ms for 833 frames; 16 points took ~13 ms, 3 % of a warm ingest): the compiled
+#: contour kernel is not otherwise loaded by an ingest, and loading it costs 0.3-0.5 s a process.
+DISTANCE_SAMPLE_POINTS = 8
+
+
+def frame_distances_mm(run, reg) -> np.ndarray:
+    """Median distance (mm) of each kept frame's points to the design contour under its pose (F,),
+    from at most ``DISTANCE_SAMPLE_POINTS`` evenly spread points a frame; NaN without a pose."""
+    xy, fpos = sample_points(run.points, DISTANCE_SAMPLE_POINTS)
+    return frame_median_distance_mm(xy, fpos, run.n_frames, reg.roll_rad, reg.t_mm,
+                                    lambda p: run.profile.closest_reference(p).distance_mm)
+
+
+def check_contour_distance(run, reg, t: CheckThresholds) -> CheckResult:
+    d = frame_distances_mm(run, reg)
+    bound = t.bounds.max_frame_median_distance_mm
+    with np.errstate(invalid="ignore"):
+        far = np.flatnonzero(d > bound)
+    worst = _f(np.nanmax(d)) if np.isfinite(d).any() else float("nan")
+    if far.size:
+        frames = ", ".join(str(int(f)) for f in run.frame[far[:5]]) + (", ..." if far.size > 5 else "")
+        text = (f"{far.size} of {d.size} frames lie farther than a median {bound:g} mm from the design contour "
+                f"'{run.profile.name}' (frames {frames}; up to {worst:.4g} mm): not this profile's bore")
+    else:
+        text = f"median distance to the design contour at most {worst:.3g} mm a frame (limit {bound:g} mm)"
+    return _result("contour_distance", far.size == 0, text,
+                   {"max_frame_median_distance_mm": worst, "frames_beyond": int(far.size)})
+
+
 def _frames_text(frames: np.ndarray, most: int = 12) -> str:
     shown = ", ".join(str(int(f)) for f in frames[:most])
     return shown + (f" and {frames.size - most} more" if frames.size > most else "")
@@ -198,12 +241,13 @@ def check_straightness(run, t: CheckThresholds) -> list[CheckResult]:
 def run_checks(stage: str, *, run=None, registration=None, grid=None,
                thresholds: CheckThresholds = CheckThresholds()) -> list[CheckResult]:
     """The checks of ``stage``: ``validated_run`` and ``straightness`` need the run, ``registered_poses``
-    the registration, ``deviation_grid`` the grid."""
+    the registration (and the run, for ``contour_distance``), ``deviation_grid`` the grid."""
     specs_for(stage)  # validates the name
     if stage == "validated_run":
         return check_validated_run(run, thresholds)
     if stage == "registered_poses":
-        return check_registered_poses(registration, thresholds)
+        out = check_registered_poses(registration, thresholds)
+        return out if run is None else out + [check_contour_distance(run, registration, thresholds)]
     if stage == "deviation_grid":
         return check_deviation_grid(grid, thresholds, None if run is None else run.frame)
     return check_straightness(run, thresholds)
