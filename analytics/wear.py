@@ -202,12 +202,20 @@ class Trend:
         y = self.predict_um(xs)
         return y - half, y + half
 
-    def forecast(self, threshold: float) -> Forecast:
-        """Shot count at which the trend reaches ``threshold`` (um), with its prediction interval."""
+    def forecast(self, threshold: float, below: bool | None = None) -> Forecast:
+        """Shot count at which the trend reaches ``threshold`` (um), with its prediction interval.
+        ``below``: the threshold is reached by going down to it (True: a deposit level) or up to it
+        (False: wear); a line moving the other way is then 'not approaching' even where it crosses
+        (None: either way)."""
         nan = float("nan")
         if not self.significant:
             return Forecast(threshold, nan, nan, nan, f"no forecast: {self.status}")
         a, r = self.intercept_um, self.rate_um_per_shot
+        if below is not None and (r >= 0 if below else r <= 0):
+            last = self.predict_um(self.last_shot_count)
+            if (last <= threshold) if below else (last >= threshold):
+                return Forecast(threshold, nan, nan, nan, "already reached")
+            return Forecast(threshold, nan, nan, nan, "not approaching the threshold")
         if r == 0 or (threshold - a) / r <= self.last_shot_count:
             last = self.predict_um(self.last_shot_count)
             if (r > 0 and last >= threshold) or (r < 0 and last <= threshold):

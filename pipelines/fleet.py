@@ -30,6 +30,8 @@ from analytics.zgrid import ChangeConfig, ZGrid, detect_changes, rate_map, resam
 from sensors.trolley_geometry import TROLLEY
 from storage.fleet import FLEET_SCHEMAS
 
+from .locate import locate_alerts, locate_findings
+from .plan import plan_rows
 from .settings import get_settings
 
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
@@ -100,7 +102,7 @@ def _trend_rows(launcher_id, shots, obs, start, limits: MaintenanceLimits, cfg: 
     for (region, metric), v in sorted(obs.items()):
         tr = fit_trend(shots[start:], v[start:], cfg)
         lv = limits.levels_for(region, metric)
-        fc = tr.forecast(lv.limit) if lv is not None else None
+        fc = tr.forecast(lv.limit, lv.below) if lv is not None else None
         latest = v[np.isfinite(v)][-1] if np.isfinite(v).any() else np.nan
         status = tr.status if fc is None else (fc.status if tr.significant else tr.status)
         rows.append({
@@ -195,6 +197,8 @@ def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
     alerts = _alerts(launcher_id, runs, shots, obs, limits, fleet_rates)
     alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
     alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
+    alert_rows = locate_alerts(store, alert_rows)
+    plan = plan_rows(launcher_id, runs, shots, obs, start, limits, config.trend)
     # common z grid, wear-rate map and findings
     grids: list[ZGrid] = []
     finding_rows, map_rows = [], {}
@@ -233,8 +237,9 @@ def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
         return pa.Table.from_pylist([{f.name: r.get(f.name) for f in schema} for r in rows], schema=schema)
 
     store.write_fleet({"wear_trends": table("wear_trends", trends), "alerts": table("alerts", alert_rows),
-                       "findings": table("findings", finding_rows),
-                       "wear_rate_map": table("wear_rate_map", map_rows)}, launcher_id)
+                       "findings": table("findings", locate_findings(store, finding_rows)),
+                       "wear_rate_map": table("wear_rate_map", map_rows),
+                       "maintenance_plan": table("maintenance_plan", plan)}, launcher_id)
     return {"trends": len(trends), "alerts": len(alert_rows),
             "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows)}
 

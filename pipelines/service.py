@@ -32,6 +32,7 @@ from sensors.raw import extract_raw_run, is_raw_run
 from sensors.runformat import Run, peek_meta, peek_run_id, read_run
 from storage.base import BoreStore
 from storage.catalog import Catalog
+from storage.ids import id_problem
 from storage.tables import results_to_tables
 
 from . import processing
@@ -94,7 +95,20 @@ def begin(catalog: Catalog, source: Path, config: PipelineConfig, front_end: str
     """A processing attempt of the run at ``source`` begins; returns its run id (``peek_run_id``)."""
     run_id = peek_run_id(source)
     catalog.started(run_id, str(Path(source).absolute()), config.hash(), front_end)
+    catalog.identify(run_id, *_identity(source))  # a run that fails stays under its launcher
     return run_id
+
+
+def _identity(source: Path) -> tuple[str | None, int | None, str | None]:
+    """(launcher_id, shot_count, campaign) as far as the run's run.json gives them (None each otherwise)."""
+    doc = peek_meta(source)
+
+    def typed(key, kind):
+        v = doc.get(key)
+        return v if isinstance(v, kind) and not isinstance(v, bool) else None
+    shots, lid = typed("shot_count", int), typed("launcher_id", str)
+    return (lid if lid is not None and id_problem(lid) is None else None,
+            shots if shots is None or shots >= 0 else None, typed("campaign", str))
 
 
 def validate(source: Path, config: PipelineConfig) -> Run:

@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 from analytics.errors import StoreError
 
 from .files import path_component
-from .fleet import FLEET_SCHEMAS, merge_launcher_rows
+from .fleet import FLEET_SCHEMAS, conform, merge_launcher_rows
 from .tables import DATASETS, SCHEMAS
 
 __all__ = ["BoreStore", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key", "parquet_bytes", "run_key",
@@ -169,7 +169,7 @@ class BoreStore(abc.ABC):
         if not self._exists(location):
             return None
         with self._open(location) as fh:
-            return pq.ParquetFile(fh).read().cast(FLEET_SCHEMAS[name])
+            return conform(name, pq.ParquetFile(fh).read())  # a file of an older version: new columns null
 
     def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
         """Replace ``launcher_id``'s rows (or all rows) of fleet datasets: each dataset's file is

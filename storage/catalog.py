@@ -72,7 +72,7 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
 
 #: The newest migration in storage/migrations/versions (a test checks it is Alembic's head). A
 #: catalog already there is opened without importing Alembic (a fifth of a second per CLI call).
-HEAD_REVISION = "0003"
+HEAD_REVISION = "0005"
 
 
 def _current_revision(engine: Engine) -> str | None:
@@ -231,6 +231,25 @@ class Catalog:
             row.attempts = (row.attempts or 0) + 1
             row.checks = []  # this attempt's checks are recorded afresh
 
+    def identify(self, run_id: str, launcher_id: Optional[str] = None, shot_count: Optional[int] = None,
+                 campaign: Optional[str] = None) -> None:
+        """Name the run's launcher, shot count and campaign as soon as its run.json gives them (at the
+        start of an attempt), so that a run which then fails is listed under its launcher. Values
+        not given are left as they are."""
+        if not (launcher_id or shot_count is not None or campaign):
+            return
+        with self._session() as s, s.begin():
+            row = s.get(InspectionRun, run_id)
+            if row is None:
+                return
+            if launcher_id:
+                self._launcher(s, launcher_id)
+                row.launcher_id = launcher_id
+            if shot_count is not None:
+                row.shot_count = int(shot_count)
+            if campaign and (launcher_id or row.launcher_id):
+                row.campaign_id = self._campaign(s, launcher_id or row.launcher_id, campaign)
+
     def record_checks(self, run_id: str, checks: Iterable[dict]) -> list[dict]:
         """Merge check verdicts into the run's ``checks``, keyed by ``name``: a check recorded again
         replaces its earlier entry, in place; new ones are appended. Each is a dict with at least
@@ -304,10 +323,15 @@ class Catalog:
                 q = q.where(Alert.cleared_at.is_(None))
             return [_row(r) for r in s.scalars(q)]
 
-    def acknowledge(self, alert_id: int, by: str) -> None:
+    def acknowledge(self, alert_id: int, by: str, note: Optional[str] = None) -> Optional[dict]:
+        """Acknowledge an alert (who, a note, now); returns the alert's row, None if there is no such
+        alert. Acknowledging again replaces the earlier acknowledgement."""
         with self._session() as s, s.begin():
             s.execute(update(Alert).where(Alert.alert_id == alert_id).values(acknowledged_at=utcnow(),
-                                                                            acknowledged_by=by))
+                                                                            acknowledged_by=by,
+                                                                            acknowledged_note=note))
+            row = s.get(Alert, alert_id)
+            return _row(row) if row is not None else None
 
     def sync_alerts(self, records: Iterable[dict], launcher_ids: Iterable[str]) -> dict:
         """Mirror the store's alerts (``pipelines.fleet.alert_records``: the limits file evaluated over

@@ -80,3 +80,5 @@ class Alert(Base):
     raised_run_id: Mapped[Optional[str]] = mapped_column(String(200))
     shot_count: Mapped[Optional[int]] = mapped_column(Integer)
     cleared_run_id: Mapped[Optional[str]] = mapped_column(String(200))
+    # migration 0005: the note of the acknowledgement (Catalog.acknowledge)
+    acknowledged_note: Mapped[Optional[str]] = mapped_column(Text)

@@ -186,7 +186,10 @@ class Store(BoreStore):
                 out[name] = f"read_parquet({sql_string(self._schema_file(name))})"
         for name in FLEET_SCHEMAS:
             path = self._location(fleet_key(name))
-            out[name] = f"read_parquet({sql_string(path if path.exists() else self._schema_file(name))})"
+            schema_file = sql_string(self._schema_file(name))
+            # with the empty schema file, by name: a file written before a column was added reads it as null
+            out[name] = (f"read_parquet([{sql_string(path)}, {schema_file}], union_by_name=true)" if path.exists()
+                         else f"read_parquet({schema_file})")
         return out
 
     def _write_database(self) -> None:

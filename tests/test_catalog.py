@@ -11,7 +11,7 @@ from sqlalchemy import create_engine, inspect, text
 
 from analytics.errors import BoreError, StoreError
 from tests.helpers import ingest, ingest_ok
-from storage.catalog import MIGRATIONS, Catalog, default_catalog_url
+from storage.catalog import HEAD_REVISION, MIGRATIONS, Catalog, default_catalog_url
 from storage.store import Store
 
 from .pg import fresh_database, local_server
@@ -53,7 +53,7 @@ def test_migrations_applied_on_open_and_idempotent(catalog_url):
     assert "thresholds" not in tables
     assert "checks" in {c["name"] for c in insp.get_columns("inspection_runs")}
     with eng.connect() as c:
-        assert c.exec_driver_sql("SELECT version_num FROM alembic_version").scalar() == "0003"
+        assert c.exec_driver_sql("SELECT version_num FROM alembic_version").scalar() == HEAD_REVISION
     eng.dispose()
     cat = Catalog(catalog_url)  # second open: already at head, nothing to do
     assert cat.runs() == []
@@ -140,7 +140,7 @@ def test_alembic_by_hand_takes_the_url_from_its_config(tmp_path, monkeypatch):
     assert not (tmp_path / "not-this.sqlite").exists()
     eng = create_engine(url)
     with eng.connect() as c:
-        assert c.exec_driver_sql("SELECT version_num FROM alembic_version").scalar() == "0003"
+        assert c.exec_driver_sql("SELECT version_num FROM alembic_version").scalar() == HEAD_REVISION
     eng.dispose()
 
 
@@ -195,11 +195,14 @@ def test_store_alerts_are_mirrored_raised_updated_cleared(catalog_url):
     assert cat.sync_alerts([rec], ["L01"]) == {"raised": 0, "updated": 1, "cleared": 0, "active": 1}
     (a,) = cat.alerts(active_only=True)
     assert a["level"] == "warning" and a["limit_value"] == 230.0 and a["source"] == "limits"
-    cat.acknowledge(a["alert_id"], by="planner")
+    acked = cat.acknowledge(a["alert_id"], by="planner", note="rail grinding booked at 1,700 shots")
+    assert acked["acknowledged_note"] == "rail grinding booked at 1,700 shots" and acked["acknowledged_at"]
+    assert cat.acknowledge(a["alert_id"] + 99, by="planner") is None  # no such alert
     rec = dict(rec, status="cleared", cleared_run_id="r2250")
     assert cat.sync_alerts([rec], ["L01"])["cleared"] == 1
     (a,) = cat.alerts()
     assert a["cleared_run_id"] == "r2250" and a["acknowledged_by"] == "planner"
+    assert a["acknowledged_note"] == "rail grinding booked at 1,700 shots"  # kept through the sync
     assert cat.alerts(active_only=True) == []
 
 

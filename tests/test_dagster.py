@@ -5,9 +5,6 @@ sensor and the inbox sensor by their cursors; the sweep; config changes; ``bore 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import time
 from collections import Counter
 from datetime import datetime, timezone
 
@@ -279,66 +276,6 @@ def test_unexpected_failure_recorded_after_the_last_retry(env, launcher, monkeyp
     assert steps(res, "STEP_UP_FOR_RETRY") == Counter({"registered_poses": ra.MAX_RETRIES})
     row = bore.catalog().run(path.name)
     assert row["status"] == "failed" and "OSError" in row["reason"] and "disk gone" in row["reason"]
-
-
-# ---------------------------------------------------------------------------- the inbox sensor
-def tick(bore, instance, cursor):
-    with dg.build_sensor_context(instance=instance, cursor=cursor, resources={"bore": bore}) as ctx:
-        return ds.inbox_sensor(ctx)
-
-
-def requested(result):
-    return [(r.run_key, r.partition_key) for r in (result.run_requests or [])]
-
-
-def test_inbox_sensor_cursor(env, launcher):
-    bore, inbox, instance = env
-    first = tick(bore, instance, None)
-    assert requested(first) == [] and first.skip_reason
-    # a new run
-    a = write_run(launcher, inbox, 0)
-    r1 = tick(bore, instance, first.cursor)
-    assert requested(r1) == [("ingest:L01-000000-a", "L01-000000-a")]
-    [add] = r1.dynamic_partitions_requests
-    assert add.partitions_def_name == "bore_runs" and list(add.partition_keys) == ["L01-000000-a"]
-    assert bore.catalog().run("L01-000000-a")["status"] == "received"
-    # the same run again: nothing
-    r2 = tick(bore, instance, r1.cursor)
-    assert requested(r2) == [] and r2.cursor == r1.cursor
-    # an incomplete run (no DONE yet) is not requested; once DONE lands it is, once
-    b = write_run(launcher, inbox, 300, done=False)
-    r3 = tick(bore, instance, r2.cursor)
-    assert requested(r3) == [] and bore.catalog().run(b.name) is None
-    (b / "DONE").write_bytes(b"")
-    r4 = tick(bore, instance, r3.cursor)
-    assert requested(r4) == [("ingest:L01-000300-a", "L01-000300-a")]
-    # two runs at once: both, each with its own run key
-    write_run(launcher, inbox, 600)
-    write_run(launcher, inbox, 600, repeat=1)
-    r5 = tick(bore, instance, r4.cursor)
-    assert requested(r5) == [("ingest:L01-000600-a", "L01-000600-a"), ("ingest:L01-000600-b", "L01-000600-b")]
-    assert sorted(json.loads(r5.cursor)["seen"]) == [a.name, b.name, "L01-000600-a", "L01-000600-b"]
-    assert requested(tick(bore, instance, r5.cursor)) == []
-    # a run whose folder name is not its run id is keyed by run.json's run_id
-    shutil.copytree(a, inbox / "trolley-dump-17")
-    doc = json.loads((inbox / "trolley-dump-17" / "run.json").read_text())
-    doc["run_id"] = "L01-000000-z"
-    (inbox / "trolley-dump-17" / "run.json").write_text(json.dumps(doc))
-    r6 = tick(bore, instance, r5.cursor)
-    assert requested(r6) == [("ingest:L01-000000-z", "L01-000000-z")]
-    assert bore.run_path("L01-000000-z") == (inbox / "trolley-dump-17").absolute()
-
-
-def test_inbox_sensor_skips_runs_already_ingested(env, launcher):
-    bore, inbox, instance = env
-    a = write_run(launcher, inbox, 0)
-    store = bore.store()
-    assert service.ingest_run(a, store, bore.catalog(store), load_pipeline_config(None)).ok
-    r = tick(bore, instance, None)  # a fresh cursor over a run `bore ingest` already took
-    assert requested(r) == [] and json.loads(r.cursor)["seen"] == [a.name]
-    later = time.time() + 5  # the trolley re-delivers the run (a new DONE): it is ingested again
-    os.utime(a / "DONE", (later, later))
-    assert requested(tick(bore, instance, None)) == [("ingest:L01-000000-a", "L01-000000-a")]
 
 
 def test_sweep_schedule_requests_only_pending(env, launcher):

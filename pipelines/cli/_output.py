@@ -12,6 +12,8 @@ from enum import Enum
 
 import typer
 
+from pipelines.precision import DECIMALS, column_decimals  # noqa: F401  (DECIMALS re-exported)
+
 
 class Fmt(str, Enum):
     table = "table"
@@ -23,28 +25,6 @@ def fail(message: str, code: int = 2):
     """End the command with ``error: MESSAGE`` on stderr (one line, never a traceback)."""
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
-
-
-#: Decimals shown in table output, by the unit at the end of a column's name (longest match first):
-#: 0.1 um, 1 um in mm, 1 urad, 10 ms, ... ``None``: 4 significant digits. CSV and JSON keep full precision.
-DECIMALS: tuple[tuple[str, int | None], ...] = (
-    ("_um_per_shot", None), ("_per_shot", None), ("shot_count", 0), ("_mm2", 1), ("_mm3", 2), ("_um", 1),
-    ("_mm", 3), ("_mrad", 3), ("_rad", 6), ("_px", 3), ("_mb", 1), ("_s", 2), ("_per_s", 1), ("_x", 1),
-    ("p_value", None), ("icc", 3), ("ci_low", 3), ("ci_high", 3), ("coverage", 3), ("coverage_median", 3),
-    ("value", 1), ("threshold", 1),
-)
-
-
-def column_decimals(name: str | None) -> int | None:
-    """The decimals a column shows in a table (None: 4 significant digits), from its unit suffix."""
-    if not name:
-        return None
-    best = None
-    for suffix, dec in DECIMALS:
-        if name == suffix or name.endswith(suffix):
-            if best is None or len(suffix) > len(best[0]):
-                best = (suffix, dec)
-    return best[1] if best else None
 
 
 def fmt_number(v, name: str | None = None) -> str:

@@ -24,7 +24,7 @@ from analytics.errors import BoreError, RunFormatError
 from pipelines import checks, processing, service
 from pipelines.config import load_pipeline_config
 
-from .checks import check_results, check_specs
+from .checks import check_results, check_specs, metadata
 from .resources import BoreResource
 
 RUNS = dg.DynamicPartitionsDefinition(name="bore_runs")
@@ -61,7 +61,7 @@ def _guard(context, catalog, run_id: str, fn: Callable):
 def _checked(bore: BoreResource, catalog, run_id: str, stage: str, **inputs) -> list[dg.AssetCheckResult]:
     results = checks.run_checks(stage, thresholds=bore.thresholds(), **inputs)
     service.apply_checks(catalog, run_id, results)
-    return check_results(results)
+    return check_results(results, run_id)
 
 
 def _f(x) -> float:
@@ -77,7 +77,7 @@ def _asset(**kw):
     return dg.asset(partitions_def=RUNS, group_name=GROUP, retry_policy=RETRY, **kw)
 
 
-@_asset(check_specs=check_specs("validated_run"))
+@_asset(check_specs=check_specs("validated_run", RUNS))
 def validated_run(context: dg.AssetExecutionContext, bore: BoreResource):
     """The run read and validated against bore-run/1 (raw trolley runs extracted first; frames with
     too few points skipped and reported), with the stage settings it is processed with."""
@@ -98,28 +98,28 @@ def validated_run(context: dg.AssetExecutionContext, bore: BoreResource):
 
     vr = _guard(context, cat, run_id, load)
     run = vr.run
-    yield dg.Output(vr, metadata={
+    yield dg.Output(vr, metadata=metadata({
         "launcher_id": run.meta.launcher_id, "shot_count": run.meta.shot_count, "source": str(path),
         "frames": run.n_frames, "frames_total": run.n_frames_total, "frames_skipped": len(run.skipped),
-        "points": run.n_points_total, "config_hash": vr.config.hash()})
+        "points": run.n_points_total, "config_hash": vr.config.hash()}))
     yield from _checked(bore, cat, run_id, "validated_run", run=run)
 
 
-@_asset(check_specs=check_specs("registered_poses"))
+@_asset(check_specs=check_specs("registered_poses", RUNS))
 def registered_poses(context: dg.AssetExecutionContext, bore: BoreResource, validated_run: ValidatedRun):
     """Pose of every frame: coarse LS circle/parabola fits, then trimmed ICP."""
     run_id, cat = context.partition_key, bore.catalog()
     t0 = time.perf_counter()
     reg = _guard(context, cat, run_id, lambda: processing.register_run(validated_run.run, validated_run.config))
     rms = _f(np.nanmedian(reg.rms_um)) if reg.registered.any() else float("nan")
-    yield dg.Output(reg, metadata={"frames": reg.n_frames, "rms_median_um": rms,
+    yield dg.Output(reg, metadata=metadata({"frames": reg.n_frames, "rms_median_um": rms,
                                    "converged_fraction": float(reg.converged.mean()) if reg.n_frames else 0.0,
                                    "iterations_mean": _f(reg.iterations.mean()) if reg.n_frames else 0.0,
-                                   "register_s": time.perf_counter() - t0})
+                                   "register_s": time.perf_counter() - t0}))
     yield from _checked(bore, cat, run_id, "registered_poses", registration=reg)
 
 
-@_asset(check_specs=check_specs("deviation_grid"))
+@_asset(check_specs=check_specs("deviation_grid", RUNS))
 def deviation_grid(context: dg.AssetExecutionContext, bore: BoreResource, validated_run: ValidatedRun,
                    registered_poses):
     """Signed deviation from the design contour per frame and contour bin (+ wear, - deposit)."""
@@ -127,13 +127,13 @@ def deviation_grid(context: dg.AssetExecutionContext, bore: BoreResource, valida
     grid = _guard(context, cat, run_id,
                   lambda: processing.grid_run(validated_run.run, registered_poses, validated_run.config))
     cov = grid.coverage()
-    yield dg.Output(grid, metadata={"cells": int(grid.deviation_um.size),
+    yield dg.Output(grid, metadata=metadata({"cells": int(grid.deviation_um.size),
                                     "coverage_median": _f(np.median(cov)) if cov.size else 0.0,
-                                    "worst_deviation_um": _worst(grid.deviation_um)})
+                                    "worst_deviation_um": _worst(grid.deviation_um)}))
     yield from _checked(bore, cat, run_id, "deviation_grid", grid=grid)
 
 
-@_asset(check_specs=check_specs("straightness"))
+@_asset(check_specs=check_specs("straightness", RUNS))
 def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validated_run: ValidatedRun,
                  registered_poses):
     """Straightness of the bore (eq. 8): side and arch deviation from the chord, per frame; the
@@ -142,10 +142,10 @@ def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validate
     st, warnings = _guard(context, cat, run_id,
                           lambda: processing.straightness_run(validated_run.run, registered_poses))
     finite = np.isfinite(st.side_um).any()
-    yield dg.Output((st, warnings), metadata={
+    yield dg.Output((st, warnings), metadata=metadata({
         "max_abs_side_um": _f(np.nanmax(np.abs(st.side_um))) if finite else float("nan"),
         "max_abs_arch_um": _f(np.nanmax(np.abs(st.arch_um))) if np.isfinite(st.arch_um).any() else float("nan"),
-        "warnings": "; ".join(warnings)})
+        "warnings": "; ".join(warnings)}))
     yield from _checked(bore, cat, run_id, "straightness", run=validated_run.run)
 
 
@@ -173,11 +173,11 @@ def stored_run(context: dg.AssetExecutionContext, bore: BoreResource, validated_
                                         region_summary, {})
     # the verdicts are in the catalog already (service.apply_checks, stage by stage)
     rep = _guard(context, cat, run_id, lambda: service.store_run(store, cat, results, validated_run.source, t0))
-    return dg.MaterializeResult(metadata={
+    return dg.MaterializeResult(metadata=metadata({
         "launcher_id": rep.launcher_id, "shot_count": rep.shot_count, "store_path": str(rep.store_path),
         "frames": rep.n_frames, "frames_skipped": rep.n_skipped, "points": run.n_points_total,
         "rms_median_um": _f(rep.rms_median_um), "worst_deviation_um": _worst(deviation_grid.deviation_um),
-        "config_hash": config.hash(), "warnings": "; ".join(rep.warnings)})
+        "config_hash": config.hash(), "warnings": "; ".join(rep.warnings)}))
 
 
 PER_RUN = [validated_run, registered_poses, deviation_grid, straightness, region_summary, stored_run]

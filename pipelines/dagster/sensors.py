@@ -37,33 +37,55 @@ def _record_received(cat, rid: str, path: Path, doc: dict) -> None:
     cat.received(rid, str(path), typed("launcher_id", str), typed("shot_count", int), typed("campaign", str))
 
 
+def _done_mtime(path: Path) -> float:
+    return (path / "DONE").stat().st_mtime
+
+
+def _read_cursor(cursor: str | None) -> tuple[dict[str, float], set[str]]:
+    """The inbox cursor: run id -> the DONE mtime last handled; and the run ids of a cursor of the
+    earlier format (a list, ``{"seen": [...]}``), taken as handled at their present DONE."""
+    doc = json.loads(cursor) if cursor else {}
+    return {k: float(v) for k, v in doc.get("done", {}).items()}, set(doc.get("seen", []))
+
+
 @dg.sensor(job=ingest_job, minimum_interval_seconds=5, default_status=dg.DefaultSensorStatus.RUNNING)
 def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
     """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
-    ingestion once (run_key ingest:<run_id>). The cursor is the set of run ids already handled, so a
-    run is never requested twice, and one that lands while a tick runs is picked up by the next tick
-    (nothing is skipped by time). A run the catalog shows ingested after its DONE was written is not
-    requested again (e.g. when the cursor starts empty over runs `bore ingest` or the demo took)."""
-    seen = set(json.loads(context.cursor)["seen"]) if context.cursor else set()
-    new, done_before, cat = [], [], None
+    ingestion once per delivery. The cursor holds, per run id, the modification time of the DONE it
+    handled, so a run is requested once, one that lands while a tick runs is picked up by the next
+    tick (nothing is skipped by time), and a run **re-delivered** under the same run_id (the trolley
+    or an operator writes a newer DONE, e.g. after fixing a refused run) is requested again, with
+    run key ``ingest:<run_id>:<DONE mtime ns>`` (the first delivery's is ``ingest:<run_id>``). A
+    delivery the catalog shows finished (ingested or failed) after its DONE was written is not
+    requested (e.g. when the cursor starts empty over runs `bore ingest` or the demo took)."""
+    handled, legacy = _read_cursor(context.cursor)
+    new, cat = [], None
     for rid, path, doc in complete_runs(Path(bore.inbox_dir)):
-        if rid in seen or rid in {n for n, _ in new} or rid in done_before:
+        if rid in {n for n, _, _ in new}:
+            continue
+        done = _done_mtime(path)
+        if rid in legacy and rid not in handled:
+            handled[rid] = done
+        before = handled.get(rid)
+        if before is not None and done <= before:
             continue
         cat = cat or bore.catalog()
         row = cat.run(rid)
-        if row and row["status"] == "ingested" and row["finished_at"] and \
-                row["finished_at"].timestamp() > (path / "DONE").stat().st_mtime:
-            done_before.append(rid)  # already ingested (by `bore ingest`, the demo, or a lost cursor)
+        finished = row is not None and row["status"] in ("ingested", "failed") and row["finished_at"] is not None
+        if finished and row["finished_at"].timestamp() > done:
+            handled[rid] = done  # this delivery was taken already (by `bore ingest`, the demo, or a lost cursor)
             continue
         _record_received(cat, rid, path, doc)
-        new.append((rid, path))
-    cursor = json.dumps({"seen": sorted(seen | {r for r, _ in new} | set(done_before))})
+        key = f"ingest:{rid}:{int(done * 1e9)}" if before is not None or finished else f"ingest:{rid}"
+        new.append((rid, path, key))
+        handled[rid] = done
+    cursor = json.dumps({"done": dict(sorted(handled.items()))})
     if not new:
         return dg.SensorResult(skip_reason="no new complete runs in the inbox", cursor=cursor)
     return dg.SensorResult(
-        run_requests=[dg.RunRequest(run_key=f"ingest:{rid}", partition_key=rid, tags={"bore/source": str(p)})
-                      for rid, p in new],
-        dynamic_partitions_requests=[RUNS.build_add_request([rid for rid, _ in new])],
+        run_requests=[dg.RunRequest(run_key=key, partition_key=rid, tags={"bore/source": str(p)})
+                      for rid, p, key in new],
+        dynamic_partitions_requests=[RUNS.build_add_request(sorted({rid for rid, _, _ in new}))],
         cursor=cursor)
 
 

@@ -1,0 +1,76 @@
+"""Where alerts and findings are in the bore: the ``storage.fleet.LOCATION`` columns (run, frame,
+z_mm, s_mm, region) filled in from the stored runs.
+
+- A region's alert (``p99_um``, ``mean_um``, ``max_um``, their rates): the cell of the region with
+  the largest deviation in the alert's latest run; ``min_um`` / ``p01_um`` (deposit): the lowest.
+- A straightness alert (region ``bore``): the frame of the largest ``|side_um|`` (``|arch_um|``) of
+  the run; ``s_mm`` is null (the whole cross-section).
+- A finding: its peak (``z_peak_mm``, ``s_peak_mm``) and the run's frame nearest to it.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["locate_alerts", "locate_findings"]
+
+LOW_METRICS = ("min_um", "p01_um")
+
+
+def _base(metric: str) -> str:
+    return metric.partition("_rate_vs_")[0]
+
+
+def locate_alerts(store, rows: list[dict]) -> list[dict]:
+    """``rows`` (alert dicts with run_id, region, metric) with ``frame``, ``z_mm``, ``s_mm`` set."""
+    runs = sorted({r["run_id"] for r in rows if r.get("run_id")})
+    if not runs:
+        return rows
+    cells = {(c["run_id"], c["region"]): c for c in store.query(
+        "SELECT run_id, region, arg_max(frame, deviation_um) AS hi_frame, arg_max(z_mm, deviation_um) AS hi_z, "
+        "arg_max(s_mm, deviation_um) AS hi_s, arg_min(frame, deviation_um) AS lo_frame, "
+        "arg_min(z_mm, deviation_um) AS lo_z, arg_min(s_mm, deviation_um) AS lo_s "
+        "FROM deviation WHERE list_contains(?, run_id) AND deviation_um IS NOT NULL GROUP BY run_id, region",
+        [runs]).to_pylist()}
+    bows = {b["run_id"]: b for b in store.query(
+        "SELECT run_id, arg_max(frame, abs(side_um)) AS side_frame, arg_max(z_mm, abs(side_um)) AS side_z, "
+        "arg_max(frame, abs(arch_um)) AS arch_frame, arg_max(z_mm, abs(arch_um)) AS arch_z "
+        "FROM straightness WHERE list_contains(?, run_id) AND isfinite(side_um) AND isfinite(arch_um) "
+        "GROUP BY run_id", [runs]).to_pylist()}
+    out = []
+    for r in rows:
+        loc = {"frame": None, "z_mm": None, "s_mm": None}
+        if r["region"] == "bore":
+            b = bows.get(r["run_id"])
+            axis = "arch" if "arch" in r["metric"] else "side"
+            if b is not None:
+                loc = {"frame": b[f"{axis}_frame"], "z_mm": b[f"{axis}_z"], "s_mm": None}
+        else:
+            c = cells.get((r["run_id"], r["region"]))
+            side = "lo" if _base(r["metric"]) in LOW_METRICS else "hi"
+            if c is not None:
+                loc = {"frame": c[f"{side}_frame"], "z_mm": c[f"{side}_z"], "s_mm": c[f"{side}_s"]}
+        out.append(dict(r, **loc))
+    return out
+
+
+def locate_findings(store, rows: list[dict]) -> list[dict]:
+    """``rows`` (finding dicts with run_id, z_peak_mm, s_peak_mm) with the location columns set."""
+    runs = sorted({r["run_id"] for r in rows})
+    if not runs:
+        return rows
+    poses = store.query("SELECT run_id, frame, z_mm FROM poses WHERE list_contains(?, run_id) AND isfinite(z_mm)",
+                        [runs]).to_pydict()
+    by_run: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    rid = np.asarray(poses["run_id"], dtype=object)
+    for r in runs:
+        m = rid == r
+        by_run[r] = (np.asarray(poses["frame"])[m], np.asarray(poses["z_mm"], float)[m])
+    out = []
+    for f in rows:
+        frames, z = by_run.get(f["run_id"], (np.array([]), np.array([])))
+        zp = f["z_peak_mm"]
+        frame = int(frames[np.argmin(np.abs(z - zp))]) if z.size and zp is not None and math.isfinite(zp) else None
+        out.append(dict(f, frame=frame, z_mm=zp, s_mm=f["s_peak_mm"]))
+    return out

@@ -1,0 +1,76 @@
+"""The ``maintenance_plan`` fleet dataset (one row per launcher, region and metric with limits): the
+current level, the forecast shot count to each level with its 90 % interval, urgency and the
+suggested next inspection (the rules: ``analytics/plan.py``). Filled by the fleet refresh
+(``pipelines.fleet.refresh_launcher``) from the same fits as ``wear_trends``; read by ``bore plan``
+and the report's first table (:func:`launcher_plan`)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from analytics.limits import MaintenanceLimits
+from analytics.plan import PlanItem, inspection_cadence_shots, plan_item, urgency_key
+from analytics.wear import TrendConfig, fit_trend
+
+__all__ = ["plan_rows", "launcher_plan", "next_inspection_of"]
+
+
+def _row(launcher_id: str, urgency: int, item: PlanItem, run_id: str, start_shots: int) -> dict:
+    tr, nf = item.trend, item.next_forecast
+    row = {"launcher_id": launcher_id, "urgency": urgency, "region": item.region, "metric": item.metric,
+           "run_id": run_id, "shot_count": item.shot_count, "value_um": item.value_um, "level": item.level,
+           "next_level": item.next_level, "rate_um_per_shot": tr.rate_um_per_shot,
+           "rate_low_um_per_shot": tr.rate_low_um_per_shot, "rate_high_um_per_shot": tr.rate_high_um_per_shot,
+           "next_level_shot_count": nf.shot_count if nf else math.nan,
+           "next_level_low_shot_count": nf.low_shot_count if nf else math.nan,
+           "next_level_high_shot_count": nf.high_shot_count if nf else math.nan,
+           "forecast_status": nf.status if nf else "limit reached",
+           "next_inspection_shot_count": item.next_inspection_shot_count,
+           "next_inspection_rule": item.next_inspection_rule, "since_maintenance_shot_count": start_shots,
+           "n_runs": tr.n_runs}
+    for f in item.forecasts:
+        row.update({f"{f.level}_um": f.threshold_um, f"{f.level}_shot_count": f.shot_count,
+                    f"{f.level}_low_shot_count": f.low_shot_count, f"{f.level}_high_shot_count": f.high_shot_count})
+    return row
+
+
+def plan_rows(launcher_id: str, runs: list[dict], shots: np.ndarray, obs: dict, start: int,
+              limits: MaintenanceLimits, cfg: TrendConfig) -> list[dict]:
+    """The plan's rows, most urgent first: ``runs`` in inspection order, ``shots`` their shot counts,
+    ``obs[(region, metric)]`` the values per run, ``start`` the first run since the last maintenance
+    (the same inputs and fit as ``wear_trends``)."""
+    if not runs:
+        return []
+    cadence = inspection_cadence_shots(shots)
+    items = []
+    for (region, metric), v in sorted(obs.items()):
+        lv = limits.levels_for(region, metric)
+        if lv is None:
+            continue
+        tr = fit_trend(shots[start:], v[start:], cfg)
+        ok = np.isfinite(v)
+        latest = float(v[ok][-1]) if ok.any() else math.nan
+        run_id = runs[int(np.flatnonzero(ok)[-1])]["run_id"] if ok.any() else runs[-1]["run_id"]
+        items.append((plan_item(region, metric, tr, lv, latest, int(shots[-1]), cadence), run_id))
+    items.sort(key=lambda it: urgency_key(it[0]))
+    return [_row(launcher_id, i, item, rid, int(shots[start])) for i, (item, rid) in enumerate(items, 1)]
+
+
+def launcher_plan(store, launcher_id: str | None = None) -> list[dict]:
+    """The stored plan rows (of one launcher, or every launcher), most urgent first."""
+    where, params = ("WHERE launcher_id = ? ", [launcher_id]) if launcher_id else ("", [])
+    return store.query(f"SELECT * FROM maintenance_plan {where}ORDER BY launcher_id, urgency", params).to_pylist()
+
+
+def next_inspection_of(rows: list[dict]) -> tuple[float, str] | None:
+    """The launcher's suggested next inspection: the earliest of its rows', with that row's rule and
+    what it is about; None without rows or suggestions."""
+    best = [r for r in rows if r["next_inspection_shot_count"] is not None
+            and math.isfinite(r["next_inspection_shot_count"])]
+    if not best:
+        return None
+    r = min(best, key=lambda r: (r["next_inspection_shot_count"], r["urgency"]))
+    what = f"{r['region']} {r['metric']}"
+    return r["next_inspection_shot_count"], f"{r['next_inspection_rule']} ({what})"
+
