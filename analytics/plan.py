@@ -86,7 +86,7 @@ class PlanItem:
             return float(self.shot_count)
         if f.status != "ok":
             # the fitted line is past the level while the latest inspection is not: due now
-            return float(self.shot_count) if f.status == "already reached" else math.inf
+            return float(self.shot_count) if f.status.startswith("the trend line is past it") else math.inf
         lo = f.low_shot_count
         if math.isfinite(lo):
             return max(lo, float(self.shot_count))
@@ -123,15 +123,14 @@ def next_inspection(current_shot_count: float, level: str, next_level: str | Non
     if math.isfinite(earliest_shot_count) and earliest_shot_count < by_cadence:
         soonest = cur + (MIN_INTERVAL_FRACTION * cadence_shots if has_cadence else 0.0)
         if earliest_shot_count > soonest:
-            return rounded(earliest_shot_count), (f"before {next_level} may be reached: "
-                                                  f"{earliest_shot_count:,.0f} shots, the 90 % interval's lower end")
+            return rounded(earliest_shot_count), (f"before {next_level} may be reached "
+                                                  f"({earliest_shot_count:,.0f} shots, 90 % interval)")
         if has_cadence:
-            return rounded(soonest), (f"{next_level} may be reached within a quarter of the usual interval "
-                                      f"(90 % interval from {earliest_shot_count:,.0f} shots): inspect after "
-                                      f"{MIN_INTERVAL_FRACTION * cadence_shots:,.0f} shots")
+            return rounded(soonest), (f"{next_level} may be reached within a quarter interval "
+                                      f"(90 % interval): inspect after {MIN_INTERVAL_FRACTION * cadence_shots:,.0f} shots")
         return cur, f"{next_level} may already be reached (90 % interval): inspect now"
     if has_cadence:
-        return rounded(by_cadence), f"the usual interval ({cadence_shots:,.0f} shots) after the latest inspection"
+        return rounded(by_cadence), f"the usual interval of {cadence_shots:,.0f} shots"
     return float("nan"), "one inspection so far: no interval yet"
 
 
@@ -148,7 +147,8 @@ def plan_item(region: str, metric: str, trend: Trend, levels: Levels, value_um: 
             forecasts.append(LevelForecast(name, float(thr), nan, nan, nan, "reached"))
             continue
         f = trend.forecast(float(thr), levels.below)
-        forecasts.append(LevelForecast(name, float(thr), f.shots, f.shots_low, f.shots_high, f.status))
+        status = "the trend line is past it, the latest inspection not yet" if f.status == "already reached" else f.status
+        forecasts.append(LevelForecast(name, float(thr), f.shots, f.shots_low, f.shots_high, status))
     next_level = LEVELS[reached] if reached < len(LEVELS) else None
     item = PlanItem(region, metric, float(value_um), int(current_shot_count), level, next_level, tuple(forecasts),
                     trend, float("nan"), "")

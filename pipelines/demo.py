@@ -76,7 +76,7 @@ def run_demo(out: Path, frames: int = 833, seed: int = 0, dagster: bool = True,
     _where_to_look(store, runs_dir, home, dagster, echo)
     echo("Open alerts (limits: the packaged EXAMPLE values unless STORE/limits.toml exists):")
     echo(format_table(store.query(ALERTS_SQL)).rstrip("\n"))
-    report_path = write_report(store, LAUNCHER, out / f"report-{LAUNCHER}.html")
+    report_path = write_report(store, LAUNCHER, out / f"report-{LAUNCHER}.html", catalog=open_catalog(store))
     echo(f"Report for the maintenance planner: {report_path.absolute()}")
     return report_path
 

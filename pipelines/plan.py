@@ -13,7 +13,11 @@ from analytics.limits import MaintenanceLimits
 from analytics.plan import PlanItem, inspection_cadence_shots, plan_item, urgency_key
 from analytics.wear import TrendConfig, fit_trend
 
-__all__ = ["plan_rows", "launcher_plan", "next_inspection_of"]
+__all__ = ["plan_rows", "launcher_plan", "next_inspection_of", "forecast_text", "reached", "HORIZON_X"]
+
+#: Forecasts beyond this many times the latest shot count are shown as ``> N`` (a straight line
+#: carried that far past the inspections says only "not soon"; the view keeps the number).
+HORIZON_X = 10
 
 
 def _row(launcher_id: str, urgency: int, item: PlanItem, run_id: str, start_shots: int) -> dict:
@@ -71,6 +75,30 @@ def next_inspection_of(rows: list[dict]) -> tuple[float, str] | None:
     if not best:
         return None
     r = min(best, key=lambda r: (r["next_inspection_shot_count"], r["urgency"]))
-    what = f"{r['region']} {r['metric']}"
-    return r["next_inspection_shot_count"], f"{r['next_inspection_rule']} ({what})"
+    return r["next_inspection_shot_count"], f"{r['region']} {r['metric']}: {r['next_inspection_rule']}"
 
+
+
+def reached(row: dict, level: str) -> bool:
+    """True if the plan row's current level is ``level`` or beyond."""
+    order = ("none", "watch", "warning", "limit")
+    return order.index(row["level"]) >= order.index(level)
+
+
+def forecast_text(shots, low, high, is_reached: bool = False, horizon: float = math.inf,
+                  thousands: bool = False) -> str:
+    """A forecast as ``3225 [3000-3482]`` (``3,225 [3,000-3,482]`` with ``thousands``; ``open`` for an
+    open bound), ``reached``, ``> N`` beyond ``horizon``, or ``-`` when there is none."""
+    if is_reached:
+        return "reached"
+    if shots is None or not math.isfinite(shots):
+        return "-"
+    f = "{:,.0f}" if thousands else "{:.0f}"
+    if shots > horizon:
+        return "> " + f.format(horizon)
+
+    def one(v):
+        if v is None or math.isnan(v):
+            return "?"
+        return "open" if math.isinf(v) else f.format(v)
+    return f"{f.format(shots)} [{one(low)}-{one(high)}]"

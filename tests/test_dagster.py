@@ -97,7 +97,7 @@ def test_definitions_load():
     repo = dd.defs.get_repository_def()
     keys = {k.to_user_string() for k in repo.asset_graph.get_all_asset_keys()}
     assert keys == {"validated_run", "registered_poses", "deviation_grid", "straightness", "region_summary",
-                    "stored_run", "wear_trends", "maintenance_alerts"}
+                    "stored_run", "wear_trends", "maintenance_alerts", "inspections"}
     for job in ("ingest_run_job", "reprocess_launcher_job", "fleet_job", "ingest_run_multiprocess_job"):
         assert dd.defs.resolve_job_def(job) is not None
     assert {s.name for s in repo.sensor_defs} == {"inbox_sensor", "fleet_sensor", "config_change_sensor"}
@@ -151,6 +151,8 @@ def test_every_asset_materialises_and_equals_service_ingest(env, launcher, tmp_p
     open_in_store = Store(bore.store_dir).query("SELECT count(*) AS n FROM alerts WHERE status = 'open'").column(0)[0].as_py()
     assert len(active) == open_in_store == meta(fleet, "maintenance_alerts")["limits_active"]
     assert all(a["source"] == "limits" for a in active)  # the one alert engine
+    seen = meta(fleet, "inspections")  # what happened to every run, as a Markdown table
+    assert seen["runs"] == 1 and seen["runs ingested"] == 1 and f"| {path.name} | L01 | 300 | ingested" in seen["inspections"]
 
 
 def test_fleet_sensor_by_cursor(env, launcher):

@@ -13,6 +13,7 @@ module             commands
 ``trolley``        ``calibrate``, ``simulate-trolley``, ``extract``, ``acquire``
 ``bench``          ``bench accuracy|registration|ingest|extraction|trolley|fleet``
 ``export``         ``export``
+``plan``           ``plan``, ``alerts``, ``alerts ack``
 =================  ============================================================================
 
 Help follows click's conventions (``_help.BoreCommand``); ``bore --version`` prints the version.
@@ -73,9 +74,9 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     pass
 
 
-from . import bench, export, ingest, query, simulate, trolley  # noqa: E402  (each registers its commands on app)
+from . import bench, export, ingest, plan, query, simulate, trolley  # noqa: E402  (each registers its commands on app)
 
-for _module in (simulate, ingest, query, export, trolley, bench):
+for _module in (simulate, ingest, query, plan, export, trolley, bench):
     _module.register(app)
 
 

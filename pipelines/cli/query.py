@@ -70,8 +70,10 @@ def report(
 ):
     """Write the maintenance planner's HTML report of a launcher.
 
-    One self-contained file: open alerts first, findings since the last inspection, runs, the latest
-    deviation map, straightness, trends with limits and forecasts. Progress goes to stderr."""
+    One self-contained file: when to act first (the maintenance plan), open alerts with where they
+    are, the latest deviation map with crops, the worst frame's cross-section, the changes since the
+    previous inspection, trends, straightness, hot spots and every inspection run. Progress goes to
+    stderr."""
     from ._output import Stages
 
     stages = Stages("report")
@@ -80,7 +82,8 @@ def report(
     launcher = pick_launcher(st, launcher)
     from pipelines.report import write_report
 
-    path = write_report(st, launcher, out or Path(f"report-{launcher}.html"), progress=stages)
+    path = write_report(st, launcher, out or Path(f"report-{launcher}.html"), progress=stages,
+                        catalog=open_catalog(st, create=False))
     typer.echo(f"report written: {path.absolute()}")
 
 

@@ -7,6 +7,7 @@ runs were just stored); empty means every launcher in the store."""
 import dagster as dg
 
 from pipelines import service
+from pipelines.inspections import inspection_rows, markdown_table
 
 from .resources import BoreResource
 from .run_assets import RETRY, stored_run
@@ -60,4 +61,18 @@ def maintenance_alerts(context: dg.AssetExecutionContext, config: FleetScope,
     return dg.MaterializeResult(metadata={"launchers": len(launchers), **{f"limits_{k}": v for k, v in counts.items()}})
 
 
-FLEET = [wear_trends, maintenance_alerts]
+@dg.asset(deps=[maintenance_alerts], group_name=GROUP, retry_policy=RETRY)
+def inspections(context: dg.AssetExecutionContext, bore: BoreResource) -> dg.MaterializeResult:
+    """What happened to every inspection run the catalog has seen: ingested (with warnings), refused
+    by which check or as bad input (with the reason), failed, or still waiting; a Markdown table (the
+    same rows as the report's "Every inspection run" and `bore runs`)."""
+    rows = inspection_rows(bore.catalog())
+    by = {}
+    for r in rows:
+        key = r["outcome"].split(",")[0].split(":")[0]
+        by[key] = by.get(key, 0) + 1
+    return dg.MaterializeResult(metadata={"runs": len(rows), **{f"runs {k}": v for k, v in sorted(by.items())},
+                                          "inspections": dg.MetadataValue.md(markdown_table(rows))})
+
+
+FLEET = [wear_trends, maintenance_alerts, inspections]
