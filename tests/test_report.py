@@ -31,12 +31,13 @@ def test_report_is_self_contained_with_alerts_first(small_store, tmp_path):
     text = out.read_text()
     assert not re.search(r"""(src|href)=["']?(https?:|//|file:)""", text)
     assert text.count("data:image/png;base64,") >= 5
-    order = [text.index(h) for h in ("Open alerts", "Changes since the previous inspection", "Inspections",
-                                     "Latest deviation map", "Straightness", "Wear trends", "Cleared alerts")]
+    order = [text.index(h) for h in ("Time to act", "Open alerts", "Latest deviation map", "Cross-section",
+                                     "Changes since the previous inspection", "Wear trends", "Straightness",
+                                     "Where it wears", "Every inspection run", "Cleared alerts")]
     assert order == sorted(order)
     # the 5 mm foreign body of the last run: an open LIMIT alert and a finding on the left insulator
     assert "left insulator" in text and "LIMIT" in text and "EXAMPLE limits" in text
-    assert "deposit" in text.split("Changes since the previous inspection")[1].split("Inspections")[0]
+    assert "deposit" in text.split("Changes since the previous inspection")[1].split("Wear trends")[0]
 
 
 def test_report_of_an_unknown_launcher_is_one_line(small_store, tmp_path):

@@ -12,7 +12,7 @@ from ._common import STORE_HELP, floats, open_catalog, open_store, pick_launcher
 from ._help import BoreCommand
 from ._output import Fmt, fail, format_table, print_table, rows_table
 
-RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "front_end", "attempts",
+RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "outcome", "reason", "config_hash", "front_end", "attempts",
                "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at"]
 #: ``bore runs`` without ``--wide``: what fits 120 columns (the reason is cut to fit)
 RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "rms_median_um", "finished_at", "reason"]
@@ -45,8 +45,9 @@ def runs(
 ):
     """List the run catalog: every inspection run seen, with its state and reason.
 
-    States are received, processing, ingested or failed (with the reason); --wide adds the config
-    hash, front end, attempts, skipped frames and times. The catalog is $BORE_CATALOG_URL, else
+    States are received, processing, ingested or failed (with the reason: refused by a check, refused
+    as bad input, or failed); a failed run is listed under its launcher whenever its run.json names
+    one. --wide adds the outcome, config hash, front end, attempts, skipped frames and times. The catalog is $BORE_CATALOG_URL, else
     catalog.sqlite in the store."""
     import pyarrow as pa
 
@@ -54,7 +55,10 @@ def runs(
 
     if status and status not in STATUSES:
         fail(f"--status: expected one of {', '.join(STATUSES)}, got {status!r}")
-    rows = open_catalog(store, create=False).runs(launcher_id=launcher, status=status)
+    from pipelines.inspections import outcome
+
+    rows = [dict(r, outcome=outcome(r)) for r in open_catalog(store, create=False).runs(launcher_id=launcher,
+                                                                                          status=status)]
     cols = RUN_COLUMNS if wide or format is not Fmt.table else RUN_COLUMNS_NARROW
     table = pa.table({c: pa.array([r[c] for r in rows]) if rows else pa.array([], pa.string()) for c in cols})
     text = format_table(table, format, max_width=None if wide else TABLE_WIDTH, shrink="reason")
