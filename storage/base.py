@@ -81,7 +81,7 @@ def parquet_bytes(table: pa.Table) -> bytes:
 class BoreStore(abc.ABC):
     """A store of inspection runs and fleet datasets, queried with DuckDB SQL over its views
     (``runs``, ``poses``, ``deviation``, ``straightness``, ``region_summary``, ``wear_trends``,
-    ``alerts``, ``findings``, ``wear_rate_map``)."""
+    ``alerts``, ``findings``, ``wear_rate_map``, ``maintenance_plan``)."""
 
     #: Where the store is, as users name it: the folder (``Path``) or the ``s3://bucket/prefix`` URL.
     root: Location

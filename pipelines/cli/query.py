@@ -21,7 +21,8 @@ TABLE_WIDTH = 120
 
 def query(
     sql: str = typer.Argument(..., metavar="SQL", help="DuckDB SQL over the views: runs, poses, deviation, straightness, "
-                                                       "region_summary, wear_trends, alerts, findings, wear_rate_map; "
+                                                       "region_summary, wear_trends, alerts, findings, wear_rate_map, "
+                                                       "maintenance_plan; "
                                                        "'-' reads it from stdin."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format: table (numbers rounded to their unit's "
