@@ -37,7 +37,8 @@ def _regions(ax, bins, z0, label: bool = True, s_lo=None, s_hi=None):
     for s0, s1, name in region_spans(bins):
         if s_lo is not None and (s1 < s_lo or s0 > s_hi):
             continue
-        ax.axhline(s0, color="k", lw=0.6, ls="--")
+        if s_lo is None or s_lo <= s0 <= s_hi:  # a boundary outside a crop would stretch its axis
+            ax.axhline(s0, color="k", lw=0.6, ls="--")
         if label:
             mid = 0.5 * (max(s0, s_lo if s_lo is not None else s0) + min(s1, s_hi if s_hi is not None else s1))
             ax.text(z0, mid, f" {name}", va="center", ha="left", fontsize=8,
@@ -93,6 +94,7 @@ def crop(grid, bins, z_mm: float, s_mm: float, title: str, half_z_mm: float = 80
                    extent=[zs[0] - 0.5 * grid.step_mm, zs[-1] + 0.5 * grid.step_mm,
                            ss[0] - 0.5 * bins.bin_mm, ss[-1] + 0.5 * bins.bin_mm])
     _regions(ax, bins, zs[0], label=False, s_lo=ss[0], s_hi=ss[-1])
+    ax.set_ylim(ss[0] - 0.5 * bins.bin_mm, ss[-1] + 0.5 * bins.bin_mm)
     if box is not None:
         ax.add_patch(Rectangle((box[0], box[2]), box[1] - box[0], box[3] - box[2], fill=False, ec="lime", lw=1.5))
     ax.plot([z_mm], [s_mm], "o", ms=14, mfc="none", mec="k", mew=1.5)
