@@ -79,7 +79,8 @@ def test_query_reads_sql_from_stdin(one_launcher):
 
 
 @pytest.mark.parametrize("args", [("query", "SELECT 1"), ("runs",), ("report",), ("repeatability",), ("refresh",),
-                                  ("export", "L01-000000-a")])
+                                  ("export", "L01-000000-a"), ("plan",), ("alerts",),
+                                  ("alerts", "ack", "1", "--note", "x")])
 def test_reading_commands_refuse_a_missing_store_and_create_nothing(tmp_path, args):
     missing = tmp_path / "typo-store"
     r = cli(*args, "--store", missing)

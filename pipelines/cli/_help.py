@@ -82,7 +82,14 @@ class BoreCommand(TyperCommand):
 
 
 class BoreGroup(TyperGroup):
-    """A command group whose listing shows each command's whole first sentence."""
+    """A command group whose listing shows each command's whole first sentence (and whose own
+    options, if any, take click's value names, as :class:`BoreCommand`'s)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        for p in self.params:
+            if p.param_type_name == "option" and p.metavar is None and not p.is_flag and not p.count:
+                p.metavar = type_metavar(p)
 
     def get_short_help_str(self, limit: int = 45) -> str:
         return self.short_help or first_sentence(self.help)

@@ -12,8 +12,8 @@ from ._common import STORE_HELP, floats, open_catalog, open_store, pick_launcher
 from ._help import BoreCommand
 from ._output import Fmt, fail, format_table, print_table, rows_table
 
-RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "outcome", "reason", "config_hash", "front_end", "attempts",
-               "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at"]
+RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "front_end", "attempts",
+               "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at", "outcome"]
 #: ``bore runs`` without ``--wide``: what fits 120 columns (the reason is cut to fit)
 RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "rms_median_um", "finished_at", "reason"]
 TABLE_WIDTH = 120
