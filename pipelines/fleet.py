@@ -1,6 +1,8 @@
 """Fleet-level results of one launcher, recomputed from the store after an ingest: wear trends and
-forecasts, the common z grid with its wear-rate map, change findings between consecutive
-inspections, and alerts against the limits. Load, call the pure core (analytics/), store.
+forecasts, the maintenance plan (``pipelines/plan.py``: forecast to every level, urgency, next
+inspection), the common z grid with its wear-rate map, change findings between consecutive
+inspections, and alerts against the limits, alerts and findings with their place in the bore
+(``pipelines/locate.py``). Load, call the pure core (analytics/), store.
 
 Limits are read from, in order: the ``limits`` path given, ``STORE/limits.toml``, or the packaged
 example ``pipelines/limits.example.toml`` (example values; the alerts name the file they used).

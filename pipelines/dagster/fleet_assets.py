@@ -1,8 +1,9 @@
-"""Fleet assets over the stored runs: each launcher's wear trends, forecasts, findings, wear-rate map
-and alerts recomputed against the maintenance limits file (``service.refresh_fleet``), then the
-store's alerts mirrored into the catalog (``service.sync_alerts``): the limits file is the one alert
-engine. Both take an optional ``launchers`` config (what the fleet sensor sets to the launchers whose
-runs were just stored); empty means every launcher in the store."""
+"""Fleet assets over the stored runs: each launcher's wear trends, forecasts, maintenance plan,
+findings, wear-rate map and alerts recomputed against the maintenance limits file
+(``service.refresh_fleet``), then the store's alerts mirrored into the catalog
+(``service.sync_alerts``): the limits file is the one alert engine. Both take an optional
+``launchers`` config (what the fleet sensor sets to the launchers whose runs were just stored);
+empty means every launcher in the store. Last, ``inspections``: what happened to every run."""
 # no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
 import dagster as dg
 
@@ -31,8 +32,9 @@ def fleet_run_config(launchers: list[str]) -> dict:
 
 @dg.asset(deps=[stored_run], group_name=GROUP, retry_policy=RETRY)
 def wear_trends(context: dg.AssetExecutionContext, config: FleetScope, bore: BoreResource) -> dg.MaterializeResult:
-    """Trends, forecasts, findings, wear-rate map and alerts of the launchers, recomputed from their
-    stored runs against the limits file (``service.refresh_fleet``, as ``bore ingest`` does)."""
+    """Trends, forecasts, the maintenance plan, findings, wear-rate map and alerts of the launchers,
+    recomputed from their stored runs against the limits file (``service.refresh_fleet``, as
+    ``bore ingest`` does)."""
     store = bore.store()
     limits = service.load_limits(store.root, bore.limits_path)
     launchers = _launchers(store, config)
