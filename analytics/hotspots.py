@@ -1,16 +1,18 @@
 """Hot spots of the wear-rate map: the fastest-wearing cells grouped into connected areas, so that
 one spot is one row (not its five neighbouring cells).
 
-A cell is **hot** when its rate exceeds ``median + k * 1.4826 * MAD`` of its region's finite rates
-(a robust "unusually fast for this rail or insulator", so a rail's even wear is not one long hot
-spot; ``k`` = 4 by default), lies in its region's top ``top_fraction`` of cells, and exceeds
-``floor_um_per_shot``. Hot cells are labelled into 8-connected areas (``scipy.ndimage.label``)
+A cell's **excess** is its rate less the general rate at its contour position (the median over the
+bore of its contour bin, as the findings remove the general wear), so a rail's even wear, fastest at
+the rail's centre line, is not one long hot spot. A cell is **hot** when its excess exceeds
+``median + k * 1.4826 * MAD`` of its region's excesses (``k`` = 4 by default) and lies in its region's
+top ``top_fraction`` of excesses, and its rate exceeds ``floor_um_per_shot``. Hot cells are labelled into 8-connected areas (``scipy.ndimage.label``)
 within one region each; an area of at least ``min_cells`` cells is a :class:`HotSpot` with its z and
 s range (cell edges), its peak cell and the mean rate over its cells. Areas are returned fastest
 first.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +40,7 @@ class HotSpot:
 
 def hot_spots(rate_um_per_shot: np.ndarray, z_mm: np.ndarray, s_mm: np.ndarray, region_index: np.ndarray,
               k: float = 4.0, top_fraction: float = 0.01, floor_um_per_shot: float = 0.0,
-              max_spots: int = 10, min_cells: int = 2) -> list[HotSpot]:
+              max_spots: int = 10, min_cells: int = 3) -> list[HotSpot]:
     """Hot spots of ``rate_um_per_shot`` (K, B) on nodes ``z_mm`` (K,) (uniform step) and contour bins
     ``s_mm`` (B,) (uniform width) whose regions are ``region_index`` (B,). NaN cells are never hot."""
     r = np.asarray(rate_um_per_shot, float)
@@ -50,18 +52,23 @@ def hot_spots(rate_um_per_shot: np.ndarray, z_mm: np.ndarray, s_mm: np.ndarray, 
                          f"{s.shape}, {reg.shape}")
     if not np.isfinite(r).any():
         return []
+    with warnings.catch_warnings():  # a contour bin without any rate: NaN, quietly
+        warnings.simplefilter("ignore", RuntimeWarning)
+        general = np.nanmedian(r, axis=0)
+    excess = r - general[None, :]
     dz = float(np.median(np.diff(z))) if z.size > 1 else 1.0
     ds = float(np.median(np.diff(s))) if s.size > 1 else 1.0
     out = []
     for ri in np.unique(reg):
-        sub = r[:, reg == ri]
+        sub = excess[:, reg == ri]
         fin = sub[np.isfinite(sub)]
         if fin.size == 0:
             continue
         med = float(np.median(fin))
         mad = float(np.median(np.abs(fin - med))) * 1.4826
-        cut = max(floor_um_per_shot, med + k * mad, float(np.quantile(fin, 1.0 - top_fraction)))
-        mask = (np.nan_to_num(r, nan=-np.inf) > cut) & (reg == ri)[None, :]
+        cut = max(med + k * mad, float(np.quantile(fin, 1.0 - top_fraction)))
+        mask = (np.nan_to_num(excess, nan=-np.inf) > cut) & (np.nan_to_num(r, nan=-np.inf) > floor_um_per_shot) \
+            & (reg == ri)[None, :]
         labels, n = ndimage.label(mask, structure=np.ones((3, 3), bool))
         for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
             if sl is None:

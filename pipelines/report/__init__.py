@@ -225,7 +225,7 @@ def build_report(store, launcher_id: str, progress: Callable[[str], None] | None
     parts.append(img or "<p class='note'>Fewer than 3 inspections since the last maintenance: no wear-rate map yet.</p>")
     if spots:
         parts.append("<p>Hot spots: the fastest-wearing cells, grouped into connected areas (H1... on the map; "
-                     "a cell is hot beyond the map's median + 4 MAD and its top 1 %, analytics/hotspots.py):</p>"
+                     "a cell is hot when its rate beyond the general rate at its contour position is unusual for its region: median + 4 MAD and its top 1 %, analytics/hotspots.py):</p>"
                      + sections.hot_spots_table(spots, bins.regions))
     parts.append("<h2 id='runs'>Every inspection run</h2>")
     parts.append(sections.runs_section(catalog, launcher_id))

@@ -33,7 +33,7 @@ def symmetric_limit(values, pct: float = 99.5, floor: float = 1.0) -> float:
     return max(float(np.percentile(fin, pct)), floor) if fin.size else floor
 
 
-def _regions(ax, bins, z0, label: bool = True, s_lo=None, s_hi=None):
+def _regions(ax, bins, z0, label: bool = True, s_lo=None, s_hi=None, ha: str = "left"):
     for s0, s1, name in region_spans(bins):
         if s_lo is not None and (s1 < s_lo or s0 > s_hi):
             continue
@@ -41,7 +41,7 @@ def _regions(ax, bins, z0, label: bool = True, s_lo=None, s_hi=None):
             ax.axhline(s0, color="k", lw=0.6, ls="--")
         if label:
             mid = 0.5 * (max(s0, s_lo if s_lo is not None else s0) + min(s1, s_hi if s_hi is not None else s1))
-            ax.text(z0, mid, f" {name}", va="center", ha="left", fontsize=8,
+            ax.text(z0, mid, f" {name} " if ha == "left" else f"{name} ", va="center", ha=ha, fontsize=8,
                     bbox=dict(facecolor="white", alpha=0.75, lw=0))
 
 
@@ -147,7 +147,7 @@ def rate_map_plot(rows, bins, spots) -> str | None:
     fig, ax = plt.subplots(figsize=(14, 4.2))
     im = ax.imshow(img, aspect="auto", origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim,
                    extent=[zu[0], zu[-1], su[0], su[-1]], interpolation="nearest")
-    _regions(ax, bins, zu[0])
+    _regions(ax, bins, zu[-1], ha="right")  # at the muzzle end: the breech end is where spots often are
     for i, h in enumerate(spots, 1):
         ax.add_patch(Rectangle((h.z_min_mm, h.s_min_mm), h.z_max_mm - h.z_min_mm, h.s_max_mm - h.s_min_mm,
                                fill=False, ec="k", lw=1.2))
