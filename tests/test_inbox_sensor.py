@@ -17,6 +17,7 @@ from pipelines.dagster import definitions as dd
 from pipelines.dagster import run_assets as ra
 from pipelines.dagster import sensors as ds
 from pipelines.dagster.resources import BoreResource
+from pipelines.precision import rounded
 from tests.test_dagster import env, materialize_run, write_run  # noqa: F401  (env is a fixture)
 
 pytestmark = pytest.mark.dagster
@@ -127,8 +128,6 @@ def test_a_refused_run_redelivered_to_the_inbox_is_ingested(env, launcher):
     assert requested(tick(bore, instance, r3.cursor)) == []
 
 
-
-
 def test_checks_are_shown_per_run_and_those_that_did_not_run_say_so(env, launcher):
     """A run refused at registration (blocking ``registration_converged``): every check evaluation
     carries its partition and run id, numbers rounded; the deviation_grid and straightness checks did
@@ -136,16 +135,16 @@ def test_checks_are_shown_per_run_and_those_that_did_not_run_say_so(env, launche
     that to 'execution failed', not 'passed')."""
     bore, inbox, instance = env
     bore = BoreResource(store_dir=bore.store_dir, inbox_dir=bore.inbox_dir,
-                        check_thresholds={"min_converged_fraction": 1.01, "max_rms_median_um": 0.1})
+                        check_thresholds={"min_converged_fraction": 1.01})
     path = write_run(launcher, inbox, 300)
     res = materialize_run(bore, instance, path.name)
     assert not res.success
     evals = {e.check_name: e for e in res.get_asset_check_evaluations()}
-    assert set(evals) == {"z_strictly_increasing", "frames_skipped", "registration_rms", "registration_converged"}
+    assert set(evals) == {"z_strictly_increasing", "frames_skipped", "registration_converged"}
     for e in evals.values():
         assert e.partition == path.name and e.metadata["run_id"].value == path.name
-    rms = evals["registration_rms"].metadata["rms_median_um"].value
-    assert rms == round(rms, 1) and not evals["registration_converged"].passed
+    frac = evals["registration_converged"].metadata["converged_fraction"].value
+    assert frac == rounded("converged_fraction", frac) and not evals["registration_converged"].passed
     records = {}
     for a in ra.PER_RUN:
         for key in a.check_keys:
@@ -153,5 +152,7 @@ def test_checks_are_shown_per_run_and_those_that_did_not_run_say_so(env, launche
             records[key.name] = rec
     assert {n: r.partition for n, r in records.items()} == {n: path.name for n in records}
     planned = {n for n, r in records.items() if r.status.value == "PLANNED"}
-    assert planned == {"contour_coverage", "spot_visibility"}  # never evaluated: did not run
+    # never evaluated: did not run
+    assert planned == {"contour_coverage", "pose_consistency", "registration_consistent", "registration_noise",
+                       "spot_visibility"}
     assert instance.get_run_by_id(records["contour_coverage"].run_id).status == dg.DagsterRunStatus.FAILURE

@@ -32,12 +32,15 @@ def test_report_is_self_contained_with_alerts_first(small_store, tmp_path):
     assert not re.search(r"""(src|href)=["']?(https?:|//|file:)""", text)
     assert text.count("data:image/png;base64,") >= 5
     order = [text.index(h) for h in ("Time to act", "Open alerts", "Latest deviation map", "Cross-section",
-                                     "Changes since the previous inspection", "Wear trends", "Straightness",
+                                     "Changes since the previous inspection", "Events (", "Wear trends", "Straightness",
                                      "Where it wears", "Every inspection run", "Cleared alerts")]
     assert order == sorted(order)
-    # the 5 mm foreign body of the last run: an open LIMIT alert and a finding on the left insulator
-    assert "left insulator" in text and "LIMIT" in text and "EXAMPLE limits" in text
-    assert "deposit" in text.split("Changes since the previous inspection")[1].split("Wear trends")[0]
+    # the 5 mm foreign body of the last run: an event on the left insulator with its own open alert,
+    # not a wear finding and not a trend (issue 12), located and cropped like the alerts
+    assert "left insulator: foreign body" in text and "WARNING" in text.upper() and "EXAMPLE limits" in text
+    events = text.split("<h2>Events (1)</h2>")[1].split("Wear trends")[0]
+    assert "deposit" in events and "left_insulator" in events and "href='#crop-" in events
+    assert "deposit" not in text.split("Changes since the previous inspection")[1].split("<h2>Events")[0]
 
 
 def test_report_of_an_unknown_launcher_is_one_line(small_store, tmp_path):

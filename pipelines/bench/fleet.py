@@ -2,7 +2,7 @@
 
 The synthesis skips the trolley and the registration: it writes, for every launcher and inspection,
 the five datasets of a real ingest with the SAME schemas (``storage.tables.SCHEMAS``), in the SAME
-layout (``Store.run_path``), so the timed queries go through the store's real DuckDB views.
+layout (``Store.write_runs``), so the timed queries go through the store's real DuckDB views.
 
 Deviation model per launcher (um, + = wear): rail wear growing with shot count
 (``rate_um_per_shot`` drawn per launcher, larger near the breech), a few pits that deepen with
@@ -13,16 +13,15 @@ profile (1 mm bins: ~250 for the example profile).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from analytics.deviation import ContourBins
 from analytics.errors import StoreError
@@ -84,7 +83,9 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
     d.update({"frame": frame, "z_mm": np.repeat(z, nb), "bin": binn, "s_mm": np.tile(bins.centres_mm, nf),
               "region": pa.DictionaryArray.from_arrays(pa.array(np.tile(bins.region, nf).astype(np.int32)),
                                                        pa.array(list(regions))).cast(pa.string()),
-              "deviation_um": dev.ravel(), "n_points": rng.integers(3, 12, n).astype(np.int32)})
+              "deviation_um": dev.ravel(), "n_points": rng.integers(3, 12, n).astype(np.int32),
+              "segment": np.tile(bins.segment, nf).astype(np.int32), "spread_um": np.full(n, 8.0, np.float32),
+              "trusted": np.ones(n, bool), "event": np.zeros(n, bool)})
     p = _keys(nf, *key)
     zeros = np.zeros(nf)
     p.update({"frame": np.arange(nf, dtype=np.int32), "z_mm": z, "range_mm": z + 500.0,
@@ -92,7 +93,8 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
               "rms_um": np.abs(rng.normal(8, 1, nf)), "iterations": np.full(nf, 6, np.int32),
               "converged": np.ones(nf, bool), "coarse_roll_rad": zeros, "coarse_tx_mm": zeros, "coarse_ty_mm": zeros,
               "coarse_ok": np.ones(nf, bool), "n_points": np.full(nf, 2000, np.int32), "coverage": np.full(nf, 0.9),
-              "status": ["ok"] * nf})
+              "status": ["ok"] * nf, "noise_um": np.full(nf, 8.0), "pose_jump_um": np.abs(rng.normal(3, 1, nf)),
+              "n_glints": np.full(nf, 16, np.int32)})
     s = _keys(nf, *key)
     bow = lrng.uniform(-40, 40) * np.sin(np.pi * z / max(z[-1], 1.0))
     s.update({"frame": np.arange(nf, dtype=np.int32), "z_mm": z, "spot_x_mm": rng.normal(0, 0.01, nf),
@@ -116,7 +118,8 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
                  "trolley_id": ["T-synth"], "step_mm": [spec.step_mm], "wheelbase_mm": [300.0],
                  "notes": ["synthesised by bore bench fleet"], "rms_median_um": [8.0], "coverage_median": [0.9],
                  "bin_mm": [1.0], "config_hash": ["synthetic"], "source_path": ["synthetic"],
-                 "ingested_at": [datetime.now(timezone.utc)], "warnings": [""]})
+                 "ingested_at": [datetime.now(timezone.utc)], "warnings": [""], "noise_median_um": [8.0],
+                 "pose_jump_p99_um": [6.0], "n_glints": [16 * nf], "n_event_cells": [0], "n_untrusted_cells": [0]})
     dev_tab = pa.table({f.name: (d[f.name] if isinstance(d[f.name], pa.Array) else pa.array(d[f.name], f.type))
                         for f in SCHEMAS["deviation"]}, schema=SCHEMAS["deviation"])
     return {"runs": _table("runs", runs), "poses": _table("poses", p), "deviation": dev_tab,
@@ -124,41 +127,37 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
 
 
 def synthesise(store, spec: FleetSpec, progress=None) -> dict:
-    """Write the fleet into ``store`` (a ``storage.store.Store``) run by run, in the store's layout, with
-    the same Parquet settings as ``Store.write_run``; the views are rebuilt once at the end."""
+    """Write the fleet into ``store`` (a ``storage.store.Store``) run by run, with the same Parquet
+    settings as ``Store.write_run``, committed once at the end (``Store.write_runs``)."""
     profile, bins = _bins()
     rng = np.random.default_rng(spec.seed)
     t0 = time.perf_counter()
-    n_cells, n_runs = 0, 0
-    for li in range(spec.launchers):
-        for k in range(spec.inspections):
-            tables = synth_run_tables(spec, li, k, bins, profile, rng)
-            meta = tables["runs"].slice(0, 1).to_pylist()[0]
-            final = store.run_path(meta["launcher_id"], meta["shot_count"], meta["run_id"])
-            tmp = final.with_name(final.name + ".tmp")
-            tmp.mkdir(parents=True, exist_ok=True)
-            for name, table in tables.items():
-                pq.write_table(table, tmp / f"{name}.parquet", compression="zstd")
-            (tmp / "config.json").write_text(json.dumps({"config": "synthetic", "config_hash": "synthetic"}) + "\n")
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-            n_cells += tables["deviation"].num_rows
-            n_runs += 1
-            if progress:
-                progress(n_runs, spec.launchers * spec.inspections)
-    store._write_database()
-    return {"runs": n_runs, "cells": n_cells, "n_bins": bins.n_bins, "seconds": time.perf_counter() - t0}
+    totals = {"cells": 0, "runs": 0}
+    config = (json.dumps({"config": "synthetic", "config_hash": "synthetic"}) + "\n").encode()
+
+    def runs():
+        for li in range(spec.launchers):
+            for k in range(spec.inspections):
+                tables = synth_run_tables(spec, li, k, bins, profile, rng)
+                meta = tables["runs"].slice(0, 1).to_pylist()[0]
+                yield meta["run_id"], meta["launcher_id"], meta["shot_count"], tables, {"config.json": config}
+                totals["cells"] += tables["deviation"].num_rows
+                totals["runs"] += 1
+                if progress:
+                    progress(totals["runs"], spec.launchers * spec.inspections)
+    store.write_runs(runs())
+    return {"runs": totals["runs"], "cells": totals["cells"], "n_bins": bins.n_bins,
+            "seconds": time.perf_counter() - t0}
 
 
 def storage_per_run(store) -> dict:
     """Bytes on disk per inspection, by dataset (mean over the store's runs)."""
     out: dict[str, float] = {}
-    runs = sorted(store.root.glob("runs/*/*/run_id=*"))
-    for r in runs:
-        for f in r.iterdir():
+    run_ids = store.query("SELECT run_id FROM runs").column(0).to_pylist()
+    for run_id in run_ids:
+        for f in Path(store.run_paths(run_id)[0]).iterdir():
             out[f.stem] = out.get(f.stem, 0) + f.stat().st_size
-    return {k: v / max(len(runs), 1) for k, v in out.items()}
+    return {k: v / max(len(run_ids), 1) for k, v in out.items()}
 
 
 QUERIES = {

@@ -12,44 +12,63 @@ from ._common import STORE_HELP, floats, open_catalog, open_store, pick_launcher
 from ._help import BoreCommand
 from ._output import Fmt, fail, format_table, print_table, rows_table
 
-RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "front_end", "attempts",
-               "n_frames", "n_frames_skipped", "rms_median_um", "duration_s", "received_at", "finished_at", "outcome"]
+RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "last_attempt_status", "last_attempt_reason",
+               "config_hash", "front_end", "attempts", "n_frames", "n_frames_skipped", "rms_median_um", "duration_s",
+               "received_at", "finished_at", "last_attempt_started_at", "outcome"]
 #: ``bore runs`` without ``--wide``: what fits 120 columns (the reason is cut to fit)
-RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "rms_median_um", "finished_at", "reason"]
+RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "last_attempt_status", "rms_median_um",
+                      "finished_at", "reason"]
 TABLE_WIDTH = 120
 
 
 def query(
-    sql: str = typer.Argument(..., metavar="SQL", help="DuckDB SQL over the views: runs, poses, deviation, straightness, "
-                                                       "region_summary, wear_trends, alerts, findings, wear_rate_map, "
-                                                       "maintenance_plan; "
+    sql: str = typer.Argument(..., metavar="SQL", help="One read-only DuckDB statement (SELECT, WITH, VALUES, TABLE, "
+                                                       "FROM, DESCRIBE, SHOW, SUMMARIZE or EXPLAIN) over the views: "
+                                                       "runs, poses, deviation, straightness, region_summary, "
+                                                       "wear_trends, alerts, findings, events, wear_rate_map, "
+                                                       "maintenance_plan, ...; "
                                                        "'-' reads it from stdin."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format: table (numbers rounded to their unit's "
                                                            "precision), csv or json (full precision)."),
 ):
-    """Run SQL over the store and print the result."""
+    """Run one read-only SQL statement over the store and print the result.
+
+    It reads the last committed state without waiting for a writer; anything that would write a file,
+    attach a database, load an extension, change a setting or read a file outside the store is
+    refused (exit code 2). A query of a fleet view (wear_trends, alerts, findings, ...) while some
+    launcher's fleet datasets are stale (a refresh that did not finish or failed, runs stored since)
+    prints a warning line per such launcher on stderr."""
+    from pipelines.freshness import stale_note
+
     if sql == "-":
         sql = sys.stdin.read()
         if not sql.strip():
             fail("SQL: '-' reads the query from stdin, and stdin was empty")
-    print_table(open_store(store, create=False).query(sql), format)
+    st = open_store(store, create=False)
+    print_table(st.query(sql), format)
+    for line in stale_note(st, sql):
+        typer.echo(line, err=True)
 
 
 def runs(
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     launcher: Optional[str] = typer.Option(None, help="Only this launcher."),
-    status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed."),
+    status: Optional[str] = typer.Option(None, help="Only runs in this state: received, processing, ingested, failed, "
+                                                    "interrupted."),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format (csv and json: every column)."),
     wide: bool = typer.Option(False, "--wide", help="Every column in the table (default: run, launcher, shots, status, "
-                                                    "rms, finished, and the reason cut to fit 120 characters)."),
+                                                    "last attempt, rms, finished, and the reason cut to fit 120 "
+                                                    "characters)."),
 ):
     """List the run catalog: every inspection run seen, with its state and reason.
 
-    States are received, processing, ingested or failed (with the reason: refused by a check, refused
-    as bad input, or failed); a failed run is listed under its launcher whenever its run.json names
-    one. --wide adds the outcome, config hash, front end, attempts, skipped frames and times. The catalog is $BORE_CATALOG_URL, else
-    catalog.sqlite in the store."""
+    States are received, processing, ingested, failed (with the reason: refused by a check, refused
+    as bad input, or failed) or interrupted (the ingest died); the last attempt's state and reason
+    are shown beside it (a refused re-ingest of a stored run: status ingested, last attempt failed);
+    a failed run is listed under its launcher whenever its run.json names one. --wide adds the
+    outcome, config hash, front end, attempts, skipped frames and times. The catalog is
+    $BORE_CATALOG_URL, else catalog.sqlite in the store."""
     import pyarrow as pa
 
     from storage.catalog import STATUSES
@@ -77,14 +96,22 @@ def report(
 
     One self-contained file: when to act first (the maintenance plan), open alerts with where they
     are, the latest deviation map with crops, the worst frame's cross-section, the changes since the
-    previous inspection, trends, straightness, hot spots and every inspection run. Progress goes to
-    stderr."""
+    previous inspection, events, trends, straightness, hot spots and every inspection run. A launcher
+    whose fleet datasets are stale is refreshed first. Progress goes to stderr."""
+    from pipelines.freshness import fleet_status, needs_refresh, refresh_launchers
+
+    from ._common import load_limits
     from ._output import Stages
 
     stages = Stages("report")
     stages("reading the store")
     st = open_store(store, create=False)
     launcher = pick_launcher(st, launcher)
+    if any(needs_refresh(r) for r in fleet_status(st, [launcher])):  # refresh first (pipelines/freshness.py)
+        stages("refreshing the launcher's trends (they were stale)")
+        done = refresh_launchers(st, [launcher], load_limits(st, None))
+        for message in done.failed.values():
+            typer.echo(f"warning: {message}", err=True)
     from pipelines.report import write_report
 
     path = write_report(st, launcher, out or Path(f"report-{launcher}.html"), progress=stages,

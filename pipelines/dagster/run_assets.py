@@ -94,6 +94,7 @@ def validated_run(context: dg.AssetExecutionContext, bore: BoreResource):
             if begun != run_id:
                 service.fail(cat, begun, exc)
             raise exc
+        service.check_launcher(bore.store(), run, source=path)  # a run_id stored under another launcher: refused
         return ValidatedRun(run, config, path.absolute())
 
     vr = _guard(context, cat, run_id, load)
@@ -130,7 +131,7 @@ def deviation_grid(context: dg.AssetExecutionContext, bore: BoreResource, valida
     yield dg.Output(grid, metadata=metadata({"cells": int(grid.deviation_um.size),
                                     "coverage_median": _f(np.median(cov)) if cov.size else 0.0,
                                     "worst_deviation_um": _worst(grid.deviation_um)}))
-    yield from _checked(bore, cat, run_id, "deviation_grid", grid=grid)
+    yield from _checked(bore, cat, run_id, "deviation_grid", grid=grid, run=validated_run.run)
 
 
 @_asset(check_specs=check_specs("straightness", RUNS))

@@ -71,8 +71,11 @@ def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
             continue
         cat = cat or bore.catalog()
         row = cat.run(rid)
-        finished = row is not None and row["status"] in ("ingested", "failed") and row["finished_at"] is not None
-        if finished and row["finished_at"].timestamp() > done:
+        # the latest attempt's end (a failed re-ingest of a stored run leaves its status ingested)
+        status = row and (row.get("last_attempt_status") or row["status"])
+        ended = row and (row.get("last_attempt_finished_at") or row["finished_at"])
+        finished = status in ("ingested", "failed") and ended is not None
+        if finished and ended.timestamp() > done:
             handled[rid] = done  # this delivery was taken already (by `bore ingest`, the demo, or a lost cursor)
             continue
         _record_received(cat, rid, path, doc)
@@ -154,7 +157,7 @@ def after_campaign_sweep(context: dg.ScheduleEvaluationContext, bore: BoreResour
     pending = []
     for rid, path, doc in complete_runs(Path(bore.inbox_dir)):
         row = cat.run(rid)
-        if row is None or row["status"] in ("received", "processing"):
+        if row is None or row["status"] in ("received", "processing", "interrupted"):
             _record_received(cat, rid, path, doc)
             pending.append(rid)
     if not pending:

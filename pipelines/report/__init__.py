@@ -3,10 +3,12 @@ base64 PNG, no external resources).
 
 Order: **time to act** (the ``maintenance_plan``: forecast to every level, most urgent first, the next
 inspection), open alerts with where they are (linked to zoomed crops) and their acknowledgement,
-the latest deviation map with the alerts and findings marked, the crops, the cross-section of the
-worst frame against the design profile, the changes since the previous inspection (difference map
-and findings), the trends of every metric with limits or an open alert, straightness, where it
-wears (wear-rate map, hot spots), every inspection run with what happened to it, cleared alerts.
+the latest deviation map with the alerts, findings and events marked, the crops, the cross-section
+of the worst frame against the design profile, the changes since the previous inspection
+(difference map and findings), the events (foreign bodies, lumps, pits: apart from the wear), the
+trends of every metric with limits or an open alert, straightness, where it wears (wear-rate map,
+hot spots), every inspection run with what happened to it, cleared alerts. A banner at the top says
+when the launcher's fleet datasets are stale (pipelines/freshness.py).
 
 Modules: ``html`` (style, tables, PNG), ``sections`` (the tables), ``maps`` (maps, crops,
 cross-section), ``trends`` (trend and straightness plots).
@@ -24,9 +26,11 @@ import numpy as np
 from analytics.errors import StoreError
 from analytics.hotspots import hot_spots
 from analytics.profile import BoreProfile
+from analytics.zgrid import resample_z
 from storage.files import atomic_write_bytes
 
-from ..fleet import alert_records, grid_step_mm, load_limits, run_grid
+from ..fleet import alert_records, grid_step_mm, load_limits
+from ..fleet_quality import run_cells
 from ..plan import launcher_plan
 from . import maps, sections, trends
 from .html import CSS, esc, table
@@ -37,12 +41,30 @@ MAX_CROPS = 12
 PLOTTED = {"rail": ("p99_um",), "insulator": ("min_um",)}  # plotted even without limits
 
 
-def _crops(store, latest, grid, bins, step, open_alerts, findings):
-    """HTML of the crops and the anchors: ('alert', i) / ('finding', i) -> element id."""
+def _grid(store, run_id: str, step: float):
+    """A stored run's deviation on the common z grid, every trusted cell (events included: the maps
+    show them), and its contour bins (``fleet_quality.run_cells``)."""
+    cells = run_cells(store, run_id, step)
+    bins = cells.bins
+    return resample_z(cells.z_mm, cells.deviation_um, step, bins.bin_mm, bins.centres_mm), bins
+
+
+def _box(r: dict) -> tuple:
+    return r["z_min_mm"], r["z_max_mm"], r["s_min_mm"], r["s_max_mm"]
+
+
+LABELS = {"alert": "A", "finding": "F", "event": "E"}
+
+
+def _crops(store, latest, grid, bins, step, open_alerts, findings, events):
+    """HTML of the crops and the anchors: ('alert', i) / ('finding', i) / ('event', i) -> element id.
+    An event's alert shares the event's crop."""
     anchors, html_parts, grids = {}, [], {latest["run_id"]: grid}
-    items = [("alert", i, a, None) for i, a in enumerate(open_alerts, 1)] + \
-            [("finding", i, f, (f["z_min_mm"], f["z_max_mm"], f["s_min_mm"], f["s_max_mm"]))
-             for i, f in enumerate(findings, 1)]
+    by_metric = {f"event {e['event_id']}": e for e in events}
+    items = [("alert", i, a, _box(by_metric[a["metric"]]) if a["metric"] in by_metric else None)
+             for i, a in enumerate(open_alerts, 1)] + \
+            [("finding", i, f, _box(f)) for i, f in enumerate(findings, 1)] + \
+            [("event", i, dict(e, run_id=e["last_run_id"]), _box(e)) for i, e in enumerate(events, 1)]
     spots: dict = {}  # one crop per place: alerts of one spot (a rail's mean and p99) share it
     for kind, i, r, box in items:
         if r.get("z_mm") is None or r.get("s_mm") is None:
@@ -53,8 +75,8 @@ def _crops(store, latest, grid, bins, step, open_alerts, findings):
         spots.setdefault(key, []).append((kind, i, r))
     for (rid, z, s, box), group in list(spots.items())[:MAX_CROPS]:
         if rid not in grids:
-            grids[rid] = run_grid(store, rid, step)[0]
-        labels = [f"{'A' if kind == 'alert' else 'F'}{i}" for kind, i, _ in group]
+            grids[rid] = _grid(store, rid, step)[0]
+        labels = [f"{LABELS[kind]}{i}" for kind, i, _ in group]
         anchor = f"crop-{labels[0]}"
         whats = []
         for (kind, i, r), label in zip(group, labels):
@@ -126,6 +148,7 @@ def build_report(store, launcher_id: str, progress: Callable[[str], None] | None
     current = float(latest["shot_count"])
     findings = q("SELECT * FROM findings WHERE launcher_id = ? AND run_id = ? ORDER BY abs(depth_um) DESC",
                  latest["run_id"])
+    events = q("SELECT * FROM events WHERE launcher_id = ? ORDER BY persists DESC, abs(depth_um) DESC")
     trend_rows = q("SELECT * FROM wear_trends WHERE launcher_id = ? ORDER BY region, metric")
     tmap = {(t["region"], t["metric"]): t for t in trend_rows}
     plan_rows = launcher_plan(store, launcher_id)
@@ -143,6 +166,10 @@ def build_report(store, launcher_id: str, progress: Callable[[str], None] | None
              f"<p class='sub'>latest inspection {esc(latest['run_id'])} at {latest['shot_count']:,} shots "
              f"({latest['started_at']:%Y-%m-%d}); {len(runs)} inspection(s) stored; generated "
              f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC</p>"]
+    for st in q("SELECT stale_reason FROM fleet_status WHERE launcher_id = ? AND stale"):
+        # never shown as current when stale (pipelines/freshness.py)
+        parts.append(f"<div class='banner'>The plan, trends, findings and alerts below are <b>STALE</b>: "
+                     f"{esc(st['stale_reason'])}. Run 'bore refresh --launcher {esc(launcher_id)}'.</div>")
     if "example" in str(limits_source):
         parts.append(f"<div class='banner'>Alerts and forecasts are judged against the <b>EXAMPLE limits</b> "
                      f"({esc(limits_source)}). Replace them with the launcher's maintenance limits "
@@ -157,20 +184,23 @@ def build_report(store, launcher_id: str, progress: Callable[[str], None] | None
     # where: the latest map, its crops, the worst frame
     say("deviation map, crops and cross-section of the latest inspection")
     step = grid_step_mm(runs)
-    grid, bins = run_grid(store, latest["run_id"], step)
-    anchors, crops_html = _crops(store, latest, grid, bins, step, open_alerts, findings)
+    grid, bins = _grid(store, latest["run_id"], step)
+    anchors, crops_html = _crops(store, latest, grid, bins, step, open_alerts, findings, events)
     parts.append(f"<h2>Open alerts ({len(open_alerts)})</h2>")
     parts.append(sections.alerts_section(open_alerts, acks, anchors))
     marks: dict = {}  # alerts at one spot share a mark: "A3, A4"
     for i, a in enumerate(open_alerts, 1):
         if a.get("z_mm") is not None and a.get("s_mm") is not None and a["run_id"] == latest["run_id"]:
             marks.setdefault((a["z_mm"], a["s_mm"]), []).append(f"A{i}")
+    for i, e in enumerate(events, 1):
+        if e["last_run_id"] == latest["run_id"]:
+            marks.setdefault((e["z_mm"], e["s_mm"]), []).append(f"E{i}")
     marks = [(", ".join(v), z, s) for (z, s), v in marks.items()]
     parts.append("<h2>Latest deviation map</h2>")
     parts.append(maps.deviation_map(grid, bins, findings, marks, f"{latest['run_id']} at {latest['shot_count']:,} "
-                                    "shots: bore surface unrolled over (z, s); A: open alerts, F: findings"))
+                                    "shots: bore surface unrolled over (z, s); A: open alerts, F: findings, E: events"))
     if crops_html:
-        parts.append("<h3>Where each alert and finding is (zoomed, own colour scale)</h3>" + crops_html)
+        parts.append("<h3>Where each alert, finding and event is (zoomed, own colour scale)</h3>" + crops_html)
     profile = BoreProfile.from_dict(json.loads(store.read_run_bytes(latest["run_id"], "profile.json")))
     parts.append("<h3>Cross-section of the worst frame</h3>" + _worst_frame(store, latest["run_id"], bins, profile))
     # changes since the previous inspection
@@ -180,13 +210,14 @@ def build_report(store, launcher_id: str, progress: Callable[[str], None] | None
         parts.append("<p class='note'>Only one inspection: nothing to compare with.</p>")
     else:
         say("difference against the previous inspection")
-        prev_grid = run_grid(store, prev["run_id"], step)[0]
+        prev_grid = _grid(store, prev["run_id"], step)[0]
         parts.append(maps.difference_map(grid, prev_grid, bins, findings,
                                          f"{latest['run_id']} minus {prev['run_id']} ({prev['shot_count']:,} -> "
                                          f"{latest['shot_count']:,} shots)") or "")
         parts.append(f"<p class='note'>Findings: connected areas whose deviation changed by more than the threshold "
                      f"beyond the rail's general wear, {esc(latest['run_id'])} against {esc(prev['run_id'])}.</p>")
         parts.append(sections.findings_table(findings, anchors))
+    parts.append(sections.events_section(events, anchors))
     # trends
     say("trend plots")
     parts.append("<h2>Wear trends and forecasts</h2>")
@@ -250,7 +281,7 @@ def _hot_spots(rows: list[dict], bins):
     su, si = np.unique(s, return_inverse=True)
     img = np.full((zu.size, su.size), np.nan)
     img[zi, si] = [x["rate_um_per_shot"] for x in r]
-    region = bins.region[bins.index(su)]
+    region = bins.region[bins.index_of_s(su)]
     return hot_spots(img, zu, su, region, max_spots=8)
 
 

@@ -9,8 +9,8 @@ from pipelines.plan import HORIZON_X, forecast_text, next_inspection_of, reached
 
 from .html import badge, esc, fmt, table
 
-__all__ = ["plan_section", "alerts_section", "findings_table", "runs_section", "hot_spots_table", "where_link",
-           "ack_index"]
+__all__ = ["plan_section", "alerts_section", "findings_table", "events_section", "runs_section", "hot_spots_table",
+           "where_link", "ack_index"]
 
 
 def plan_section(rows: list[dict], launcher_id: str) -> str:
@@ -96,6 +96,21 @@ def findings_table(findings: list[dict], anchors: dict) -> str:
                         ("where", "peak", None), ("z_min_mm", "z from mm", 0), ("z_max_mm", "z to mm", 0),
                         ("s_min_mm", "s from mm", 1), ("s_max_mm", "s to mm", 1), ("depth_um", "change_um", 0),
                         ("area_mm2", "area_mm2", 0), ("volume_mm3", "volume_mm3", 2)], raw=("where",))
+
+
+def events_section(events: list[dict], anchors: dict) -> str:
+    """The events (analytics/events.py): local features far beyond their region's level, with where
+    they are (linked to their crop), apart from the wear."""
+    head = f"<h2>Events ({len(events)})</h2>"
+    if not events:
+        return head + "<p class='ok'>No events.</p>"
+    rows = [dict(e, id=f"E{i}", where=where_link(e, anchors.get(("event", i)))) for i, e in enumerate(events, 1)]
+    return head + ("<p class='note'>Foreign bodies, deposit lumps and pits far beyond their region's general level: "
+                   "reported on their own and left out of the wear trends, forecasts and the wear-rate map.</p>") + \
+        table(rows, [("id", "event", None), ("kind", "kind", None), ("region", "region", None),
+                     ("where", "where", None), ("depth_um", "depth_um", 0), ("area_mm2", "area_mm2", 0),
+                     ("first_run_id", "first seen", None), ("last_run_id", "last seen", None),
+                     ("persists", "persists", None)], raw=("where",))
 
 
 def runs_section(catalog, launcher_id: str) -> str:
