@@ -1,6 +1,8 @@
 """Fleet-level results of one launcher, recomputed from the store after an ingest: wear trends and
-forecasts, the common z grid with its wear-rate map, change findings between consecutive
-inspections, and alerts against the limits. Load, call the pure core (analytics/), store.
+forecasts, the maintenance plan (``pipelines/plan.py``: forecast to every level, urgency, next
+inspection), the common z grid with its wear-rate map, change findings between consecutive
+inspections, and alerts against the limits, alerts and findings with their place in the bore
+(``pipelines/locate.py``). Load, call the pure core (analytics/), store.
 
 Limits are read from, in order: the ``limits`` path given, ``STORE/limits.toml``, or the packaged
 example ``pipelines/limits.example.toml`` (example values; the alerts name the file they used).
@@ -36,6 +38,8 @@ from storage.fleet import FLEET_SCHEMAS
 
 from . import fleet_quality
 from .epochs import comparable_epochs, epoch_rows
+from .locate import locate_alerts, locate_findings
+from .plan import plan_rows
 from .settings import get_settings
 
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
@@ -109,7 +113,7 @@ def _trend_rows(launcher_id, shots, obs, start, limits: MaintenanceLimits, cfg: 
     for (region, metric), v in sorted(obs.items()):
         tr = fit_trend(shots[start:], v[start:], cfg)
         lv = limits.levels_for(region, metric)
-        fc = tr.forecast(lv.limit) if lv is not None else None
+        fc = tr.forecast(lv.limit, lv.below) if lv is not None else None
         latest = v[np.isfinite(v)][-1] if np.isfinite(v).any() else np.nan
         status = tr.status if fc is None else (fc.status if tr.significant else tr.status)
         rows.append({
@@ -185,6 +189,8 @@ def _epoch_results(store, launcher_id, runs, shots, obs, limits, config, fleet_r
     trends = _trend_rows(launcher_id, shots, obs, start, limits, config.trend)
     alerts = [a for a in _alerts(launcher_id, runs, shots, obs, limits, fleet_rates) if a.kind != "level"] \
         if current else []
+    # the plan is the current epoch's, from the same fits as its trends (pipelines/plan.py)
+    plan = plan_rows(launcher_id, runs, shots, obs, start, limits, config.trend) if current else []
     # common z grid, wear-rate map and findings
     grids: list[ZGrid] = []
     finding_rows, map_rows, event_rows, event_alerts = [], {}, [], []
@@ -206,7 +212,7 @@ def _epoch_results(store, launcher_id, runs, shots, obs, limits, config, fleet_r
                         "region": regions[bins.region[bb]].tolist(), "rate_um_per_shot": rm.rate_um_per_shot[kk, bb],
                         "n_runs": rm.n_runs[kk, bb].astype(np.int64), "latest_um": lat[kk, bb]}
     return {"trends": trends, "alerts": alerts, "findings": finding_rows, "map": map_rows, "step_mm": step,
-            "events": event_rows, "event_alerts": event_alerts, "since": int(shots[start]) if shots.size else None}
+            "plan": plan, "events": event_rows, "event_alerts": event_alerts, "since": int(shots[start]) if shots.size else None}
 
 
 def _fleet_table(name, rows):
@@ -234,7 +240,7 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
     fleet_rates = {(o["region"], o["metric"]): o["r"] for o in others}
     alerts = [a for a in _alerts(launcher_id, runs, shots, obs, limits, fleet_rates) if a.kind == "level"]
     trends, all_trends, finding_rows, map_rows, steps, since = [], [], [], {}, {}, {}
-    event_rows, event_alerts = [], []
+    event_rows, event_alerts, plan = [], [], []
     for ep in epochs:
         part = _epoch_results(store, launcher_id, *ep.take(runs, shots, obs), limits, config, fleet_rates,
                               ep.current)
@@ -248,14 +254,20 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
         if ep.current:
             trends = [dict(t, **tag) for t in part["trends"]]
             map_rows = dict(part["map"], epoch=[ep.epoch] * len(part["map"]["z_mm"])) if part["map"] else {}
+            plan = part["plan"]
     alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
     alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
-    alert_rows += [dict(a, limits_source=limits.source) for a in event_alerts]
+    alert_rows = locate_alerts(store, alert_rows)  # where: run, frame, z_mm, s_mm (pipelines/locate.py)
+    # an event's alert is where the event is (its peak in the latest run that shows it)
+    alert_rows += locate_findings(store, [dict(a, limits_source=limits.source, z_peak_mm=e["z_mm"],
+                                               s_peak_mm=e["s_mm"]) for a, e in zip(event_alerts, event_rows)])
     tables = {"wear_trends": _fleet_table("wear_trends", trends), "alerts": _fleet_table("alerts", alert_rows),
-              "events": _fleet_table("events", event_rows), "findings": _fleet_table("findings", finding_rows),
+              "events": _fleet_table("events", event_rows),
+              "findings": _fleet_table("findings", locate_findings(store, finding_rows)),
               "wear_rate_map": _fleet_table("wear_rate_map", map_rows),
               "epoch_trends": _fleet_table("epoch_trends", all_trends),
-              "epochs": _fleet_table("epochs", epoch_rows(launcher_id, epochs, runs, steps, since))}
+              "epochs": _fleet_table("epochs", epoch_rows(launcher_id, epochs, runs, steps, since)),
+              "maintenance_plan": _fleet_table("maintenance_plan", plan)}
     current = next((e.epoch for e in epochs if e.current), None)
     return tables, {"trends": len(trends), "alerts": len(alert_rows),
                     "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows),

@@ -37,7 +37,7 @@ MIGRATIONS = Path(__file__).with_name("migrations")
 
 #: The newest migration in storage/migrations/versions (a test checks it is Alembic's head). A
 #: catalog already there is opened without importing Alembic (a fifth of a second per CLI call).
-HEAD_REVISION = "0004"
+HEAD_REVISION = "0005"
 
 #: How many times a write transaction that lost a race is run again.
 WRITE_RETRIES = 8

@@ -4,6 +4,8 @@
     STORE/fleet/alerts.parquet          one row per alert episode, open or cleared (view ``alerts``)
     STORE/fleet/findings.parquet        changes between consecutive inspections (view ``findings``)
     STORE/fleet/wear_rate_map.parquet   wear rate per (z, s) cell of the common grid (view ``wear_rate_map``)
+    STORE/fleet/maintenance_plan.parquet  per region and metric with limits: forecast to each level,
+                                        urgency, suggested next inspection (view ``maintenance_plan``)
     STORE/fleet/events.parquet          local features far beyond their region's level, followed
                                         through the runs (view ``events``)
     STORE/fleet/epochs.parquet          one row per launcher and comparable epoch (view ``epochs``)
@@ -14,6 +16,11 @@
 
 Comparable epochs (runs sharing design profile and contour bins) are pipelines/epochs.py's: trends,
 findings and the wear-rate map carry the ``epoch`` they belong to.
+
+Alerts and findings point at a place in the bore with the same :data:`LOCATION` columns: the run it
+was seen in, its frame, ``z_mm`` from the breech datum, ``s_mm`` along the contour (null when it is
+the whole cross-section, e.g. straightness) and the region; events carry ``z_mm``, ``s_mm`` and the
+region too.
 
 Each file holds every launcher; ``BoreStore.write_fleet`` (storage/base.py) rewrites it whole with one
 launcher's rows replaced (:func:`merge_launcher_rows`), atomically: temp file + rename under the
@@ -38,6 +45,15 @@ _TRENDS = [
     ("epoch", STR), ("profile_name", STR), ("bin_mm", F64), ("current_epoch", pa.bool_()),
 ]
 
+#: Where something is: run, frame, z (mm from the breech datum), s (mm along the contour), region.
+LOCATION: list[tuple[str, pa.DataType]] = [("run_id", STR), ("frame", I64), ("z_mm", F64), ("s_mm", F64),
+                                           ("region", STR)]
+_LOC_EXTRA = LOCATION[1:4]  # frame, z_mm, s_mm: run_id and region are already in alerts and findings
+
+#: Per level of the plan: forecast shot count, its 90 % interval, the level's threshold.
+_PLAN_LEVELS = [(f"{lv}_{c}", t) for lv in ("watch", "warning", "limit")
+                for c, t in (("um", F64), ("shot_count", F64), ("low_shot_count", F64), ("high_shot_count", F64))]
+
 FLEET_SCHEMAS: dict[str, pa.Schema] = {
     "wear_trends": pa.schema(_TRENDS),
     "alerts": pa.schema([
@@ -45,6 +61,7 @@ FLEET_SCHEMAS: dict[str, pa.Schema] = {
         ("value", F64), ("threshold", F64), ("message", STR), ("kind", STR), ("status", STR),
         ("shot_count", I64), ("raised_run_id", STR), ("raised_shot_count", I64), ("max_level", STR),
         ("cleared_run_id", STR), ("cleared_shot_count", I64), ("cleared_value", F64), ("limits_source", STR),
+        *_LOC_EXTRA,
     ]),
     "findings": pa.schema([
         ("launcher_id", STR), ("run_id", STR), ("previous_run_id", STR), ("shot_count", I64),
@@ -52,6 +69,7 @@ FLEET_SCHEMAS: dict[str, pa.Schema] = {
         ("z_min_mm", F64), ("z_max_mm", F64), ("s_min_mm", F64), ("s_max_mm", F64),
         ("z_peak_mm", F64), ("s_peak_mm", F64), ("n_cells", I64), ("area_mm2", F64),
         ("depth_um", F64), ("volume_mm3", F64), ("threshold_um", F64),
+        *_LOC_EXTRA,
         # support (analytics.findings): measured cells of the later run that confirm the change
         ("n_frames", I64), ("n_measured", I64), ("noise_um", F64), ("snr", F64), ("epoch", STR),
     ]),
@@ -77,6 +95,15 @@ FLEET_SCHEMAS: dict[str, pa.Schema] = {
         ("area_mm2", F64), ("depth_um", F64), ("deviation_um", F64), ("n_cells", I64), ("n_frames", I64),
         ("first_run_id", STR), ("first_shot_count", I64), ("last_run_id", STR), ("last_shot_count", I64),
         ("n_runs_seen", I64), ("persists", pa.bool_()), ("cleared_run_id", STR), ("cleared_shot_count", I64),
+    ]),
+    "maintenance_plan": pa.schema([
+        ("launcher_id", STR), ("urgency", I64), ("region", STR), ("metric", STR), ("run_id", STR),
+        ("shot_count", I64), ("value_um", F64), ("level", STR), ("next_level", STR),
+        ("rate_um_per_shot", F64), ("rate_low_um_per_shot", F64), ("rate_high_um_per_shot", F64),
+        *_PLAN_LEVELS,
+        ("next_level_shot_count", F64), ("next_level_low_shot_count", F64), ("next_level_high_shot_count", F64),
+        ("forecast_status", STR), ("next_inspection_shot_count", F64), ("next_inspection_rule", STR),
+        ("since_maintenance_shot_count", I64), ("n_runs", I64),
     ]),
 }
 
@@ -113,7 +140,8 @@ FLEET_VIEW_SQL: dict[str, str] = {
 
 def conform(name: str, table: pa.Table) -> pa.Table:
     """``table`` with fleet dataset ``name``'s columns, in order and type: columns the dataset gained
-    since the file was written (``epoch``, ...) are added empty, so a store written before still reads."""
+    since the file was written (``epoch``, the location columns, ...) are added empty, columns no longer
+    in the schema are dropped, so a store written before still reads."""
     schema = FLEET_SCHEMAS[name]
     cols = [table[f.name] if f.name in table.column_names else pa.nulls(table.num_rows, f.type) for f in schema]
     return pa.table(cols, schema=pa.schema([pa.field(f.name, c.type) for f, c in zip(schema, cols)])).cast(schema)

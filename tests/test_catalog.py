@@ -195,11 +195,14 @@ def test_store_alerts_are_mirrored_raised_updated_cleared(catalog_url):
     assert cat.sync_alerts([rec], ["L01"]) == {"raised": 0, "updated": 1, "cleared": 0, "active": 1}
     (a,) = cat.alerts(active_only=True)
     assert a["level"] == "warning" and a["limit_value"] == 230.0 and a["source"] == "limits"
-    cat.acknowledge(a["alert_id"], by="planner")
+    acked = cat.acknowledge(a["alert_id"], by="planner", note="rail grinding booked at 1,700 shots")
+    assert acked["acknowledged_note"] == "rail grinding booked at 1,700 shots" and acked["acknowledged_at"]
+    assert cat.acknowledge(a["alert_id"] + 99, by="planner") is None  # no such alert
     rec = dict(rec, status="cleared", cleared_run_id="r2250")
     assert cat.sync_alerts([rec], ["L01"])["cleared"] == 1
     (a,) = cat.alerts()
     assert a["cleared_run_id"] == "r2250" and a["acknowledged_by"] == "planner"
+    assert a["acknowledged_note"] == "rail grinding booked at 1,700 shots"  # kept through the sync
     assert cat.alerts(active_only=True) == []
 
 

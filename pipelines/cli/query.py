@@ -14,7 +14,7 @@ from ._output import Fmt, fail, format_table, print_table, rows_table
 
 RUN_COLUMNS = ["run_id", "launcher_id", "shot_count", "status", "reason", "last_attempt_status", "last_attempt_reason",
                "config_hash", "front_end", "attempts", "n_frames", "n_frames_skipped", "rms_median_um", "duration_s",
-               "received_at", "finished_at", "last_attempt_started_at"]
+               "received_at", "finished_at", "last_attempt_started_at", "outcome"]
 #: ``bore runs`` without ``--wide``: what fits 120 columns (the reason is cut to fit)
 RUN_COLUMNS_NARROW = ["run_id", "launcher_id", "shot_count", "status", "last_attempt_status", "rms_median_um",
                       "finished_at", "reason"]
@@ -25,7 +25,8 @@ def query(
     sql: str = typer.Argument(..., metavar="SQL", help="One read-only DuckDB statement (SELECT, WITH, VALUES, TABLE, "
                                                        "FROM, DESCRIBE, SHOW, SUMMARIZE or EXPLAIN) over the views: "
                                                        "runs, poses, deviation, straightness, region_summary, "
-                                                       "wear_trends, alerts, findings, events, wear_rate_map, ...; "
+                                                       "wear_trends, alerts, findings, events, wear_rate_map, "
+                                                       "maintenance_plan, ...; "
                                                        "'-' reads it from stdin."),
     store: Optional[Path] = typer.Option(None, help=STORE_HELP),
     format: Fmt = typer.Option(Fmt.table, "--format", help="Output format: table (numbers rounded to their unit's "
@@ -62,17 +63,22 @@ def runs(
 ):
     """List the run catalog: every inspection run seen, with its state and reason.
 
-    States are received, processing, ingested, failed (with the reason) or interrupted (the ingest
-    died); the last attempt's state and reason are shown beside it (a refused re-ingest of a stored
-    run: status ingested, last attempt failed); --wide adds the config hash, front end, attempts,
-    skipped frames and times. The catalog is $BORE_CATALOG_URL, else catalog.sqlite in the store."""
+    States are received, processing, ingested, failed (with the reason: refused by a check, refused
+    as bad input, or failed) or interrupted (the ingest died); the last attempt's state and reason
+    are shown beside it (a refused re-ingest of a stored run: status ingested, last attempt failed);
+    a failed run is listed under its launcher whenever its run.json names one. --wide adds the
+    outcome, config hash, front end, attempts, skipped frames and times. The catalog is
+    $BORE_CATALOG_URL, else catalog.sqlite in the store."""
     import pyarrow as pa
 
     from storage.catalog import STATUSES
 
     if status and status not in STATUSES:
         fail(f"--status: expected one of {', '.join(STATUSES)}, got {status!r}")
-    rows = open_catalog(store, create=False).runs(launcher_id=launcher, status=status)
+    from pipelines.inspections import outcome
+
+    rows = [dict(r, outcome=outcome(r)) for r in open_catalog(store, create=False).runs(launcher_id=launcher,
+                                                                                          status=status)]
     cols = RUN_COLUMNS if wide or format is not Fmt.table else RUN_COLUMNS_NARROW
     table = pa.table({c: pa.array([r[c] for r in rows]) if rows else pa.array([], pa.string()) for c in cols})
     text = format_table(table, format, max_width=None if wide else TABLE_WIDTH, shrink="reason")
@@ -88,9 +94,10 @@ def report(
 ):
     """Write the maintenance planner's HTML report of a launcher.
 
-    One self-contained file: open alerts first, findings since the last inspection, runs, the latest
-    deviation map, straightness, trends with limits and forecasts. A launcher whose fleet datasets
-    are stale is refreshed first. Progress goes to stderr."""
+    One self-contained file: when to act first (the maintenance plan), open alerts with where they
+    are, the latest deviation map with crops, the worst frame's cross-section, the changes since the
+    previous inspection, events, trends, straightness, hot spots and every inspection run. A launcher
+    whose fleet datasets are stale is refreshed first. Progress goes to stderr."""
     from pipelines.freshness import fleet_status, needs_refresh, refresh_launchers
 
     from ._common import load_limits
@@ -107,7 +114,8 @@ def report(
             typer.echo(f"warning: {message}", err=True)
     from pipelines.report import write_report
 
-    path = write_report(st, launcher, out or Path(f"report-{launcher}.html"), progress=stages)
+    path = write_report(st, launcher, out or Path(f"report-{launcher}.html"), progress=stages,
+                        catalog=open_catalog(st, create=False))
     typer.echo(f"report written: {path.absolute()}")
 
 

@@ -1,14 +1,17 @@
-"""Fleet assets over the stored runs: each launcher's wear trends, forecasts, findings, wear-rate map
-and alerts recomputed against the maintenance limits file (``service.refresh_fleet``), then the
-store's alerts mirrored into the catalog (``service.sync_alerts``): the limits file is the one alert
-engine. Both take an optional ``launchers`` config (what the fleet sensor sets to the launchers whose
-runs were just stored); empty means every launcher in the store. ``wear_trends`` also redoes every
-launcher an earlier refresh left stale (``service.refresh_stale``); a launcher whose refresh fails is
-logged as an error naming it and listed in the metadata, and never stops another's."""
+"""Fleet assets over the stored runs: each launcher's wear trends, forecasts, maintenance plan,
+findings, wear-rate map and alerts recomputed against the maintenance limits file
+(``service.refresh_fleet``), then the store's alerts mirrored into the catalog
+(``service.sync_alerts``): the limits file is the one alert engine. Both take an optional
+``launchers`` config (what the fleet sensor sets to the launchers whose runs were just stored);
+empty means every launcher in the store. ``wear_trends`` also redoes every launcher an earlier
+refresh left stale (``service.refresh_stale``); a launcher whose refresh fails is logged as an error
+naming it and listed in the metadata, and never stops another's. Last, ``inspections``: what
+happened to every run."""
 # no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
 import dagster as dg
 
 from pipelines import service
+from pipelines.inspections import inspection_rows, markdown_table
 
 from .resources import BoreResource
 from .run_assets import RETRY, stored_run
@@ -32,8 +35,9 @@ def fleet_run_config(launchers: list[str]) -> dict:
 
 @dg.asset(deps=[stored_run], group_name=GROUP, retry_policy=RETRY)
 def wear_trends(context: dg.AssetExecutionContext, config: FleetScope, bore: BoreResource) -> dg.MaterializeResult:
-    """Trends, forecasts, findings, wear-rate map and alerts of the launchers, recomputed from their
-    stored runs against the limits file (``service.refresh_fleet``, as ``bore ingest`` does)."""
+    """Trends, forecasts, the maintenance plan, findings, wear-rate map and alerts of the launchers,
+    recomputed from their stored runs against the limits file (``service.refresh_fleet``, as
+    ``bore ingest`` does)."""
     store = bore.store()
     limits = service.load_limits(store.root, bore.limits_path)
     # and every launcher an earlier refresh left stale (killed, failed on other runs: pipelines/freshness.py)
@@ -69,4 +73,18 @@ def maintenance_alerts(context: dg.AssetExecutionContext, config: FleetScope,
     return dg.MaterializeResult(metadata={"launchers": len(launchers), **{f"limits_{k}": v for k, v in counts.items()}})
 
 
-FLEET = [wear_trends, maintenance_alerts]
+@dg.asset(deps=[maintenance_alerts], group_name=GROUP, retry_policy=RETRY)
+def inspections(context: dg.AssetExecutionContext, bore: BoreResource) -> dg.MaterializeResult:
+    """What happened to every inspection run the catalog has seen: ingested (with warnings), refused
+    by which check or as bad input (with the reason), failed, or still waiting; a Markdown table (the
+    same rows as the report's "Every inspection run" and `bore runs`)."""
+    rows = inspection_rows(bore.catalog())
+    by = {}
+    for r in rows:
+        key = r["outcome"].split(",")[0].split(":")[0]
+        by[key] = by.get(key, 0) + 1
+    return dg.MaterializeResult(metadata={"runs": len(rows), **{f"runs {k}": v for k, v in sorted(by.items())},
+                                          "inspections": dg.MetadataValue.md(markdown_table(rows))})
+
+
+FLEET = [wear_trends, maintenance_alerts, inspections]
