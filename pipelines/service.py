@@ -37,6 +37,7 @@ import numpy as np
 
 from analytics.errors import BoreError, StoreError
 from analytics.limits import MaintenanceLimits
+from analytics.plausibility import DEFAULT_BOUNDS
 from sensors.raw import extract_raw_run, is_raw_run
 from sensors.runformat import Run, peek_meta, peek_run_id, read_run
 from storage.base import BoreStore
@@ -123,8 +124,9 @@ def _identity(source: Path) -> tuple[str | None, int | None, str | None]:
         v = doc.get(key)
         return v if isinstance(v, kind) and not isinstance(v, bool) else None
     shots, lid = typed("shot_count", int), typed("launcher_id", str)
+    plausible = shots is not None and 0 <= shots <= DEFAULT_BOUNDS.max_shot_count  # as the door's bound
     return (lid if lid is not None and id_problem(lid) is None else None,
-            shots if shots is None or shots >= 0 else None, typed("campaign", str))
+            shots if plausible else None, typed("campaign", str))
 
 
 def stored_launcher(store: BoreStore, run_id: str) -> str | None:
@@ -234,7 +236,8 @@ def _failed(source: Path, run_id: str, reason: str, checks, seconds: float, tb: 
     doc = peek_meta(source)
     lid, shots = doc.get("launcher_id"), doc.get("shot_count")
     return RunReport(source, run_id, lid if isinstance(lid, str) else None,
-                     shots if isinstance(shots, int) and not isinstance(shots, bool) else None,
+                     shots if isinstance(shots, int) and not isinstance(shots, bool)
+                     and 0 <= shots <= DEFAULT_BOUNDS.max_shot_count else None,
                      "failed", reason, tuple(checks), seconds=seconds, traceback=tb)
 
 

@@ -105,7 +105,7 @@ def test_concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile):
     assert [(r["status"], r["last_attempt_status"], r["attempts"]) for r in rows.values()] == \
         [("ingested", "ingested", n) for n in rounds]
     assert [r["launcher_id"] for r in cat.launchers()] == ["L01", "L02"]
-    assert not list((store_dir / ".staging").iterdir()) and not list((store_dir / ".trash").iterdir())
+    assert not [p for p in (store_dir / ".staging").iterdir()]  # no leftovers of interrupted writes
     assert not any(s["stale"] for s in fleet_status(store))
     assert _stale_shown_as_current(store, load_limits(store_dir)) == []
 

@@ -186,7 +186,9 @@ def _catalog_rows(cat, store_root: Path) -> dict:
     rows = {}
     for full in cat.runs():
         rows[full["run_id"]] = {k: full.get(k) for k in CATALOG_FIELDS}
-        rows[full["run_id"]]["store_path"] = str(Path(full["store_path"]).relative_to(store_root))
+        # the run's folder (its version subfolder v=<version> differs between two stores by design)
+        rel = Path(full["store_path"]).relative_to(store_root)
+        rows[full["run_id"]]["store_path"] = str(rel.parent if rel.name.startswith("v=") else rel)
         rows[full["run_id"]]["checks"] = sorted(str(c) for c in (full.get("checks") or []))
     alerts = sorted((a["launcher_id"], a.get("metric"), a.get("region"), a.get("level"), a.get("status"))
                     for a in cat.alerts())
@@ -210,7 +212,7 @@ def test_every_run_succeeded_and_steps_ran_on_both_workers(scenario):
     assert len(tasks) == 3 * len(STEPS)
     # the fleet assets ran as Celery tasks too
     fleet = [r for r in recs.values() if r["job"] == "fleet_job"]
-    assert all({e["step"] for e in r["events"] if e["kind"] == "TASK"} == {"wear_trends", "maintenance_alerts"}
+    assert all({e["step"] for e in r["events"] if e["kind"] == "TASK"} == {"wear_trends", "maintenance_alerts", "inspections"}
                for r in fleet)
 
 
