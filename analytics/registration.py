@@ -7,6 +7,8 @@ A pose maps the laser-plane frame to the bore frame, ``p_bore = R(roll) @ p_plan
   from LS parabola fits (or the RANSAC rows of the method's Table 2), two passes.
 * **Fine** (:mod:`analytics.fine`, eq. 22-28): trimmed ICP from the coarse pose; point-to-line
   Gauss-Newton by default, the method's point-to-point TrICP, or plain ICP; stopping rules there.
+* **Refine** (:mod:`analytics.refine`, ``config.refine``): a robust fit of the pose together with each
+  rail's wear (zero at the rail edges), so that wear is not read as an offset (issue 12).
 
 Settings and results (:class:`RegistrationConfig`, :class:`RegistrationResult`,
 :class:`CoarseResult`) live in :mod:`analytics.registration_types` and are re-exported here, with
@@ -27,13 +29,14 @@ from .errors import DegenerateFitError
 from .fine import fine_register, fine_register_reference
 from .frames import PaddedFrames, pad_frames
 from .profile import BoreProfile
+from .refine import refine_register, refine_register_reference
 from .registration_types import (COARSE_METHODS, METHODS, STATUS_NOT_CONVERGED, STATUS_OK, CoarseResult,
                                  RegistrationConfig, RegistrationResult)
 
 __all__ = ["RegistrationConfig", "RegistrationResult", "CoarseResult", "FramePose", "METHODS", "COARSE_METHODS",
            "STATUS_OK", "STATUS_NOT_CONVERGED", "PARALLEL_MIN_FRAMES", "register_frames", "register_points",
            "register_frame", "register_stream", "coarse_register", "coarse_register_reference", "fine_register",
-           "fine_register_reference", "fit_circles", "fit_parabolas"]
+           "fine_register_reference", "refine_register", "refine_register_reference", "fit_circles", "fit_parabolas"]
 
 
 def register_frames(frames: PaddedFrames, profile: BoreProfile,
@@ -59,6 +62,8 @@ def register_frames(frames: PaddedFrames, profile: BoreProfile,
         else:
             roll0, t0 = np.zeros(rows.size), np.zeros((rows.size, 2))
         roll, t, rms, it, cv = fine_register(sub, profile, roll0, t0, config)
+        if config.refined:
+            roll, t, rms, _ = refine_register(sub, profile, roll, t, config)
         out["roll"][rows], out["tx"][rows], out["ty"][rows] = roll, t[:, 0], t[:, 1]
         out["croll"][rows], out["ctx"][rows], out["cty"][rows] = roll0, t0[:, 0], t0[:, 1]
         out["rms"][rows] = rms

@@ -11,13 +11,16 @@ from ._kernels import ENGINES
 from ._kernels.layout import COARSE_MODES
 from .errors import ConfigError
 
-__all__ = ["METHODS", "COARSE_METHODS", "STATUS_OK", "STATUS_NOT_CONVERGED", "RegistrationConfig", "CoarseResult",
+__all__ = ["METHODS", "REFINES", "COARSE_METHODS", "STATUS_OK", "STATUS_NOT_CONVERGED", "RegistrationConfig",
+           "CoarseResult",
            "RegistrationResult"]
 
 STATUS_OK = "ok"
 STATUS_NOT_CONVERGED = "not_converged"
 
 METHODS = ("p2l", "tricp", "icp")
+#: refinement stages after the fine stage (:mod:`analytics.refine`)
+REFINES = ("wear", "robust", "none")
 #: coarse method names and the kernels' mode codes (the method's Table 2)
 COARSE_METHODS = COARSE_MODES
 
@@ -39,6 +42,21 @@ class RegistrationConfig:
     offset from LS circles), ``"ransac-circle"``, ``"ransac-circle+ls-parabola"``,
     ``"ransac-circle+ransac-parabola"`` (compiled engine only; RANSAC draws from the ``rng`` passed to
     :func:`register_frames`).
+
+    ``refine`` (after the fine stage; :mod:`analytics.refine` documents the method and its figures):
+
+    * ``"wear"`` (default): a robust point-to-line fit (Tukey biweight of scale ``refine_scale_um``,
+      default 40 um, four times the point noise) of the pose together with each rail's wear,
+      ``(1 - u^2)`` times a polynomial of ``wear_terms`` (default 3) terms across the rail, so that the
+      offset rests on the rail edges and not on the worn middle; a frame whose wear terms are not
+      significant (``chi^2 < wear_chi2``, default 50 for 6 degrees of freedom, p ~ 1e-8) is refitted
+      with the pose alone. ``refine_iterations`` closest-point passes (default 1: from the fine pose
+      2-4 passes give the same p99 to 0.3 um at 0-3,000 shots and cost 1.5x), fewer when a step
+      moves no contour point by more than ``refine_step_tol_um`` (default 1 um).
+    * ``"robust"``: the same robust fit, pose only (no wear terms).
+    * ``"none"``: the fine stage's pose as it is (before issue 12: pose p99 up to 54 um at 3,000 shots).
+
+    ``method = "icp"`` (plain ICP, for comparison) is never refined.
     """
 
     method: str = "p2l"
@@ -55,6 +73,12 @@ class RegistrationConfig:
     engine: str = "numba"
     ransac_iterations: int = 100
     ransac_threshold_mm: float = 0.05
+    refine: str = "wear"
+    refine_scale_um: float = 40.0
+    refine_iterations: int = 1
+    refine_step_tol_um: float = 1.0
+    wear_terms: int = 3
+    wear_chi2: float = 50.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -62,13 +86,23 @@ class RegistrationConfig:
         if self.coarse not in COARSE_METHODS:
             raise ConfigError(f"expected one of {', '.join(COARSE_METHODS)}, got {self.coarse!r}",
                               field="registration.coarse")
+        if self.refine not in REFINES:
+            raise ConfigError(f"expected one of {', '.join(REFINES)}, got {self.refine!r}", field="registration.refine")
+        if not 1 <= self.wear_terms <= 6:
+            raise ConfigError(f"expected 1 <= wear_terms <= 6, got {self.wear_terms}", field="registration.wear_terms")
+        if self.refine_iterations < 1:
+            raise ConfigError(f"expected refine_iterations >= 1, got {self.refine_iterations}",
+                              field="registration.refine_iterations")
+        if not self.wear_chi2 >= 0:
+            raise ConfigError(f"expected wear_chi2 >= 0, got {self.wear_chi2}", field="registration.wear_chi2")
         if self.step_rule not in ("auto", "on", "off"):
             raise ConfigError(f"expected 'auto', 'on' or 'off', got {self.step_rule!r}", field="registration.step_rule")
         if self.engine == "numpy" and self.coarse not in ("ls", "none"):
             raise ConfigError("the numpy reference implements coarse 'ls' and 'none' only", field="registration.coarse")
         if not 0.1 <= self.overlap <= 1.0:
             raise ConfigError(f"expected 0.1 <= overlap <= 1, got {self.overlap}", field="registration.overlap")
-        for name in ("arc_window_mm", "coarse_band_mm", "refine_band_mm", "tol_um", "step_tol_um",
+        for name in ("arc_window_mm", "coarse_band_mm", "refine_band_mm", "tol_um", "step_tol_um", "refine_scale_um",
+                     "refine_step_tol_um",
                      "ransac_threshold_mm"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"expected a positive value, got {getattr(self, name)}",
@@ -83,6 +117,16 @@ class RegistrationConfig:
         """The step rule's threshold in force (inf when the rule is off)."""
         on = self.step_rule == "on" or (self.step_rule == "auto" and self.method != "p2l")
         return self.step_tol_um if on else float("inf")
+
+    @property
+    def refined(self) -> bool:
+        """Whether the refinement stage runs (``refine`` not ``"none"``, ``method`` not ``"icp"``)."""
+        return self.refine != "none" and self.method != "icp"
+
+    @property
+    def effective_wear_terms(self) -> int:
+        """Wear terms per rail in the refinement's fit (0 for ``refine = "robust"``)."""
+        return self.wear_terms if self.refine == "wear" else 0
 
     def as_dict(self) -> dict:
         d = asdict(self)
