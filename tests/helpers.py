@@ -41,3 +41,15 @@ def store_tree(root) -> dict[str, str]:
     root = Path(root)
     return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock" and not p.name.startswith("catalog.")}
+
+
+def scale_profile(k: float):
+    """An edit of a profile.json document (for broken-input tests): every coordinate and radius times ``k``."""
+    def fn(doc):
+        for s in doc["segments"]:
+            for key in ("center", "start", "end"):
+                if key in s:
+                    s[key] = [k * v for v in s[key]]
+            if "radius" in s:
+                s["radius"] *= k
+    return fn

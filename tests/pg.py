@@ -83,13 +83,7 @@ def local_server() -> Iterator[tuple[Optional[str], str]]:
 
 
 def fresh_database(server_url: str, name: str) -> str:
-    """Create an empty database ``name`` on the server; returns its URL."""
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
+    """Create an empty database ``name`` on the server; returns its URL (the loopback cluster's helper)."""
+    from pipelines.dagster.celery_local import create_database
 
-    eng = create_engine(server_url, isolation_level="AUTOCOMMIT")
-    with eng.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    eng.dispose()
-    return make_url(server_url).set(database=name).render_as_string(hide_password=False)
+    return create_database(server_url, name)

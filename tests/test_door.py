@@ -18,7 +18,7 @@ import pytest
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.catalog import Catalog
 from storage.store import Store
-from tests.helpers import ingest, ingest_ok
+from tests.helpers import ingest, ingest_ok, scale_profile
 
 
 @pytest.fixture(scope="module")
@@ -94,17 +94,6 @@ def _profile(run, fn):
     doc = json.loads((run / "profile.json").read_text())
     fn(doc)
     (run / "profile.json").write_text(json.dumps(doc))
-
-
-def _scale_profile(k):
-    def fn(doc):
-        for s in doc["segments"]:
-            for key in ("center", "start", "end"):
-                if key in s:
-                    s[key] = [k * v for v in s[key]]
-            if "radius" in s:
-                s["radius"] *= k
-    return fn
 
 
 def _self_intersecting(doc):
@@ -189,9 +178,9 @@ CASES = {
     "wheelbase_mm 1e-9": (lambda r: _set_meta(r, trolley={"wheelbase_mm": 1e-9}), ["run.json", "'trolley.wheelbase_mm'"]),
     "reflector 1e300": (lambda r: _set_meta(r, trolley={"reflector_to_laser_plane_mm": 1e300}),
                         ["run.json", "'trolley.reflector_to_laser_plane_mm'"]),
-    "profile scaled by 1e6": (lambda r: _profile(r, _scale_profile(1e6)), ["profile.json", "field 'segments"]),
-    "profile 10x too small": (lambda r: _profile(r, _scale_profile(0.1)), ["profile.json", "'segments'", "scale"]),
-    "profile 1000x too small": (lambda r: _profile(r, _scale_profile(1e-3)), ["profile.json", "'segments'"]),
+    "profile scaled by 1e6": (lambda r: _profile(r, scale_profile(1e6)), ["profile.json", "field 'segments"]),
+    "profile 10x too small": (lambda r: _profile(r, scale_profile(0.1)), ["profile.json", "'segments'", "scale"]),
+    "profile 1000x too small": (lambda r: _profile(r, scale_profile(1e-3)), ["profile.json", "'segments'"]),
     "profile /dev/zero": (lambda r: _set_meta(r, profile="/dev/zero"), ["run.json", "'profile'", "/dev/zero",
                                                                         "regular file"]),
     "self-intersecting profile": (lambda r: _profile(r, _self_intersecting), ["profile.json", "'segments[", "intersects"]),

@@ -24,7 +24,7 @@ import pytest
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.catalog import Catalog
 from storage.store import Store
-from tests.helpers import ingest, ingest_ok
+from tests.helpers import ingest, ingest_ok, scale_profile
 
 SEED = 20261201
 FILES = ("run.json", "profile.json", "frames.parquet", "points.parquet", "DONE")
@@ -82,16 +82,6 @@ def _profile_variants(doc, rng):
             d["segments"][i].update(kw)
         return fn
 
-    def scale(k):
-        def fn(d):
-            for s in d["segments"]:
-                for key in ("center", "start", "end"):
-                    if key in s:
-                        s[key] = [k * v for v in s[key]]
-                if "radius" in s:
-                    s["radius"] *= k
-        return fn
-
     out = {
         "drop a segment": lambda d: d["segments"].pop(1),
         "reversed (clockwise)": lambda d: d["segments"].reverse(),
@@ -109,10 +99,10 @@ def _profile_variants(doc, rng):
         "no segments": lambda d: d.update(segments=[]),
         "units inch": lambda d: d.update(units="inch"),
         "format v2": lambda d: d.update(format="bore-profile/2"),
-        "scaled 1e6": scale(1e6),
-        "scaled 1e-3": scale(1e-3),
-        "scaled 0.1": scale(0.1),
-        "scaled 2": scale(2.0),
+        "scaled 1e6": scale_profile(1e6),
+        "scaled 1e-3": scale_profile(1e-3),
+        "scaled 0.1": scale_profile(0.1),
+        "scaled 2": scale_profile(2.0),
         "not an object": lambda d: d.clear() or d.update({"x": [1]}),
     }
     for k in range(6):
