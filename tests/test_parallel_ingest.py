@@ -105,7 +105,8 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
         cols = "* EXCLUDE (ingested_at, source_path)" if name == "runs" else "*"
         a = store.query(f"SELECT {cols} FROM {name}").sort_by([(k, "ascending") for k in keys])
         b = ref.query(f"SELECT {cols} FROM {name}").sort_by([(k, "ascending") for k in keys])
-        assert a.num_rows == b.num_rows > 0 and a.equals(b), name
+        diff = [c for c in a.column_names if a.num_rows == b.num_rows and not a[c].equals(b[c])]
+        assert a.num_rows == b.num_rows > 0 and a.equals(b), (name, diff, [(a[c][:3], b[c][:3]) for c in diff[:2]])
     for f in store_dir.glob("runs/*/*/*/v=*/*.parquet"):
         pq.read_table(f)  # every file whole
     rows = {r["run_id"]: r for r in cat.runs()}
