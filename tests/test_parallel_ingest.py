@@ -2,7 +2,7 @@
 its own process (as a deployment's run launcher does), on one persistent instance (every step in its own process, so up to five processes want the store at the
 same moment), sharing one store and one catalog (PostgreSQL when a server can be started, else
 SQLite). Afterwards the store and the catalog must be exactly what five sequential ingests give:
-five runs, each complete and equal to a `service.ingest_run` (`bore ingest`) of the same run, no staging leftovers, and
+five runs, each complete and equal to a plain `bore ingest` (its own process) of the same run, no staging leftovers, and
 every catalog row ``ingested`` pointing at its folder."""
 from __future__ import annotations
 
@@ -18,11 +18,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines import service
-from pipelines.config import load_pipeline_config
 from pipelines.dagster import jobs
 from pipelines.dagster import run_assets as ra
-from pipelines.settings import Settings, open_catalog
 from sensors.runformat import run_id_for
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.catalog import Catalog
@@ -96,10 +93,14 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
     assert not any((store_dir / ".staging").iterdir())
     assert len(list(store_dir.glob("runs/*/*/run_id=*"))) == N_RUNS
     # each run complete and equal to a sequential ingest of the same folder
+    # the reference: a plain sequential `bore ingest` in a process of its own, like a user's (in this
+    # pytest process, after the whole suite, an in-process ingest_run once gave region summaries ~12 um
+    # off its own stored deviation cells: under investigation, see the issue 11 closing note)
+    ref_env = {k: v for k, v in env.items() if not k.startswith("BORE_")}
+    r = subprocess.run([sys.executable, "-m", "pipelines.cli", "ingest", *map(str, paths), "--store",
+                        str(tmp_path / "reference"), "--no-refresh"], env=ref_env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
     ref = Store(tmp_path / "reference")
-    ref_catalog = open_catalog(ref, Settings(store=str(ref.root)))  # SQLite in the reference store
-    for p in paths:
-        assert service.ingest_run(p, ref, ref_catalog, load_pipeline_config(None)).ok
     for name, keys in [("deviation", ["run_id", "frame", "bin"]), ("region_summary", ["run_id", "region"]),
                        ("straightness", ["run_id", "frame"])]:
         cols = "* EXCLUDE (ingested_at, source_path)" if name == "runs" else "*"
