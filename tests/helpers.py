@@ -2,6 +2,8 @@
 ``analytics.metrics``, ``SimulatedRun.padded`` and ``pipelines.bench.targets.ACCEPTANCE``)."""
 from __future__ import annotations
 
+import contextlib
+
 import hashlib
 import tempfile
 from pathlib import Path
@@ -53,3 +55,29 @@ def scale_profile(k: float):
             if "radius" in s:
                 s["radius"] *= k
     return fn
+
+
+@contextlib.contextmanager
+def moto_server():
+    """A loopback S3 server (moto) on a free port, until the block ends; yields its endpoint URL."""
+    import socket
+    import time
+
+    from moto.server import ThreadedMotoServer
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    try:
+        deadline = time.time() + 20
+        while time.time() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.stop()

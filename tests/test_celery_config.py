@@ -3,9 +3,6 @@ the same broker, backend and delivery settings from pipelines.settings, the jobs
 and the intermediate results go where the setting says (a folder, or S3 on a loopback moto server)."""
 from __future__ import annotations
 
-import socket
-import time
-
 import pytest
 
 pytest.importorskip("dagster_celery", reason="the distributed extra is not installed (pip install '.[distributed]')")
@@ -14,6 +11,7 @@ import dagster as dg  # noqa: E402
 
 from pipelines.dagster import celery_jobs  # noqa: E402
 from pipelines.settings import Settings  # noqa: E402
+from tests.helpers import moto_server  # noqa: E402
 
 pytestmark = pytest.mark.dagster
 
@@ -77,26 +75,10 @@ def test_intermediate_results_location(tmp_path):
 
 @pytest.fixture()
 def s3(monkeypatch):
-    from moto.server import ThreadedMotoServer
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "bore-test")
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "bore-test-secret")
-    try:
-        deadline = time.time() + 20
-        while time.time() < deadline:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.1)
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.stop()
+    with moto_server() as url:
+        yield url
 
 
 @pytest.mark.s3

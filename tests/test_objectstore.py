@@ -7,14 +7,13 @@ invisible and vacuumed; deleting; the Dagster per-run assets with ``BORE_STORE=s
 from __future__ import annotations
 
 import socket
-import time
 
 import numpy as np
 import pyarrow.fs as pafs
 import pytest
 
 from analytics.errors import StoreError
-from tests.helpers import ingest, ingest_ok
+from tests.helpers import ingest, ingest_ok, moto_server
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage import open_store
 from storage.base import BoreStore
@@ -34,22 +33,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def s3_server():
-    from moto.server import ThreadedMotoServer
-
-    port = _free_port()
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    try:
-        deadline = time.time() + 20
-        while time.time() < deadline:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.1)
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.stop()
+    with moto_server() as url:
+        yield url
 
 
 @pytest.fixture()
