@@ -10,6 +10,12 @@ variable                                default                          what it
 ``BORE_LIMITS``                         ``STORE/limits.toml``, else the  the maintenance limits (TOML: watch/warning/limit)
                                         packaged example
 ``BORE_S3_ENDPOINT``                    AWS                              S3-compatible endpoint, e.g. ``http://minio:9000``
+``BORE_READ_ONLY``                      off                              this process holds reader credentials (the
+                                                                         planner's): commands that read never migrate,
+                                                                         mark or refresh anything; commands that write
+                                                                         refuse at once (docs/security.md)
+``BORE_CATALOG_READER_PASSWORD``        none                             the password ``bore deploy catalog`` gives the
+                                                                         catalog's reader role ``bore_reader``
 ``BORE_DEBUG``                          off                              show tracebacks of unexpected errors
 ``BORE_CELERY_BROKER``                  ``redis://localhost:6379/0``     the Celery broker (``.[distributed]``,
                                                                          ``pipelines.dagster.celery_jobs``)
@@ -31,7 +37,7 @@ overrides its setting (``--store`` over ``BORE_STORE``, ...).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping
 
@@ -46,13 +52,15 @@ if TYPE_CHECKING:
 VARIABLES = {
     "BORE_STORE": "store", "BORE_INBOX": "inbox", "BORE_CATALOG_URL": "catalog_url",
     "BORE_CONFIG": "config_path", "BORE_LIMITS": "limits_path", "BORE_S3_ENDPOINT": "s3_endpoint",
-    "BORE_DEBUG": "debug", "BORE_TEST_PG_URL": "test_pg_url",
+    "BORE_DEBUG": "debug", "BORE_TEST_PG_URL": "test_pg_url", "BORE_READ_ONLY": "read_only",
+    "BORE_CATALOG_READER_PASSWORD": "catalog_reader_password",
     "BORE_CELERY_BROKER": "celery_broker", "BORE_CELERY_BACKEND": "celery_backend",
     "BORE_CELERY_VISIBILITY_TIMEOUT_S": "celery_visibility_timeout_s", "BORE_DAGSTER_IO": "dagster_io",
     "AWS_DEFAULT_REGION": "s3_region", "AWS_REGION": "s3_region",   # the later one wins
 }
 _FALSE = {"", "0", "false", "no", "off"}
 _POSITIVE_FLOATS = {"celery_visibility_timeout_s"}
+_BOOLS = {"debug", "read_only"}
 
 
 def _positive_float(var: str, raw: str) -> float:
@@ -77,6 +85,8 @@ class Settings:
     s3_endpoint: str | None = None
     s3_region: str = "us-east-1"
     debug: bool = False
+    read_only: bool = False
+    catalog_reader_password: str | None = field(default=None, repr=False)
     test_pg_url: str | None = None
     celery_broker: str = "redis://localhost:6379/0"
     celery_backend: str = "redis://localhost:6379/1"
@@ -91,7 +101,7 @@ class Settings:
             raw = env.get(var)
             if raw is None or raw == "":
                 continue
-            if name == "debug":
+            if name in _BOOLS:
                 values[name] = raw.strip().lower() not in _FALSE
             elif name in _POSITIVE_FLOATS:
                 values[name] = _positive_float(var, raw)
@@ -126,4 +136,4 @@ def open_catalog(store: "BoreStore | str | os.PathLike | None", settings: Settin
 
     s = settings or get_settings()
     root = store_location(store, s) if store is None or isinstance(store, (str, os.PathLike)) else store.root
-    return Catalog(s.catalog_url, store_root=root)
+    return Catalog(s.catalog_url, store_root=root, read_only=s.read_only)

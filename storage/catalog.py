@@ -21,10 +21,9 @@ Alerts are not evaluated here: the one alert engine is the limits file over each
 (pipelines/fleet.py), mirrored into the catalog by :meth:`Catalog.sync_alerts`, where they are
 acknowledged.
 
-The database is the ``url`` argument, a SQLAlchemy URL such as ``postgresql+psycopg://user@host/bore``,
-or else SQLite inside the store folder (``STORE/catalog.sqlite``). Nothing here reads the environment
-(``$BORE_CATALOG_URL`` is read by pipelines/settings.py). The tables are in ``storage.catalog_models``;
-the schema is managed by Alembic: the migrations ship in ``storage/migrations`` and are applied on open.
+The database is the ``url`` argument (a SQLAlchemy URL, e.g. ``postgresql+psycopg://user@host/bore``), else
+SQLite in the store folder (``STORE/catalog.sqlite``); nothing here reads the environment. Tables in
+``storage.catalog_models``; the Alembic migrations (``storage/migrations``) are applied on open.
 """
 from __future__ import annotations
 
@@ -33,13 +32,14 @@ from datetime import datetime, timedelta
 from typing import Any, Iterable, Optional
 
 from sqlalchemy import select, update
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import DBAPIError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from analytics.errors import StoreError
 
-from .catalog_db import (HEAD_REVISION, MIGRATIONS, default_catalog_url, finite as _finite, json_safe as _json_safe,
-                         make_engine, upgrade, utc, utcnow, write_transaction)
+from .catalog_db import (HEAD_REVISION, MIGRATIONS, check_revision, default_catalog_url, finite as _finite,
+                         json_safe as _json_safe, make_engine, permission_error, refuse_write, upgrade, utc as _utc,
+                         utcnow, write_transaction)
 from .catalog_models import Alert, Base, Campaign, InspectionRun, Launcher
 from .lease import owner_alive, this_owner
 
@@ -54,7 +54,6 @@ CHECK_FIELDS = ("name", "stage", "verdict", "blocking", "description")
 #: attempt: its start, each stage's checks). Decides only for owners this host cannot check (another
 #: host's process, a Dagster run whose steps run in separate processes).
 LEASE_S = 1800.0
-_utc = utc
 
 def _row(obj) -> dict:
     out = {c.key: getattr(obj, c.key) for c in obj.__table__.columns}
@@ -81,17 +80,20 @@ class Catalog:
     (``default_catalog_url``: a store on ``s3://`` needs a ``url``).
 
     Opening it marks the attempts whose holder is gone ``interrupted`` (:meth:`mark_interrupted`),
-    so every command and sensor that opens the catalog tells the truth about ingests that died."""
+    so every command and sensor that opens the catalog tells the truth about ingests that died.
+    ``read_only`` (reader credentials): neither migrated nor marked, and every write refused."""
 
     def __init__(self, url: str | None = None, store_root: str | os.PathLike | None = None,
-                 mark_interrupted: bool = True):
-        self.url = url or default_catalog_url(store_root)
+                 mark_interrupted: bool = True, read_only: bool = False):
+        self.url, self.read_only = url or default_catalog_url(store_root), read_only
         try:
             self.engine, self._write_engine = make_engine(self.url)
-            upgrade(self.engine)
-            if mark_interrupted:
+            check_revision(self.engine) if read_only else upgrade(self.engine)
+            if mark_interrupted and not read_only:
                 self.mark_interrupted()
         except SQLAlchemyError as exc:
+            if isinstance(exc, DBAPIError) and permission_error(exc, self.engine):
+                raise permission_error(exc, self.engine) from None
             raise StoreError(f"cannot open the catalog: {str(exc).splitlines()[0]}",
                              file=self.engine.url.render_as_string(hide_password=True)
                              if hasattr(self, "engine") else self.url) from None
@@ -104,7 +106,7 @@ class Catalog:
 
     def _write(self, fn):
         """``fn(session)`` in one write transaction, run again if it lost a race (catalog_db)."""
-        return write_transaction(self._write_engine, fn)
+        return refuse_write(self.engine) if self.read_only else write_transaction(self._write_engine, fn)
 
     # ------------------------------------------------------------------ launchers, campaigns
     def _launcher(self, s: Session, launcher_id: Optional[str]) -> None:

@@ -14,6 +14,7 @@ module             commands
 ``bench``          ``bench accuracy|registration|ingest|extraction|trolley|fleet``
 ``export``         ``export``
 ``plan``           ``plan``, ``alerts``, ``alerts ack``
+``deploy``         ``deploy init``, ``deploy rotate``, ``deploy catalog``
 =================  ============================================================================
 
 Help follows click's conventions (``_help.BoreCommand``); ``bore --version`` prints the version.
@@ -74,9 +75,9 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     pass
 
 
-from . import bench, export, ingest, plan, query, simulate, trolley  # noqa: E402  (each registers its commands on app)
+from . import bench, deploy, export, ingest, plan, query, simulate, trolley  # noqa: E402  (each registers its commands on app)
 
-for _module in (simulate, ingest, query, plan, export, trolley, bench):
+for _module in (simulate, ingest, query, plan, export, trolley, bench, deploy):
     _module.register(app)
 
 

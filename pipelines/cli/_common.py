@@ -20,6 +20,14 @@ def settings():
     return get_settings()
 
 
+def require_writer(command: str) -> None:
+    """End a command that writes the store or the catalog when the settings say this process holds
+    reader credentials (``BORE_READ_ONLY``), before anything is opened."""
+    if settings().read_only:
+        fail(f"{command} writes the store and the catalog, and BORE_READ_ONLY is set (reader credentials): "
+             "run it with the writer's credentials (the deployment's workers ingest the inbox)")
+
+
 def open_store(location: Optional[Path], create: bool = True):
     """The store named by the option, else the settings' (``$BORE_STORE``). With ``create=False``
     (every command that only reads a store) a folder that is not a store is refused and nothing is
@@ -105,6 +113,7 @@ def ingest_batch(paths: list[Path], store: Optional[Path], config: Optional[Path
     with its ``exit_code``)."""
     from ._output import Stages, print_batch_end, print_run
 
+    require_writer(f"bore {'acquire' if front_end == 'acquire' else 'ingest'}")
     check_paths_exist(paths)
     stages = Stages("ingest")
     stages(f"loading the pipeline for {len(paths)} path(s)")

@@ -7,7 +7,8 @@ from typing import List, Optional
 
 import typer
 
-from ._common import LIMITS_HELP, STORE_HELP, ingest_batch, ints, load_limits, open_catalog, open_store
+from ._common import (LIMITS_HELP, STORE_HELP, ingest_batch, ints, load_limits, open_catalog, open_store,
+                      require_writer)
 from ._help import BoreCommand
 
 
@@ -54,6 +55,7 @@ def refresh(
 
     from ._output import print_refresh
 
+    require_writer("bore refresh")
     st = open_store(store, create=False)
     lim = load_limits(st, limits)
     ids = launcher or service.all_launchers(st)

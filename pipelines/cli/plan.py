@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ._common import STORE_HELP, open_catalog, open_store, pick_launcher
+from ._common import STORE_HELP, open_catalog, open_store, pick_launcher, require_writer
 from ._help import BoreCommand, BoreGroup
 from ._output import Fmt, fail, format_table, rows_table
 
@@ -131,6 +131,7 @@ def ack(
     import getpass
 
     st_loc = store or (ctx.obj or {}).get("store")
+    require_writer("bore alerts ack")
     if not note.strip():
         fail("--note: expected what was decided, got an empty note")
     who = by or getpass.getuser()

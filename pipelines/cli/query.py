@@ -97,17 +97,23 @@ def report(
     One self-contained file: when to act first (the maintenance plan), open alerts with where they
     are, the latest deviation map with crops, the worst frame's cross-section, the changes since the
     previous inspection, events, trends, straightness, hot spots and every inspection run. A launcher
-    whose fleet datasets are stale is refreshed first. Progress goes to stderr."""
+    whose fleet datasets are stale is refreshed first; with reader credentials (BORE_READ_ONLY) it is
+    not: the report is written from the last refresh, with a warning. Progress goes to stderr."""
     from pipelines.freshness import fleet_status, needs_refresh, refresh_launchers
 
-    from ._common import load_limits
+    from ._common import load_limits, settings
     from ._output import Stages
 
     stages = Stages("report")
     stages("reading the store")
     st = open_store(store, create=False)
     launcher = pick_launcher(st, launcher)
-    if any(needs_refresh(r) for r in fleet_status(st, [launcher])):  # refresh first (pipelines/freshness.py)
+    stale = any(needs_refresh(r) for r in fleet_status(st, [launcher]))
+    if stale and settings().read_only:
+        typer.echo(f"warning: launcher {launcher}'s trends, plan and alerts are stale (runs stored since their last "
+                   "refresh); BORE_READ_ONLY is set, so they are not refreshed: the report shows the last refresh "
+                   "(a writer's 'bore refresh', or the deployment's fleet job, updates them)", err=True)
+    elif stale:  # refresh first (pipelines/freshness.py)
         stages("refreshing the launcher's trends (they were stale)")
         done = refresh_launchers(st, [launcher], load_limits(st, None))
         for message in done.failed.values():

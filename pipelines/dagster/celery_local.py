@@ -111,11 +111,23 @@ class Process:
         return self.log.read_text(errors="replace")[-n_chars:] if self.log.exists() else ""
 
 
+def new_secret() -> str:
+    """A password as ``bore deploy init`` makes them (``pipelines.deploy.new_secret``)."""
+    from pipelines.deploy import new_secret as _new
+
+    return _new()
+
+
 @contextmanager
 def local_redis(root: Path) -> Iterator[str]:
-    """``redis://127.0.0.1:PORT`` of a redis-server without persistence in ``root``."""
-    port = free_port()
-    proc = Process("redis", ["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--dir", str(root),
+    """``redis://:PASSWORD@127.0.0.1:PORT`` of a redis-server without persistence in ``root``, which
+    requires that fresh password (given in its config file, mode 0600, not on its command line)."""
+    port, password = free_port(), new_secret()
+    conf = root / "redis.conf"
+    fd = os.open(conf, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"requirepass {password}\n")
+    proc = Process("redis", ["redis-server", str(conf), "--port", str(port), "--bind", "127.0.0.1", "--dir", str(root),
                              "--save", "", "--appendonly", "no", "--daemonize", "no"], dict(os.environ), root,
                    root / "redis.log")
     try:
@@ -123,44 +135,64 @@ def local_redis(root: Path) -> Iterator[str]:
         while True:
             try:
                 with socket.create_connection(("127.0.0.1", port), timeout=1) as s:
-                    s.sendall(b"PING\r\n")
-                    if s.recv(16).startswith(b"+PONG"):
+                    s.sendall(f"AUTH {password}\r\nPING\r\n".encode())
+                    if s.recv(32).startswith(b"+OK\r\n+PONG"):
                         break
             except OSError:
                 pass
             if time.monotonic() > deadline or not proc.alive():
                 raise RuntimeError(f"redis-server did not start: {proc.tail()}")
             time.sleep(0.1)
-        yield f"redis://127.0.0.1:{port}"
+        yield f"redis://:{password}@127.0.0.1:{port}"
     finally:
         proc.stop()
 
 
 @contextmanager
-def local_postgres() -> Iterator[str]:
-    """The SQLAlchemy URL of a PostgreSQL server (user ``bore``, trust auth) on 127.0.0.1, its data in
-    a temporary folder of its own (owned by ``postgres`` when run as root), removed after."""
-    prefix, port = _run_as_postgres(), free_port()
+def local_postgres(superuser: str = "bore", max_connections: int = 200) -> Iterator[str]:
+    """The SQLAlchemy URL of a PostgreSQL server on 127.0.0.1, its superuser ``superuser`` with a fresh
+    password (SCRAM over TCP; the Unix socket, in a folder only ``postgres`` may enter, trusts), its
+    data in a temporary folder of its own (owned by ``postgres`` when run as root), removed after.
+    :func:`socket_dir` of the URL is where ``psql -h`` reaches it without a password."""
+    prefix, port, password = _run_as_postgres(), free_port(), new_secret()
     root = Path(tempfile.mkdtemp(prefix="bore-pg-"))
     data, pg_ctl = root / "data", _debian_bin("pg_ctl")
     run = lambda args: subprocess.run(prefix + args, capture_output=True, text=True, timeout=120)  # noqa: E731
     started = False
     try:
+        pwfile = root / "pwfile"
+        pwfile.write_text(password + "\n")
+        os.chmod(pwfile, 0o600)
         if prefix:
             shutil.chown(root, "postgres")
-        r = run([_debian_bin("initdb"), "-D", str(data), "-A", "trust", "-U", "bore", "-E", "UTF8", "--no-sync"])
+            shutil.chown(pwfile, "postgres")
+        r = run([_debian_bin("initdb"), "-D", str(data), "--auth-local=trust", "--auth-host=scram-sha-256",
+                 f"--pwfile={pwfile}", "-U", superuser, "-E", "UTF8", "--no-sync"])
+        pwfile.unlink()
         if r.returncode:
             raise RuntimeError(f"initdb failed: {r.stderr.strip()[-500:]}")
         r = run([pg_ctl, "-D", str(data), "-l", str(root / "log"), "-w", "-t", "60", "-o",
-                 f"-h 127.0.0.1 -p {port} -k {root} -c fsync=off -c max_connections=200", "start"])
+                 f"-h 127.0.0.1 -p {port} -k {root} -c fsync=off -c max_connections={max_connections}", "start"])
         if r.returncode:
             raise RuntimeError(f"pg_ctl start failed: {(r.stderr or r.stdout).strip()[-500:]}")
         started = True
-        yield f"postgresql+psycopg://bore@127.0.0.1:{port}/postgres"
+        _SOCKETS[port] = str(root)
+        yield f"postgresql+psycopg://{superuser}:{password}@127.0.0.1:{port}/postgres"
     finally:
+        _SOCKETS.pop(port, None)
         if started and run([pg_ctl, "-D", str(data), "-m", "fast", "-w", "-t", "30", "stop"]).returncode:
             run([pg_ctl, "-D", str(data), "-m", "immediate", "-w", "stop"])
         shutil.rmtree(root, ignore_errors=True)
+
+
+_SOCKETS: dict[int, str] = {}
+
+
+def socket_dir(url: str) -> Optional[str]:
+    """The Unix-socket folder of a server :func:`local_postgres` started (None for any other)."""
+    from sqlalchemy.engine import make_url
+
+    return _SOCKETS.get(make_url(url).port)
 
 
 def create_database(server_url: str, name: str) -> str:
