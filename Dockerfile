@@ -1,5 +1,5 @@
 # The project's image: code location, Dagster webserver and daemon, Celery workers (docker-compose.yml).
-FROM python:3.11-slim
+FROM python:3.11.11-slim-bookworm
 # open3d needs libusb-1.0 and libgomp at import time
 RUN apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
         libusb-1.0-0 libgomp1 && rm -rf /var/lib/apt/lists/*

@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo-output
 
-.PHONY: demo test test-fast install system-deps clean dagster
+.PHONY: demo test test-fast install system-deps clean dagster deploy-init
 
 demo: install
 	$(BIN)/bore demo --out $(DEMO_DIR)
@@ -25,6 +25,11 @@ dagster: install
 	DAGSTER_HOME=$(CURDIR)/dagster-local/home BORE_STORE=$(CURDIR)/dagster-local/store \
 	BORE_INBOX=$(CURDIR)/dagster-local/inbox $(BIN)/dagster dev -m pipelines.dagster.definitions -h 127.0.0.1 -p 3000
 
+# The compose deployment's secrets: .env (mode 0600, never overwritten) and deploy/secrets/ (the proxy's
+# htpasswd and TLS certificate). Needs only python3 and openssl: no install (docs/security.md).
+deploy-init:
+	$(PYTHON) -m pipelines.deploy init
+
 install: $(STAMP)
 
 $(STAMP): pyproject.toml | system-deps
@@ -34,13 +39,18 @@ $(STAMP): pyproject.toml | system-deps
 	touch $(STAMP)
 
 # From Debian, when missing: libusb-1.0 (open3d loads it at import time); redis-server and postgresql
-# (the loopback Celery deployment of tests/test_distributed.py and the PostgreSQL tests start them;
-# without them those tests skip and say why, so a failed install does not stop the build).
+# (the loopback Celery deployment of tests/test_distributed.py and the PostgreSQL tests start them);
+# nginx and openssl (tests/test_deploy_security.py runs the proxy's config in nginx, with a certificate
+# made by openssl; Debian starts no nginx service where policy-rc.d forbids it, as in containers:
+# elsewhere stop it, `systemctl disable --now nginx`, the tests start their own). Without them those
+# tests skip and say why, so a failed install does not stop the build.
 system-deps:
 	@SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); PKGS=""; \
 	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || PKGS="$$PKGS libusb-1.0-0"; \
 	command -v redis-server >/dev/null || PKGS="$$PKGS redis-server"; \
 	ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || PKGS="$$PKGS postgresql"; \
+	command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || PKGS="$$PKGS nginx"; \
+	command -v openssl >/dev/null || PKGS="$$PKGS openssl"; \
 	if [ -n "$$PKGS" ] && command -v apt-get >/dev/null; then \
 		echo "installing Debian packages:$$PKGS"; \
 		{ $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$PKGS >/dev/null; } \

@@ -17,19 +17,23 @@ from urllib.parse import urlparse
 import pytest
 import yaml
 
+from . import compose
 from .pg import fresh_database, local_server
 
 pytestmark = pytest.mark.dagster
 
 ROOT = Path(__file__).resolve().parents[1]
-COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+COMPOSE = compose.load()  # as written (secrets are ${VAR:?...} references to .env)
 SERVICES = COMPOSE["services"]
+ENV = compose.deploy_env()  # a .env as `bore deploy init` writes it
+RESOLVED = compose.load(env=ENV)["services"]  # what the containers get
 DOCKERFILE = (ROOT / "Dockerfile").read_text()
 WORKSPACE = yaml.safe_load((ROOT / "deploy" / "workspace.yaml").read_text())
 
 
 def env_of(name: str) -> dict:
-    return {k: str(v) for k, v in (SERVICES[name].get("environment") or {}).items()}
+    """The environment service ``name`` gets, with the secrets of :data:`ENV`."""
+    return {k: str(v) for k, v in (RESOLVED[name].get("environment") or {}).items()}
 
 
 def arg(cmd: list[str], flag: str) -> str:
@@ -63,14 +67,21 @@ def pg_server():
         yield url, why
 
 
-BORE_SERVICES = ("pools", "code", "webserver", "daemon", "worker")  # the services running the project's image
+# the services running the project's image; the writers hold the store's, the catalog's and the broker's credentials
+BORE_SERVICES = ("pools", "catalog", "code", "webserver", "daemon", "worker", "planner")
+WRITERS = ("catalog", "code", "worker")
 
 
 def test_services_and_images():
-    assert set(SERVICES) == {"postgres", "minio", "redis", "pools", "code", "webserver", "daemon", "worker"}
+    assert set(SERVICES) == {"postgres", "minio", "minio-init", "redis", "pools", "catalog", "code", "webserver",
+                             "daemon", "worker", "proxy", "planner"}
     assert SERVICES["code"]["build"] == "."
-    # webserver, daemon and workers run the image the code service builds
-    assert {SERVICES[n]["image"] for n in BORE_SERVICES} == {SERVICES["code"]["image"]}
+    # webserver, daemon, workers and the one-shot services run the image the code service builds, tagged
+    # with the project's version
+    import tomllib
+
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert {SERVICES[n]["image"] for n in BORE_SERVICES} == {SERVICES["code"]["image"]} == {f"bore-health:{version}"}
     for name in BORE_SERVICES:
         for dep in SERVICES[name]["depends_on"]:
             assert dep in SERVICES
@@ -102,13 +113,18 @@ def test_workers_scale_and_share_the_broker_and_storage():
     assert worker["command"] == WORKER_COMMAND
     assert arg(SERVICES["code"]["command"], "-m") == "pipelines.dagster.celery_definitions"
     redis_port = [int(p) for p in SERVICES["redis"]["expose"]]
-    for name in BORE_SERVICES:
+    for name in WRITERS:
         env = env_of(name)
         for var in ("BORE_CELERY_BROKER", "BORE_CELERY_BACKEND"):
             u = urlparse(env[var])
             assert u.scheme == "redis" and u.hostname == "redis" and u.port in redis_port, (name, var)
+            # the broker's password: the one redis requires
+            assert u.password == env_of("redis")["REDIS_PASSWORD"] == ENV["BORE_REDIS_PASSWORD"]
         assert env["BORE_DAGSTER_IO"].startswith("s3://") and env["BORE_STORE"].startswith("s3://")
     assert env_of("worker") == env_of("code")  # workers rebuild the same definitions as the code location
+    for name in set(BORE_SERVICES) - set(WRITERS):  # the others hold no broker, store or writer key
+        assert not {"BORE_CELERY_BROKER", "BORE_CELERY_BACKEND", "BORE_DAGSTER_IO"} & set(env_of(name)), name
+        assert ENV["BORE_S3_WRITER_SECRET"] not in str(env_of(name)), name
     assert "redis" in worker["depends_on"] and "redis" in SERVICES["code"]["depends_on"]
     # the store writer's pool is set once, before the code location and the workers start
     from pipelines.dagster.run_assets import stored_run
@@ -138,7 +154,10 @@ def test_code_location_command_loads_the_project():
 def test_webserver_and_daemon_commands():
     web, daemon = SERVICES["webserver"]["command"], SERVICES["daemon"]["command"]
     assert web[0] == "dagster-webserver" and daemon[:2] == ["dagster-daemon", "run"]
-    assert host_ports("webserver") == {int(arg(web, "-p")): 3000}  # the UI at http://localhost:3000
+    assert "ports" not in SERVICES["webserver"]  # the UI only through the proxy, which reaches it on -p
+    assert f"set $dagster http://webserver:{arg(web, '-p')};" in (ROOT / "deploy" / "nginx" / "bore.conf").read_text()
+    assert arg(web, "-p") in [str(p) for p in SERVICES["webserver"]["expose"]]
+    assert set(SERVICES["proxy"]["networks"]) & set(SERVICES["webserver"]["networks"]) == {"edge"}
     ws = arg(web, "-w")
     assert arg(daemon, "-w") == ws
     assert f"COPY deploy/workspace.yaml {ws}" in DOCKERFILE
@@ -150,38 +169,55 @@ def test_environment_matches_the_code():
     from pipelines.settings import Settings
 
     read = env_vars_read_by_code()
-    assert {"BORE_STORE", "BORE_CATALOG_URL", "BORE_INBOX", "BORE_S3_ENDPOINT"} <= read
-    pg = env_of("postgres")
-    minio = env_of("minio")
+    assert {"BORE_STORE", "BORE_CATALOG_URL", "BORE_INBOX", "BORE_S3_ENDPOINT", "BORE_READ_ONLY"} <= read
+    init_sql = (ROOT / "deploy" / "postgres-init.sh").read_text()
+    [init] = [v for v in SERVICES["postgres"]["volumes"] if "docker-entrypoint-initdb.d" in v]
+    assert init.split(":")[0] == "./deploy/postgres-init.sh"
     minio_cmd = SERVICES["minio"]["command"]
+    minio_init = (ROOT / "deploy" / "minio" / "minio-init.sh").read_text()
     for name in BORE_SERVICES:
         env = env_of(name)
         assert {k for k in env if k.startswith("BORE_")} <= read, "a BORE_ variable the code never reads"
         for k, v in env.items():  # and each really changes the settings the code runs with
             if k.startswith("BORE_"):
                 assert Settings.from_env({k: v}) != Settings.from_env({}), f"{k}={v} is not read by Settings"
-        assert env["BORE_STORE"].startswith("s3://")
-        # the catalog: the compose PostgreSQL, its user and password, the database the init script creates
-        cat = urlparse(env["BORE_CATALOG_URL"])
-        assert cat.scheme == "postgresql+psycopg" and cat.hostname == "postgres"
-        assert (cat.username, cat.password) == (pg["POSTGRES_USER"], pg["POSTGRES_PASSWORD"])
-        assert cat.port == 5432 and 5432 in host_ports("postgres")
-        db = cat.path.lstrip("/")
-        assert db != pg["POSTGRES_DB"]  # own database: both use an alembic_version table
-        init = [v for v in SERVICES["postgres"]["volumes"] if "docker-entrypoint-initdb.d" in v]
-        assert init and f"CREATE DATABASE {db}" in (ROOT / init[0].split(":")[0]).read_text()
+        if "BORE_CATALOG_URL" in env:
+            assert env["BORE_STORE"].startswith("s3://")
+            # the catalog: the compose PostgreSQL and the database the init script creates, as the writer
+            # role (the writers) or the reader role the migrations create (the planner)
+            cat = urlparse(env["BORE_CATALOG_URL"])
+            assert cat.scheme == "postgresql+psycopg" and cat.hostname == "postgres" and cat.port == 5432
+            assert str(cat.port) in SERVICES["postgres"]["expose"]
+            db = cat.path.lstrip("/")
+            assert f"CREATE DATABASE {db} OWNER bore;" in init_sql
+            if name == "planner":
+                from storage.catalog_db import READER_ROLE
+
+                assert env["BORE_READ_ONLY"] == "1" and cat.username == READER_ROLE
+                assert cat.password == ENV["BORE_PG_READER_PASSWORD"]
+                assert env["AWS_ACCESS_KEY_ID"] == ENV["BORE_S3_READER_KEY_ID"]
+                assert env["AWS_SECRET_ACCESS_KEY"] == ENV["BORE_S3_READER_SECRET"]
+            else:
+                assert "BORE_READ_ONLY" not in env and cat.username == "bore" and "CREATE ROLE bore LOGIN" in init_sql
+                assert cat.password == env["DAGSTER_PG_PASSWORD"] == env_of("postgres")["BORE_PG_PASSWORD"]
+                assert env["AWS_ACCESS_KEY_ID"] == ENV["BORE_S3_WRITER_KEY_ID"]
+                assert env["AWS_SECRET_ACCESS_KEY"] == ENV["BORE_S3_WRITER_SECRET"]
+            # the store's object storage: MinIO's API port, with a user minio-init creates
+            s3 = urlparse(env["BORE_S3_ENDPOINT"])
+            assert s3.hostname == "minio" and f":{s3.port}" == arg(minio_cmd, "--address")
+            key_var = SERVICES[name]["environment"]["AWS_ACCESS_KEY_ID"][2:].split(":")[0]
+            secret_var = key_var.replace("_KEY_ID", "_SECRET")
+            for var, value in ((key_var, env["AWS_ACCESS_KEY_ID"]), (secret_var, env["AWS_SECRET_ACCESS_KEY"])):
+                assert env_of("minio-init")[var] == value and f'"${var}"' in minio_init
+        if name == "planner":
+            continue
         # Dagster's storage: the variables dagster.yaml reads, pointing at the same server
         assert env["DAGSTER_HOME"] == "/opt/dagster/home" and "COPY deploy/dagster.yaml /opt/dagster/home/dagster.yaml" \
             in DOCKERFILE
-        assert (env["DAGSTER_PG_USER"], env["DAGSTER_PG_PASSWORD"], env["DAGSTER_PG_DB"]) == \
-            (pg["POSTGRES_USER"], pg["POSTGRES_PASSWORD"], pg["POSTGRES_DB"])
+        assert (env["DAGSTER_PG_USER"], env["DAGSTER_PG_DB"]) == ("bore", "dagster")
+        assert env["DAGSTER_PG_PASSWORD"] == env_of("postgres")["BORE_PG_PASSWORD"]
+        assert "CREATE DATABASE dagster OWNER bore;" in init_sql
         assert env["DAGSTER_PG_HOST"] == "postgres" and env["DAGSTER_PG_PORT"] == "5432"
-        # the store's object storage: MinIO's API port and root credentials
-        s3 = urlparse(env["BORE_S3_ENDPOINT"])
-        assert s3.hostname == "minio" and f":{s3.port}" == arg(minio_cmd, "--address")
-        assert s3.port in host_ports("minio")
-        assert (env["AWS_ACCESS_KEY_ID"], env["AWS_SECRET_ACCESS_KEY"]) == \
-            (minio["MINIO_ROOT_USER"], minio["MINIO_ROOT_PASSWORD"])
     # the variables dagster.yaml reads are all set
     wanted = set(re.findall(r"env:\s*([A-Z_]+)", (ROOT / "deploy" / "dagster.yaml").read_text()))
     assert wanted and wanted <= set(env_of("daemon"))
