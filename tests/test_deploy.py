@@ -41,15 +41,6 @@ def arg(cmd: list[str], flag: str) -> str:
     return cmd[cmd.index(flag) + 1]
 
 
-def host_ports(name: str) -> dict[int, int]:
-    """container port -> host port of a service's published ports."""
-    out = {}
-    for p in SERVICES[name].get("ports", []):
-        host, container = str(p).split(":")[-2:]
-        out[int(container)] = int(host)
-    return out
-
-
 SETTINGS = ROOT / "pipelines" / "settings.py"  # every BORE_* variable is read there, once
 
 
