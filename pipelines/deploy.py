@@ -18,6 +18,7 @@ Nothing here prints a secret. ``docs/security.md`` says who holds which, and how
 from __future__ import annotations
 
 import argparse
+import fcntl
 import hashlib
 import os
 import re
@@ -26,6 +27,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -78,8 +80,9 @@ def read_env(path: Path) -> dict[str, str]:
     return out
 
 
-def _atomic_write(path: Path, text: str, mode: int) -> None:
-    """``text`` to ``path`` by temp + rename, with ``mode`` from the first byte on."""
+def _atomic_write(path: Path, text: str, mode: int, exclusive: bool = False) -> None:
+    """``text`` to ``path`` by temp + rename, with ``mode`` from the first byte on; ``exclusive``:
+    only if ``path`` does not exist (a hard link, which fails on an existing name)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         os.fchmod(fd, mode)
@@ -87,10 +90,27 @@ def _atomic_write(path: Path, text: str, mode: int) -> None:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
+        if exclusive:
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise DeployError(f"{path} appeared while it was being written (another 'deploy init'?): "
+                                  "kept it, run again") from None
+        else:
+            os.replace(tmp, path)
+    finally:
         Path(tmp).unlink(missing_ok=True)
-        raise
+
+
+@contextmanager
+def _locked(root: Path):
+    """One ``init`` or ``rotate`` at a time in ``root`` (flock on the folder itself)."""
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def _env_block(values: dict[str, str]) -> str:
@@ -124,7 +144,7 @@ def write_env(root: Path) -> tuple[Path, list[str]]:
             os.chmod(path, 0o600)
         return path, list(missing)
     values = {k: (v or new_secret()) for k, v in wanted.items()}
-    _atomic_write(path, ENV_HEADER + _env_block(values), 0o600)
+    _atomic_write(path, ENV_HEADER + _env_block(values), 0o600, exclusive=True)
     return path, list(values)
 
 
@@ -240,6 +260,11 @@ def init(root: Path, hostname: Optional[str] = None, cert: Optional[Path] = None
         raise DeployError(f"--dir: {root} is not a folder")
     if (cert is None) != (key is None):
         raise DeployError("--cert and --key: give both or neither")
+    with _locked(root):
+        return _init(root, hostname, cert, key)
+
+
+def _init(root: Path, hostname: Optional[str], cert: Optional[Path], key: Optional[Path]) -> list[str]:
     env_path, added = write_env(root)
     said = [f"{env_path}: {'wrote ' + str(len(added)) + ' variables' if added else 'kept (has every variable)'}"
             + (" (mode 0600)" if added else "")]
@@ -288,6 +313,11 @@ def rotate(root: Path, name: str) -> list[str]:
         raise DeployError(f"NAME: expected one of {', '.join(SECRETS)}, got {name!r}")
     if not env_path.exists():
         raise DeployError(f"{env_path} does not exist: '{INIT_COMMAND}' (or 'bore deploy init') writes it")
+    with _locked(Path(root)):
+        return _rotate(Path(root), env_path, name)
+
+
+def _rotate(root: Path, env_path: Path, name: str) -> list[str]:
     read_env(env_path)  # refuses a malformed file before anything is written
     value = new_secret()
     if name == "BORE_UI_PASSWORD":
