@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError
 from typer.testing import CliRunner
 
@@ -127,13 +128,15 @@ def catalog_state(d) -> list:
 
 
 def test_the_roles_the_init_script_and_the_migrations_make(deployment):
-    d = deployment
+    from pipelines.dagster.celery_local import new_secret
+
+    d, other_pw = deployment, new_secret()
     admin = create_engine(d["admin"])
     with admin.connect() as c:
         roles = {r.rolname: r for r in c.execute(text(
             "SELECT rolname, rolsuper, rolcreaterole, rolcreatedb, rolcanlogin FROM pg_roles WHERE rolname IN "
             "('bore', :r)"), {"r": READER_ROLE})}
-        c.execute(text("CREATE ROLE someone_else LOGIN PASSWORD 'x-not-a-secret-someone'"))
+        c.execute(text(f"CREATE ROLE someone_else LOGIN PASSWORD '{other_pw}'"))
         c.commit()
     admin.dispose()
     assert not roles["bore"].rolsuper and roles["bore"].rolcreaterole and not roles["bore"].rolcreatedb
@@ -141,13 +144,13 @@ def test_the_roles_the_init_script_and_the_migrations_make(deployment):
     assert roles[READER_ROLE].rolcanlogin
     # the reader reaches the catalog only: not Dagster's database; other roles neither
     for url, db in ((d["reader"], "dagster"),
-                    (f"postgresql+psycopg://someone_else:x-not-a-secret-someone@{d['base']}/bore_catalog", "bore_catalog")):
+                    (f"postgresql+psycopg://someone_else:{other_pw}@{d['base']}/bore_catalog", "bore_catalog")):
         eng = create_engine(url.rsplit("/", 1)[0] + f"/{db}")
         with pytest.raises(DBAPIError, match=f'permission denied for database "?{db}"?'):
             eng.connect()
         eng.dispose()
     # a wrong password is refused
-    eng = create_engine(d["reader"].replace(":", ":x", 2).replace("postgresql+psycopg:x//", "postgresql+psycopg://"))
+    eng = create_engine(make_url(d["reader"]).set(password=new_secret()))
     with pytest.raises(DBAPIError, match="password authentication failed"):
         eng.connect()
     eng.dispose()

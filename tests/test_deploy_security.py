@@ -351,3 +351,21 @@ def test_redis_refuses_a_client_without_its_password(tmp_path):
         # the compose service does the same: the password from the environment into a config file
         entry = " ".join(RAW["services"]["redis"]["entrypoint"])
         assert "requirepass" in entry and "$$REDIS_PASSWORD" in entry and "--requirepass" not in entry
+
+
+def test_deploy_catalog_refuses_without_what_it_needs(tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    run = lambda env: CliRunner().invoke(app, ["deploy", "catalog"], env=env)  # noqa: E731
+    pg = "postgresql+psycopg://bore:x@127.0.0.1:1/bore_catalog"
+    for env, said in (({"BORE_CATALOG_URL": ""}, "BORE_CATALOG_URL: expected the PostgreSQL catalog's URL"),
+                      ({"BORE_CATALOG_URL": f"sqlite:///{tmp_path}/c.sqlite"}, "got sqlite:..."),
+                      ({"BORE_CATALOG_URL": pg, "BORE_CATALOG_READER_PASSWORD": ""},
+                       "BORE_CATALOG_READER_PASSWORD: expected the reader's password"),
+                      ({"BORE_CATALOG_URL": pg, "BORE_CATALOG_READER_PASSWORD": "p", "BORE_READ_ONLY": "1"},
+                       "BORE_READ_ONLY is set")):
+        r = run(env)
+        assert r.exit_code == 2 and said in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert not (tmp_path / "c.sqlite").exists()

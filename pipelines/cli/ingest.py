@@ -81,6 +81,7 @@ def demo(
     planner's report."""
     from pipelines.demo import run_demo
 
+    require_writer("bore demo")
     run_demo(out, frames, seed, dagster, shots=tuple(ints(shots, "--shots")), echo=typer.echo)
 
 
