@@ -235,3 +235,29 @@ def test_every_view_an_example_query_names_exists(page, store_views):
     if page == README:
         assert {"region_summary", "wear_trends", "deviation", "runs"} <= named, named
     assert named <= set(store_views), f"{page.name}: no such view: {sorted(named - set(store_views))}"
+
+
+# ------------------------------------------------------------------ settings
+
+def test_every_stage_setting_and_variable_is_in_docs_settings():
+    from dataclasses import fields
+
+    from pipelines import settings as settings_module
+    from pipelines.config import PipelineConfig
+
+    text = (ROOT / "docs" / "settings.md").read_text("utf-8")
+    table = text.split("| stage | setting |", 1)[1].split("\n\n", 1)[0]
+    documented, stage = set(), None
+    for line in table.splitlines()[2:]:
+        cells = [c.strip() for c in line.split("|")[1:-1]]
+        stage = cells[0] or stage
+        documented |= {(stage, name) for name in re.findall(r"`(\w+)`", cells[1])}
+    stages = {"registration": "registration", "deviation": "deviation", "events": "events"}
+    expected = {("run reader", "min_points_per_frame")}
+    for f in fields(PipelineConfig):
+        if f.name in stages:
+            expected |= {(stages[f.name], g.name) for g in fields(f.default_factory())}
+    assert sorted(expected - documented) == [], "stage settings missing from docs/settings.md"
+    assert sorted(documented - expected) == [], "docs/settings.md names settings the code does not have"
+    variables = set(re.findall(r"BORE_[A-Z0-9_]+", settings_module.__doc__ or ""))
+    assert variables and {v for v in variables if f"`{v}`" not in text} == set()
