@@ -14,6 +14,8 @@ import re
 
 from typer.core import TyperCommand, TyperGroup
 
+from ._coerce import install as _plain_values
+
 __all__ = ["BoreCommand", "BoreGroup", "first_sentence", "type_metavar"]
 
 
@@ -51,9 +53,16 @@ class BoreCommand(TyperCommand):
         for p in self.params:
             if p.param_type_name == "option" and p.metavar is None and not p.is_flag and not p.count:
                 p.metavar = type_metavar(p)
+        _plain_values(self.params)  # plain values converted without pydantic (``_coerce``)
 
     def get_short_help_str(self, limit: int = 45) -> str:
         return self.short_help or first_sentence(self.help)
+
+    def get_help_option(self, ctx):
+        opt = super().get_help_option(ctx)
+        if opt is not None:
+            _plain_values([opt])
+        return opt
 
     def collect_usage_pieces(self, ctx) -> list[str]:
         pieces = [self.options_metavar] if self.options_metavar else []
@@ -90,6 +99,13 @@ class BoreGroup(TyperGroup):
         for p in self.params:
             if p.param_type_name == "option" and p.metavar is None and not p.is_flag and not p.count:
                 p.metavar = type_metavar(p)
+        _plain_values(self.params)  # plain values converted without pydantic (``_coerce``)
 
     def get_short_help_str(self, limit: int = 45) -> str:
         return self.short_help or first_sentence(self.help)
+
+    def get_help_option(self, ctx):
+        opt = super().get_help_option(ctx)
+        if opt is not None:
+            _plain_values([opt])
+        return opt
