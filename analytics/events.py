@@ -23,7 +23,6 @@ import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import ndimage
 
 from .deviation import DeviationGrid
 from .errors import ConfigError
@@ -82,6 +81,10 @@ def general_level(dense: np.ndarray, window_frames: int) -> np.ndarray:
 
 def _areas(mask: np.ndarray, config: EventConfig):
     """Labels of the 8-connected areas of ``mask`` (F, B) with enough cells and frames."""
+    if not mask.any():  # no candidate cell (a run without events): scipy.ndimage is not even loaded
+        return np.zeros(mask.shape, dtype=np.int32)
+    from scipy import ndimage
+
     labels, n = ndimage.label(mask, structure=np.ones((3, 3), bool))
     keep = np.zeros(n + 1, bool)
     for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
@@ -139,6 +142,10 @@ def run_events(z_mm: np.ndarray, deviation_um: np.ndarray, event: np.ndarray, le
     bin's general level (for the depth), ``bins`` its :class:`~analytics.bins.ContourBins`."""
     mask = event & np.isfinite(deviation_um)
     labels = _areas(mask, config)
+    if not labels.any():
+        return []
+    from scipy import ndimage
+
     out = []
     width = bins.width_mm
     for lab, sl in enumerate(ndimage.find_objects(labels), start=1):

@@ -25,7 +25,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage  # ~35 ms once scipy.special (analytics.wear) is loaded, ~0.17 s alone
 
 from .errors import ConfigError
 from .zgrid import ZGrid
@@ -125,6 +124,10 @@ def detect_changes(a: ZGrid, b: ZGrid, b_cells: FrameCells, bins,
     out = []
     for kind, sign in (("wear", 1.0), ("deposit", -1.0)):
         mask = np.nan_to_num(sign * diff, nan=0.0) > limit
+        if not mask.any():  # nothing changed beyond the limit: scipy.ndimage (~0.2 s to load) is not needed
+            continue
+        from scipy import ndimage
+
         labels, n = ndimage.label(mask, structure=np.ones((3, 3), bool))
         for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
             sub = labels[sl] == lab

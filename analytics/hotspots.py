@@ -16,7 +16,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 __all__ = ["HotSpot", "hot_spots"]
 
@@ -69,6 +68,10 @@ def hot_spots(rate_um_per_shot: np.ndarray, z_mm: np.ndarray, s_mm: np.ndarray, 
         cut = max(med + k * mad, float(np.quantile(fin, 1.0 - top_fraction)))
         mask = (np.nan_to_num(excess, nan=-np.inf) > cut) & (np.nan_to_num(r, nan=-np.inf) > floor_um_per_shot) \
             & (reg == ri)[None, :]
+        if not mask.any():
+            continue
+        from scipy import ndimage  # loaded only when there are hot cells to label
+
         labels, n = ndimage.label(mask, structure=np.ones((3, 3), bool))
         for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
             if sl is None:

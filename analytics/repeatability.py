@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import fdtri
 
 from .errors import DegenerateFitError
 
@@ -64,6 +63,8 @@ def icc(values, confidence: float = 0.95) -> ICCResult:
     a = n * (1 + (k - 1) * r) - k * r
     vdf = df_e * (k * r * fj + a) ** 2 / (df_t * k ** 2 * r ** 2 * fj ** 2 + a ** 2)
     q = 1 - (1 - confidence) / 2
+    from scipy.special import fdtri  # loaded when an ICC is computed, not by every import
+
     f_u, f_l = fdtri(df_t, vdf, q), fdtri(vdf, df_t, q)
     c = k * ms_r + (k * n - k - n) * ms_e
     low = n * (ms_t - f_u * ms_e) / (f_u * c + n * ms_t)

@@ -30,7 +30,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtri, stdtr, stdtrit
 
 from .errors import ConfigError
 
@@ -75,6 +74,8 @@ def theil_sen(x, y, confidence: float = 0.95) -> TheilSen:
     slope = float(np.median(slopes))
     intercept = float(np.median(y) - slope * np.median(x))
     alpha = 1.0 - confidence if confidence > 0.5 else confidence
+    from scipy.special import ndtri  # loaded by the first trend fitted, not by every import
+
     z = ndtri(alpha / 2.0)
     n, nt = y.size, slopes.size
     sigma = np.sqrt((n * (n - 1) * (2 * n + 5) - _tie_term(x) - _tie_term(y)) / 18.0)
@@ -122,12 +123,16 @@ def least_squares_slope(x, y) -> LeastSquaresSlope:
         df = n - 2
         tiny = 1.0e-20
         t = r * np.sqrt(df / ((1.0 - r + tiny) * (1.0 + r + tiny)))
+        from scipy.special import stdtr
+
         p = float(2.0 * stdtr(df, -abs(t)))
     return LeastSquaresSlope(slope, intercept, r, p)
 
 
 def t_quantile(q: float, df: int) -> float:
     """Quantile of Student's t with ``df`` degrees of freedom (``scipy.stats.t.ppf(q, df)``)."""
+    from scipy.special import stdtrit
+
     return float(stdtrit(df, q))
 
 

@@ -41,11 +41,15 @@ class RunCells:
 def run_cells(store, run_id: str, step_mm: float, change: ChangeConfig = ChangeConfig()) -> RunCells:
     """Read a stored run's deviation cells and put the usable ones (trusted, not events) on the grid."""
     try:
-        dev = store.read_run_table(run_id, "deviation", _COLUMNS).to_pydict()
+        table = store.read_run_table(run_id, "deviation", _COLUMNS)
     except Exception:  # a run stored before the cells carried their support: all trusted, no events
-        dev = store.read_run_table(run_id, "deviation", _COLUMNS[:5]).to_pydict()
-        n = len(dev["frame"])
-        dev.update(spread_um=[0.0] * n, trusted=[True] * n, event=[False] * n)
+        table = store.read_run_table(run_id, "deviation", _COLUMNS[:5])
+    # columns as arrays (a run has ~200,000 cells: Python lists of them cost a third of a second)
+    dev = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+    n = table.num_rows
+    dev.setdefault("spread_um", np.zeros(n))
+    dev.setdefault("trusted", np.ones(n, bool))
+    dev.setdefault("event", np.zeros(n, bool))
     bin_mm = store.read_run_table(run_id, "runs", ["bin_mm"]).column(0)[0].as_py()
     profile = BoreProfile.from_dict(json.loads(store.read_run_bytes(run_id, "profile.json")))
     bins = ContourBins.for_profile(profile, bin_mm)

@@ -32,15 +32,18 @@ import re
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
-
-import pyarrow as pa
+from typing import TYPE_CHECKING
 
 from analytics.errors import BoreError
-from analytics.limits import MaintenanceLimits
-from storage.fleet import FLEET_SCHEMAS, RUNS_FINGERPRINT_SQL
 from storage.lease import owner_alive, this_owner
+from storage.views import FLEET_DATASETS, RUNS_FINGERPRINT_SQL
 
-from .fleet import FleetConfig, compute_launcher
+if TYPE_CHECKING:  # the refresh's own libraries (pipelines.fleet: scipy, pyarrow) are loaded by a refresh,
+    import pyarrow as pa  # not by the staleness check of `bore query`
+
+    from analytics.limits import MaintenanceLimits
+
+    from .fleet import FleetConfig
 
 __all__ = ["FleetRefresh", "FleetRefreshError", "covered_runs", "fleet_status", "needs_refresh", "refresh_launchers",
            "refresh_one", "stale_launchers", "stale_note"]
@@ -51,7 +54,7 @@ REFRESH_LEASE = timedelta(hours=1)
 #: snapshots: a file replaced under a query, or data read half before and half after).
 RETRIES = 3
 #: The fleet datasets' views; a query naming one is told when some launcher is stale.
-FLEET_VIEWS = tuple(FLEET_SCHEMAS)
+FLEET_VIEWS = FLEET_DATASETS
 
 
 class FleetRefreshError(BoreError):
@@ -78,12 +81,16 @@ def _now() -> datetime:
 
 def covered_runs(store, launcher_id: str) -> dict:
     """The launcher's stored runs now: {'n_runs', 'runs_fingerprint', 'last_run_id'}."""
-    rows = store.query(f"SELECT * FROM ({RUNS_FINGERPRINT_SQL}) WHERE launcher_id = ?", [launcher_id]).to_pylist()
+    rows = store.rows(f"SELECT * FROM ({RUNS_FINGERPRINT_SQL}) WHERE launcher_id = ?", [launcher_id]).to_pylist()
     return rows[0] if rows else {"n_runs": 0, "runs_fingerprint": "", "last_run_id": None}
 
 
 def _state(launcher_id: str, state: str, started_at: datetime, cover: dict | None = None, counts: dict | None = None,
-           limits_source: str | None = None, reason: str | None = None) -> pa.Table:
+           limits_source: str | None = None, reason: str | None = None) -> "pa.Table":
+    import pyarrow as pa
+
+    from storage.fleet import FLEET_SCHEMAS
+
     cover, counts = cover or {}, counts or {}
     row = {"launcher_id": launcher_id, "state": state, "started_at": started_at,
            "finished_at": None if state == "refreshing" else _now(), "owner": this_owner(),
@@ -108,9 +115,13 @@ def _runs_changed(store, launcher_id: str, cover: dict | None) -> bool:
         return True
 
 
-def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig = FleetConfig()) -> dict:
+def refresh_one(store, launcher_id: str, limits: "MaintenanceLimits", config: "FleetConfig | None" = None) -> dict:
     """Recompute and store one launcher's fleet datasets with its refresh state (module docstring).
-    Returns the counts of ``pipelines.fleet.compute_launcher``; raises :class:`FleetRefreshError`."""
+    Returns the counts of ``pipelines.fleet.compute_launcher`` (``config``: default ``FleetConfig()``);
+    raises :class:`FleetRefreshError`."""
+    from .fleet import FleetConfig, compute_launcher
+
+    config = config or FleetConfig()
     started = _now()
     cover: dict | None = None
     try:
@@ -141,7 +152,7 @@ def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: Flee
         raise FleetRefreshError(launcher_id, reason) from None
 
 
-def refresh_launchers(store, launchers, limits: MaintenanceLimits, config: FleetConfig = FleetConfig()) -> FleetRefresh:
+def refresh_launchers(store, launchers, limits: "MaintenanceLimits", config: "FleetConfig | None" = None) -> FleetRefresh:
     """:func:`refresh_one` of each launcher; a failure is collected, never stops the others."""
     done, failed = {}, {}
     for lid in dict.fromkeys(launchers):
@@ -154,7 +165,7 @@ def refresh_launchers(store, launchers, limits: MaintenanceLimits, config: Fleet
 
 def fleet_status(store, launchers=None) -> list[dict]:
     """The rows of view ``fleet_status`` (of ``launchers``, default all), by launcher."""
-    rows = store.query("SELECT * FROM fleet_status ORDER BY launcher_id").to_pylist()
+    rows = store.rows("SELECT * FROM fleet_status ORDER BY launcher_id").to_pylist()
     wanted = None if launchers is None else set(launchers)
     return [r for r in rows if wanted is None or r["launcher_id"] in wanted]
 

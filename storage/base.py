@@ -3,8 +3,8 @@
 Two stores implement it: the folder store (``storage.store.Store``) and the S3 object store
 (``storage.objectstore.ObjectStore``). What they share lives here once: the run layout relative to
 the store's root, the required-tables check, serialising tables to Parquet, reading a run's files,
-the fleet-table merge, the views (their columns and :data:`VIEW_SQL`), snapshots, the cross-launcher
-guard and running a read-only query. A store overrides only what differs: where a key is
+the fleet-table merge, the views (their columns and SQL: ``storage.views``), snapshots, the
+cross-launcher guard and running a read-only query. A store overrides only what differs: where a key is
 (:meth:`BoreStore._location`), how an object is written and opened, what its last committed state is
 (:meth:`BoreStore._state`: which version of which run is current), how a run is made current or
 deleted, and what each view reads from (:meth:`BoreStore._view_sources`).
@@ -32,27 +32,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, ContextManager, Iterable, Iterator, Mapping, Sequence, Union
 
+from typing import TYPE_CHECKING
+
 import duckdb
-import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
 
-from .fleet import FLEET_SCHEMAS, FLEET_VIEW_SQL, conform, merge_launcher_rows
 from .ids import encode_id
-from .sandbox import read_only_statement, sandboxed_connection
-from .tables import DATASETS, SCHEMAS
+from .sandbox import Rows, fetch_rows, read_only_statement, sandboxed_connection
+from .views import DATASETS, VIEW_SQL, view_statements
 
-__all__ = ["BoreStore", "RunEntry", "check_move", "check_tables", "StoreState", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key",
-           "parquet_bytes", "run_key", "sql_string"]
+if TYPE_CHECKING:  # pyarrow is loaded by what writes or returns Arrow, never to read a query's rows
+    import pyarrow as pa
 
-#: Views computed in SQL over the datasets, created after them (name -> SELECT). ``wear_trends`` and
-#: ``alerts`` are fleet datasets (storage/fleet.py), filled by pipelines/fleet.py after each ingest.
-VIEW_SQL: dict[str, str] = dict(FLEET_VIEW_SQL)  # fleet_status (storage/fleet.py)
-
-#: One view per stored dataset, with exactly these columns: the per-run datasets, then the fleet ones.
-VIEW_SCHEMAS: dict[str, pa.Schema] = {**SCHEMAS, **FLEET_SCHEMAS}
+__all__ = ["BoreStore", "RunEntry", "Rows", "check_move", "check_tables", "StoreState", "VIEW_SQL", "Location",
+           "fleet_key", "parquet_bytes", "run_key", "sql_string"]
 
 #: Where an object is: a ``Path`` in the folder store, a ``bucket/key`` string on S3.
 Location = Union[Path, str]
@@ -111,6 +105,9 @@ def parquet_bytes(table: pa.Table) -> bytes:
     """``table`` as a zstd-compressed Parquet file. Only the string columns (ids, regions, status) are
     dictionary-encoded: Parquet's default tries a dictionary for every column and falls back for the
     measurements, which costs time and space (a run's deviation: 0.037 -> 0.020 s, 1.23 -> 0.89 MB)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     buf = pa.BufferOutputStream()
     strings = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
     pq.write_table(table, buf, compression="zstd", use_dictionary=strings)
@@ -129,6 +126,8 @@ def check_move(stored: str | None, run_id: str, launcher_id: str, allow_move: bo
 def check_tables(run_id: str, launcher_id: str, shot_count: int, tables: Mapping[str, pa.Table]) -> None:
     """Refuse a run's tables unless every dataset is there and its key columns hold exactly the run's
     ids (the views read the ids from the data: they must be the ones the run is stored under)."""
+    import pyarrow.compute as pc
+
     missing = set(DATASETS) - set(tables)
     if missing:
         raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
@@ -185,7 +184,7 @@ class BoreStore(abc.ABC):
 
     @abc.abstractmethod
     def _view_sources(self, con, state: StoreState) -> dict[str, str]:
-        """For every view of :data:`VIEW_SCHEMAS`, the SQL it selects from on DuckDB connection
+        """For every view of ``storage.views.VIEW_COLUMNS``, the SQL it selects from on DuckDB connection
         ``con`` for ``state`` (a ``read_parquet(...)`` call, or a relation registered on ``con``)."""
 
     def _view_files(self, state: StoreState) -> list[str]:
@@ -267,6 +266,8 @@ class BoreStore(abc.ABC):
 
     def read_run_table(self, run_id: str, name: str, columns: list[str] | None = None) -> pa.Table:
         """One dataset (``deviation``, ``straightness``, ...) of a stored run."""
+        import pyarrow.parquet as pq
+
         with self._open(self._run_file(run_id, f"{name}.parquet")) as fh:
             return pq.ParquetFile(fh).read(columns=columns)
 
@@ -278,6 +279,10 @@ class BoreStore(abc.ABC):
     # ------------------------------------------------------------------ fleet datasets
     def _read_fleet(self, name: str, state: StoreState | None = None) -> pa.Table | None:
         """Fleet dataset ``name`` as ``state`` (default: the latest) has it, or None if never written."""
+        import pyarrow.parquet as pq
+
+        from .fleet import conform
+
         location = (state or self._state()).fleet.get(name)
         if location is None or not self._exists(location):
             return None
@@ -287,6 +292,8 @@ class BoreStore(abc.ABC):
     def _merged_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None,
                       state: StoreState) -> Iterator[tuple[str, bytes]]:
         """Each dataset of ``tables`` with ``launcher_id``'s rows (or all rows) replaced, as Parquet."""
+        from .fleet import merge_launcher_rows
+
         for name, table in tables.items():
             old = self._read_fleet(name, state) if launcher_id is not None else None
             yield name, parquet_bytes(merge_launcher_rows(name, old, launcher_id, table))
@@ -304,13 +311,7 @@ class BoreStore(abc.ABC):
     def _view_statements(self, con, state: StoreState | None, sources: dict[str, str] | None = None) -> list[str]:
         """The CREATE VIEW statements of every view over ``sources`` (default: :meth:`_view_sources` of
         ``state``; ``con`` is where sources get registered, if any)."""
-        sources = sources if sources is not None else self._view_sources(con, state)
-        out = []
-        for name, schema in VIEW_SCHEMAS.items():
-            cols = ", ".join(f'"{f.name}"' for f in schema)
-            out.append(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM {sources[name]}")
-        out.extend(f"CREATE OR REPLACE VIEW {name} AS {sql}" for name, sql in VIEW_SQL.items())
-        return out
+        return view_statements(sources if sources is not None else self._view_sources(con, state))
 
     def _sandbox(self, state: StoreState):
         """A new sandboxed connection (``storage.sandbox``) with the views of ``state``."""
@@ -348,12 +349,21 @@ class BoreStore(abc.ABC):
                     cache.pop(next(iter(cache)))
         return con.cursor()
 
-    def query(self, sql: str, params: Params = None) -> pa.Table:
+    def query(self, sql: str, params: Params = None) -> "pa.Table":
         """Run ONE read-only DuckDB statement (``storage.sandbox.READ_ONLY_KINDS``) over the views of
         the last committed state (of the snapshot inside ``snapshot()``); returns an Arrow table.
         Anything else is refused with a one-line ``StoreError``. ``params`` are bound to the
         placeholders (``?`` or ``$1`` from a list, ``$name`` from a dict), never pasted into ``sql``:
         ``store.query("SELECT * FROM runs WHERE launcher_id = ?", [launcher_id])``."""
+        return self._run(sql, params, arrow=True)
+
+    def rows(self, sql: str, params: Params = None) -> Rows:
+        """``query``'s answer as :class:`storage.sandbox.Rows` (``column_names``, ``to_pylist()``: the
+        same values as the Arrow table's), read without loading pyarrow when every column is of a
+        plain type (``bore query``, the staleness check)."""
+        return self._run(sql, params, arrow=False)
+
+    def _run(self, sql: str, params: Params, arrow: bool):
         read_only_statement(sql)
         if params is not None and not isinstance(params, Mapping):
             params = list(params)
@@ -361,7 +371,11 @@ class BoreStore(abc.ABC):
         try:
             rel = con.sql(sql, params=params)
             if rel is None:  # a statement without a result
-                return pa.table({})
+                import pyarrow as pa
+
+                return pa.table({}) if arrow else Rows([], [])
+            if not arrow:
+                return fetch_rows(rel)
             fetch = getattr(rel, "to_arrow_table", None) or rel.arrow  # duckdb 2.x / 1.x
             return fetch()
         except duckdb.Error as exc:

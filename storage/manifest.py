@@ -29,8 +29,6 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pyarrow.parquet as pq
-
 from analytics.errors import StoreError
 
 from .base import check_move, run_key
@@ -78,6 +76,8 @@ class Manifest:
 
 
 def _run_ids(folder: Path) -> tuple[str, str, int] | None:
+    import pyarrow.parquet as pq  # only a store of the old layout (no manifest) needs it
+
     try:
         row = pq.read_table(folder / "runs.parquet", columns=["run_id", "launcher_id", "shot_count"]).slice(0, 1)
         rec = row.to_pylist()[0]

@@ -30,7 +30,7 @@ import duckdb
 
 from analytics.errors import StoreError
 
-__all__ = ["READ_ONLY_KINDS", "duckdb_path", "read_only_statement", "sandboxed_connection"]
+__all__ = ["READ_ONLY_KINDS", "Rows", "duckdb_path", "fetch_rows", "read_only_statement", "sandboxed_connection"]
 
 #: What a query may be, as the refusal names it.
 READ_ONLY_KINDS = "SELECT, WITH, VALUES, TABLE, FROM, DESCRIBE, SHOW, SUMMARIZE or EXPLAIN"
@@ -104,3 +104,40 @@ def sandboxed_connection(paths: Iterable[str], setup: Callable[[duckdb.DuckDBPyC
         con.close()
         raise
     return con
+
+
+class Rows:
+    """A query's answer as rows: ``column_names`` and ``to_pylist()`` (one dict per row), the part
+    of an Arrow table's interface that printing a result uses (``pipelines.cli._output``)."""
+
+    def __init__(self, column_names: list[str], rows: list[tuple]):
+        self.column_names, self._rows = list(column_names), rows
+
+    @property
+    def num_rows(self) -> int:
+        return len(self._rows)
+
+    def to_pylist(self) -> list[dict]:
+        return [dict(zip(self.column_names, r)) for r in self._rows]
+
+
+#: DuckDB result types whose Python values ``fetchall()`` gives exactly as pyarrow's ``to_pylist()``
+#: does (a test compares them); any other column (INTERVAL, UUID, MAP, LIST, ...) is read through Arrow.
+PLAIN_TYPES = frozenset({"BOOLEAN", "TINYINT", "SMALLINT", "INTEGER", "BIGINT", "UTINYINT", "USMALLINT",
+                         "UINTEGER", "UBIGINT", "FLOAT", "DOUBLE", "VARCHAR", "DATE", "TIME", "TIMESTAMP",
+                         "TIMESTAMP WITH TIME ZONE", "BLOB"})
+
+
+def _plain(duckdb_type) -> bool:
+    text = str(duckdb_type)
+    return text in PLAIN_TYPES or (text.startswith("DECIMAL(") and text.endswith(")"))
+
+
+def fetch_rows(rel) -> Rows:
+    """The rows of DuckDB relation ``rel``: by ``fetchall()`` when every column is of a plain type
+    (no pyarrow loaded), else through Arrow (the values ``to_pylist()`` gives)."""
+    if all(_plain(t) for t in rel.types):
+        return Rows(rel.columns, rel.fetchall())
+    fetch = getattr(rel, "to_arrow_table", None) or rel.arrow  # duckdb 2.x / 1.x
+    table = fetch()
+    return Rows(table.column_names, list(zip(*(c.to_pylist() for c in table.columns))) if table.num_columns else [])

@@ -11,7 +11,8 @@ Layout (every run version in its own immutable folder, partitioned by launcher a
           config.json   (the effective configuration, its hash and the software versions)
           run.json profile.json   (copies of the run's own metadata and design profile)
       fleet/<dataset>/<version>.parquet  (storage/fleet.py)
-      _schema/<dataset>.parquet   (empty files giving each dataset's columns)
+      _schema/<dataset>.parquet   (empty files giving each dataset's columns; _schema/DIGEST says of
+                                   which columns, storage.views.SCHEMA_DIGEST)
       bore.duckdb, _current.parquet   (the views for opening with DuckDB directly, storage/userdb.py)
       .lock                       (one writer at a time; readers never take it)
       .staging/                   (intents of writes in progress)
@@ -53,21 +54,20 @@ import shutil
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import TYPE_CHECKING, Iterable, Iterator
 
 import duckdb
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
 
-from . import userdb
-from .base import VIEW_SCHEMAS, VIEW_SQL, BoreStore, RunEntry, StoreState, check_tables, parquet_bytes, sql_string
+from .base import VIEW_SQL, BoreStore, RunEntry, StoreState, check_tables, parquet_bytes, sql_string
 from .files import atomic_write_bytes
-from .fleet import FLEET_SCHEMAS
 from .manifest import MANIFEST, Changes, Manifest, legacy_manifest, legacy_origin, new_version
 from .sandbox import duckdb_path
-from .tables import DATASETS
+from .views import DATASETS, FLEET_DATASETS, SCHEMA_DIGEST, VIEW_COLUMNS
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 __all__ = ["Store", "VIEW_SQL"]
 
@@ -90,15 +90,36 @@ class Store(BoreStore):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"cannot create the store: {exc.strerror}", file=str(self.root)) from None
-        for name, schema in VIEW_SCHEMAS.items():
-            path = self._schema_file(name)
+        self._write_schema_files()
+        self._last: tuple[bytes, StoreState] | None = None
+
+    def _write_schema_files(self) -> None:
+        """Write ``_schema/`` (the empty files of every view's columns) when it is not of this
+        version's columns: ``_schema/DIGEST`` names them (``storage.views.SCHEMA_DIGEST``), so
+        opening a store whose files are current reads one small file and loads no pyarrow."""
+        stamp = self.root / "_schema" / "DIGEST"
+        try:
+            current = stamp.read_text().strip() == SCHEMA_DIGEST
+        except OSError:
+            current = False
+        if current and all(self._schema_file(name).exists() for name in VIEW_COLUMNS):
+            return
+        import pyarrow.parquet as pq
+
+        from .views import arrow_schema
+
+        for name, columns in VIEW_COLUMNS.items():
+            path, schema = self._schema_file(name), arrow_schema(columns)
             if not path.exists() or pq.read_schema(path) != schema:
                 atomic_write_bytes(path, parquet_bytes(schema.empty_table()))
-        self._last: tuple[bytes, StoreState] | None = None
+        try:
+            atomic_write_bytes(stamp, (SCHEMA_DIGEST + "\n").encode())
+        except OSError:  # a store this process may not write (reader credentials): checked again next time
+            pass
 
     def _schema_file(self, name: str) -> Path:
         """The empty Parquet file giving dataset ``name``'s columns (fleet datasets: ``fleet_<name>``)."""
-        return self.root / "_schema" / f"{'fleet_' if name in FLEET_SCHEMAS else ''}{name}.parquet"
+        return self.root / "_schema" / f"{'fleet_' if name in FLEET_DATASETS else ''}{name}.parquet"
 
     # ------------------------------------------------------------------ objects
     def _location(self, key: str) -> Path:
@@ -108,6 +129,8 @@ class Store(BoreStore):
         return Path(location).exists()
 
     def _open(self, location):
+        import pyarrow as pa
+
         return pa.OSFile(str(location), "rb")
 
     def _put(self, location, data: bytes) -> None:
@@ -179,6 +202,8 @@ class Store(BoreStore):
         retired = [r for r in old.retired if r not in expired] + [{"path": p, "since": now} for p in txn.retire]
         new = Manifest(old.generation + 1, new_version(), txn.runs, txn.fleet, retired)
         atomic_write_bytes(self.root / MANIFEST, new.dumps())
+        from . import userdb
+
         try:
             userdb.refresh(self, new)
         except (OSError, duckdb.Error):
@@ -235,6 +260,8 @@ class Store(BoreStore):
             n += 1
         if counts is not None:
             counts.append(n)
+        from . import userdb
+
         if not userdb.up_to_date(self.root, man):
             userdb.refresh(self, man)
         return man
@@ -274,6 +301,8 @@ class Store(BoreStore):
                 new = Manifest(man.generation + 1, new_version(), man.runs, man.fleet,
                                [r for r in man.retired if r not in expired])
                 atomic_write_bytes(self.root / MANIFEST, new.dumps())
+                from . import userdb
+
                 userdb.refresh(self, new)
             return n + len(expired) + len(stray)
 
@@ -297,7 +326,7 @@ class Store(BoreStore):
         with self._transaction() as txn:
             return txn.drop_run(run_id)
 
-    def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
+    def write_fleet(self, tables: dict[str, "pa.Table"], launcher_id: str | None = None) -> None:
         """Replace ``launcher_id``'s rows (or all rows) of fleet datasets: each dataset a new file, all
         committed in one switch, merged with the latest committed state under the lock."""
         with self._transaction() as txn:
@@ -319,11 +348,11 @@ class Store(BoreStore):
     def _dataset_files(self, state: StoreState) -> dict[str, list[str]]:
         out = {name: sorted(f"{e.location}/{name}.parquet" for e in state.runs.values() if e.has(f"{name}.parquet"))
                for name in DATASETS}
-        for name in FLEET_SCHEMAS:
+        for name in FLEET_DATASETS:
             loc = state.fleet.get(name)
             out[name] = [str(loc)] if loc is not None else []
         return out
 
     def _view_files(self, state: StoreState) -> list[str]:
         files = [f for fs in self._dataset_files(state).values() for f in fs]
-        return files + [str(self._schema_file(name)) for name in VIEW_SCHEMAS]
+        return files + [str(self._schema_file(name)) for name in VIEW_COLUMNS]

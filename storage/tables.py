@@ -6,46 +6,10 @@ from datetime import datetime, timezone
 import numpy as np
 import pyarrow as pa
 
-KEYS = [("run_id", pa.string()), ("launcher_id", pa.string()), ("shot_count", pa.int64())]
+from .views import DATASET_COLUMNS, DATASETS, KEYS, arrow_schema  # noqa: F401  (re-exported)
 
-SCHEMAS: dict[str, pa.Schema] = {
-    "runs": pa.schema(KEYS + [
-        ("started_at", pa.timestamp("us", tz="UTC")), ("n_frames", pa.int64()),
-        ("profile_name", pa.string()), ("n_frames_total", pa.int64()), ("n_frames_skipped", pa.int64()),
-        ("n_frames_registered", pa.int64()), ("n_points", pa.int64()), ("trolley_id", pa.string()),
-        ("step_mm", pa.float64()), ("wheelbase_mm", pa.float64()), ("notes", pa.string()),
-        ("rms_median_um", pa.float64()), ("coverage_median", pa.float64()), ("bin_mm", pa.float64()),
-        ("config_hash", pa.string()), ("source_path", pa.string()), ("ingested_at", pa.timestamp("us", tz="UTC")),
-        ("warnings", pa.string()),
-        # registration quality (analytics.quality): noise and pose consistency, not wear
-        ("noise_median_um", pa.float64()), ("pose_jump_p99_um", pa.float64()), ("n_glints", pa.int64()),
-        ("n_event_cells", pa.int64()), ("n_untrusted_cells", pa.int64()),
-    ]),
-    "poses": pa.schema(KEYS + [
-        ("frame", pa.int32()), ("z_mm", pa.float64()), ("range_mm", pa.float64()),
-        ("roll_rad", pa.float64()), ("tx_mm", pa.float64()), ("ty_mm", pa.float64()),
-        ("rms_um", pa.float64()), ("iterations", pa.int32()), ("converged", pa.bool_()),
-        ("coarse_roll_rad", pa.float64()), ("coarse_tx_mm", pa.float64()), ("coarse_ty_mm", pa.float64()),
-        ("coarse_ok", pa.bool_()), ("n_points", pa.int32()), ("coverage", pa.float64()), ("status", pa.string()),
-        ("noise_um", pa.float64()), ("pose_jump_um", pa.float64()), ("n_glints", pa.int32()),
-    ]),
-    "deviation": pa.schema(KEYS + [
-        ("frame", pa.int32()), ("z_mm", pa.float64()), ("bin", pa.int32()), ("s_mm", pa.float64()),
-        ("region", pa.string()), ("deviation_um", pa.float32()), ("n_points", pa.int32()),
-        # support (analytics.deviation, analytics.events): the bin's segment, the points' spread,
-        # whether the cell is trusted (one surface) and whether it is part of an event
-        ("segment", pa.int32()), ("spread_um", pa.float32()), ("trusted", pa.bool_()), ("event", pa.bool_()),
-    ]),
-    "straightness": pa.schema(KEYS + [
-        ("frame", pa.int32()), ("z_mm", pa.float64()), ("spot_x_mm", pa.float64()), ("spot_y_mm", pa.float64()),
-        ("x_rp_mm", pa.float64()), ("y_rp_mm", pa.float64()), ("side_um", pa.float64()), ("arch_um", pa.float64()),
-    ]),
-    "region_summary": pa.schema(KEYS + [
-        ("region", pa.string()), ("mean_um", pa.float64()), ("p01_um", pa.float64()), ("p99_um", pa.float64()),
-        ("min_um", pa.float64()), ("max_um", pa.float64()), ("n_cells", pa.int64()),
-    ]),
-}
-DATASETS = tuple(SCHEMAS)
+#: The per-run datasets' Arrow schemas (their columns: ``storage.views.DATASET_COLUMNS``).
+SCHEMAS: dict[str, pa.Schema] = {name: arrow_schema(cols) for name, cols in DATASET_COLUMNS.items()}
 
 
 def _keys(n: int, run_id: str, launcher_id: str, shots: int) -> dict:

@@ -26,9 +26,8 @@ import pyarrow as pa
 
 from .base import parquet_bytes, sql_string
 from .files import atomic_write_bytes
-from .fleet import FLEET_SCHEMAS
 from .sandbox import duckdb_path
-from .tables import DATASETS
+from .views import DATASETS, FLEET_DATASETS
 
 __all__ = ["CURRENT", "STAMP", "refresh", "up_to_date"]
 
@@ -51,7 +50,7 @@ def _sources(store, man) -> dict[str, str]:
         globs = [f"{esc}/runs/*/*/*/v=*/{name}.parquet"] if any("/v=" in r["path"] for r in runs) else []
         paths[name] = globs + sorted(duckdb_path(f"{root}/{r['path']}/{name}.parquet")
                                      for r in runs if "/v=" not in r["path"])
-    for name in FLEET_SCHEMAS:
+    for name in FLEET_DATASETS:
         p = man.fleet.get(name)
         paths[name] = [] if p is None else [f"{esc}/fleet/{name}/*.parquet"] if p.startswith(f"fleet/{name}/") \
             else [duckdb_path(f"{root}/{p}")]

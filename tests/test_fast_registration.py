@@ -114,7 +114,9 @@ def test_bench_commands_run(tmp_path):
     for label in ("LS-circle + LS-parabola", "RANSAC-circle + RANSAC-parabola", "p2l", "frames_per_s"):
         assert label in r.stdout
     r = CliRunner().invoke(app, ["bench", "ingest", "--frames", "20", "--batch", "2", "--sizes", "30",
-                                 "--points", "2000", "--repeats", "1"])
+                                 "--points", "2000", "--repeats", "1", "--startup-runs", "1"])
     assert r.exit_code == 0, r.output
-    for figure in ("peak_rss_mb", "wall_s", "s_per_run after the first", "bore query", "target", "met"):
+    for figure in ("peak_rss_mb", "wall_s", "s_per_run after the first", "bore query", "target", "met",
+                   "Open3D peer", "over the Open3D peer", "compute per run", "bare DuckDB", "bore --version",
+                   "bore --help"):
         assert figure in r.stdout

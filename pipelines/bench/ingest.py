@@ -1,9 +1,16 @@
 """``bore bench ingest``: what a user waits for, measured on whole ``bore`` processes.
 
 (a) one 833-frame x 2,000-point run: a whole ``bore ingest`` in a fresh process, start-up and the
-launcher refresh included (wall s and peak RSS MB, best of the repeats); (b) a batch of 6 such runs
-of one launcher in one ``bore ingest`` call (total wall s, and s per run after the first:
-(total - single) / (n - 1)); (c) ``bore query`` of a one-row answer (wall s, best of the repeats);
+launcher refresh included (wall s and peak RSS MB, best of the repeats), and the same run
+registered by the Open3D peer (``pipelines.bench.open3d_peer``, a fresh process too, timed once in
+the same bench run): the speed-up is the peer's wall s over the median of ours (target >= 15x);
+(b) a batch of 6 such runs of one launcher in one ``bore ingest`` call (total wall s, and s per run
+after the first: (total - single) / (n - 1)), against its **compute per run**: the median over the
+batch's runs after the first of the stage times each stored (``timings_s`` of its config.json:
+read_s + register_s + grid_s + straightness_summary_s, the run's own work, in-process); the batch
+may cost at most 1.3x that per run (checks, the store write, the catalog and the launcher refresh
+are the rest); (c) ``bore query`` of a one-row answer (wall s, best of the repeats; its ratio to a
+bare DuckDB process and the start-up of ``bore --version``/``--help`` are ``pipelines.bench.startup``'s);
 (d) runs of other sizes (5,000 frames: the memory target), with and without the refresh, with the
 stage timings the ingest stored. Targets: ``BENCH_TARGETS``.
 
@@ -16,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -31,6 +39,8 @@ _LAUNCHER = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
              "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL); "
              "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
 ONE_ROW_SQL = "SELECT count(*) AS n FROM runs"
+#: what a run's config.json times of its own work (pipelines.processing, pipelines.service)
+COMPUTE_STAGES = ("read_s", "register_s", "grid_s", "straightness_summary_s")
 
 
 def bore_command(*args: str) -> list[str]:
@@ -60,6 +70,23 @@ def best_of(cmd: list[str], repeats: int) -> tuple[float, float]:
     return min(r[0] for r in runs), min(r[1] for r in runs)
 
 
+def peer_command(run_dir: Path, out: Path) -> list[str]:
+    """The Open3D peer (``pipelines.bench.open3d_peer``) of ``run_dir`` as a fresh process."""
+    return [sys.executable, "-m", "pipelines.bench.open3d_peer", str(run_dir), str(out)]
+
+
+def compute_per_run_s(store: Path, skip_first: bool = True) -> float:
+    """The median, over the runs of ``store`` (after the first by shot count), of each run's own
+    work as its config.json timed it (:data:`COMPUTE_STAGES`, s)."""
+    docs = []
+    for cfg in store.glob("runs/*/*/*/v=*/config.json"):
+        shots = int(cfg.parts[-4].split("=")[1])
+        docs.append((shots, sum(json.loads(cfg.read_text())["timings_s"].get(k, 0.0) for k in COMPUTE_STAGES)))
+    docs.sort()
+    values = [v for _, v in (docs[1:] if skip_first and len(docs) > 1 else docs)]
+    return statistics.median(values) if values else float("nan")
+
+
 def make_runs(out: Path, n_runs: int, frames: int, points: int, seed: int = 0) -> list[Path]:
     """``n_runs`` inspections of launcher L01 (300 shots apart) of ``frames`` x ``points``."""
     scan = ScanConfig(n_frames=frames, points_per_frame=points)
@@ -67,7 +94,7 @@ def make_runs(out: Path, n_runs: int, frames: int, points: int, seed: int = 0) -
                              scan=scan, seed=seed)
 
 
-def _figure(target_name: str | None, figure: str, value: float) -> dict:
+def figure_row(target_name: str | None, figure: str, value: float) -> dict:
     if target_name is None:
         return {"figure": figure, "value": round(value, 3), "target": "", "met": None}
     t = BENCH_TARGETS[target_name]
@@ -75,8 +102,10 @@ def _figure(target_name: str | None, figure: str, value: float) -> dict:
 
 
 def ingest_figures(frames: int = 833, points: int = 2000, batch: int = 6, repeats: int = 3,
-                   workdir: Path | None = None, echo=None) -> list[dict]:
-    """Figures (a)-(c): one run, a batch of ``batch`` runs, a one-row query; each with its target."""
+                   workdir: Path | None = None, echo=None, peer: bool = True, startup_runs: int = 5) -> list[dict]:
+    """Figures (a)-(c): one run (and the Open3D peer's, with ``peer``), a batch of ``batch`` runs
+    against its compute per run, a one-row query, and the start-up ratios of ``pipelines.bench.startup``
+    (medians of ``startup_runs``; 0: none); each with its target."""
     say = echo or (lambda _msg: None)
     root = Path(workdir or tempfile.mkdtemp(prefix="bore-bench-"))
     try:
@@ -85,25 +114,48 @@ def ingest_figures(frames: int = 833, points: int = 2000, batch: int = 6, repeat
         make_runs(root / "batch", batch, frames, points, seed=1)
         cmd = bore_command("ingest", single, "--store", root / "store-single")
         measure(cmd)  # one untimed ingest, so the numba cache is warm, as it is after installation
-        say(f"timing bore ingest of one run (best of {repeats})")
-        wall, rss = best_of(cmd, repeats)
+        say(f"timing bore ingest of one run ({repeats} times)")
+        singles = [measure(cmd) for _ in range(max(1, repeats))]
+        wall, rss = min(r[0] for r in singles), min(r[1] for r in singles)
+        median_wall = statistics.median(r[0] for r in singles)
+        peer_wall = float("nan")
+        if peer:
+            say("timing the Open3D peer on the same run (once; about 30 s on a quiet 2-core machine)")
+            peer_wall = measure(peer_command(single, root / "open3d-poses.parquet"))[0]
         say(f"timing bore ingest of a batch of {batch} runs")
-        total = min(measure(bore_command("ingest", root / "batch", "--store", root / f"store-batch-{k}"))[0]
-                    for k in range(max(1, repeats)))
+        totals = [measure(bore_command("ingest", root / "batch", "--store", root / f"store-batch-{k}"))[0]
+                  for k in range(max(1, repeats))]
+        total, best = min(totals), totals.index(min(totals))
+        compute = compute_per_run_s(root / f"store-batch-{best}")
         say(f"timing bore query (best of {repeats})")
         q_wall, _ = best_of(bore_command("query", "--store", root / "store-batch-0", ONE_ROW_SQL), repeats)
+        start_rows = []
+        if startup_runs > 0:
+            from .startup import startup_figures
+
+            start_rows = startup_figures(root / "store-batch-0", startup_runs, echo=say)
     finally:
         if workdir is None:
             shutil.rmtree(root, ignore_errors=True)
     size = f"{frames} frames x {points} points"
-    rows = [_figure("ingest_833_wall_s", f"bore ingest, one run of {size}: wall_s", wall),
-            _figure("ingest_833_peak_rss_mb", f"bore ingest, one run of {size}: peak_rss_mb", rss),
-            _figure(None, f"bore ingest, a batch of {batch} such runs: total wall_s", total)]
+    rows = [figure_row("ingest_833_wall_s", f"bore ingest, one run of {size}: wall_s (best)", wall),
+            figure_row(None, f"bore ingest, one run of {size}: wall_s (median of {len(singles)})", median_wall),
+            figure_row("ingest_833_peak_rss_mb", f"bore ingest, one run of {size}: peak_rss_mb", rss)]
+    if peer:
+        rows += [figure_row(None, "Open3D peer, the same run registered frame by frame: wall_s", peer_wall),
+                 figure_row("ingest_speedup_over_open3d_x", "speed-up of bore ingest over the Open3D peer "
+                        "(its wall_s / our median, x)", peer_wall / median_wall)]
+    rows.append(figure_row(None, f"bore ingest, a batch of {batch} such runs: total wall_s", total))
     if batch > 1:
-        rows.append(_figure("batch_s_per_run_after_first", "batch: s_per_run after the first ((total - one) / "
-                            f"{batch - 1})", (total - wall) / (batch - 1)))
-    rows.append(_figure("query_one_row_wall_s", f"bore query '{ONE_ROW_SQL}': wall_s", q_wall))
-    return rows
+        per_run = (total - wall) / (batch - 1)
+        rows += [figure_row("batch_s_per_run_after_first", "batch: s_per_run after the first ((total - one) / "
+                        f"{batch - 1})", per_run),
+                 figure_row(None, "batch: compute per run after the first (read + register + grid + straightness, "
+                        "in-process, median): s", compute),
+                 figure_row("batch_over_compute_x", "batch: s_per_run after the first / compute per run (x)",
+                        per_run / compute)]
+    rows.append(figure_row("query_one_row_wall_s", f"bore query '{ONE_ROW_SQL}': wall_s", q_wall))
+    return rows + start_rows
 
 
 def size_rows(sizes=(5000,), points: int = 2000, repeats: int = 1, workdir: Path | None = None,

@@ -50,6 +50,12 @@ BENCH_TARGETS = _targets(
     Target("query_one_row_wall_s", "<=", 0.5, "s"),             # bore query "SELECT count(*) ... FROM runs"
     Target("ingest_833_peak_rss_mb", "<=", 1024.0, "MB"),
     Target("ingest_5000_peak_rss_mb", "<=", 2048.0, "MB"),
+    # bore bench ingest (issue 21): ratios to a reference timed in the same bench run
+    Target("ingest_speedup_over_open3d_x", ">=", 15.0, "x"),   # the Open3D peer's wall / our bore ingest's
+    Target("batch_over_compute_x", "<=", 1.3, "x"),            # a batch's s per run after the first / its compute
+    Target("query_over_duckdb_x", "<=", 2.0, "x"),             # bore query / a bare DuckDB process, medians
+    Target("version_wall_s", "<=", 0.3, "s"),                  # bore --version
+    Target("help_wall_s", "<=", 0.3, "s"),                     # bore --help
     # bore bench extraction (issue 6)
     Target("extraction_frames_per_s", ">=", 60.0, "frames/s"),
     # bore bench fleet (issue 7): best of the repeats over a 100 M-cell fleet

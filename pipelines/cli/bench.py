@@ -73,18 +73,24 @@ def ingest(
     sizes: str = typer.Option("5000", help="Other run sizes in frames, comma-separated, each ingested alone "
                                            "(with and without the refresh)."),
     repeats: int = typer.Option(3, min=1, help="Timed repeats of each command (the best is reported)."),
+    open3d: bool = typer.Option(True, "--open3d/--no-open3d", help="Time the Open3D peer on the single run "
+                                                                   "(about 30 s for 833 frames)."),
+    startup_runs: int = typer.Option(5, min=0, help="Alternating runs of bore query / bare DuckDB and bore "
+                                                    "--version / --help / python -c pass (medians; 0: none)."),
 ):
     """What a user waits for in 'bore ingest' and 'bore query', each a whole command in a fresh process.
 
-    Start-up and the launcher refresh included: one run's ingest (wall_s, peak_rss_mb), a batch's (total wall_s,
-    s_per_run after the first), a one-row 'bore query' (wall_s), then runs of other sizes with
-    the time per stage; each figure against its target."""
+    Start-up and the launcher refresh included: one run's ingest (wall_s, peak_rss_mb) and its speed-up
+    over the Open3D peer (the same run registered frame by frame, timed in the same bench run), a
+    batch's (total wall_s, s_per_run after the first, and that over the runs' own compute), a
+    one-row 'bore query' (wall_s, and its ratio to a bare DuckDB process), 'bore --version' and
+    '--help', then runs of other sizes with the time per stage; each figure against its target."""
     from pipelines.bench.ingest import ingest_figures, size_rows
 
     def say(msg):
         typer.echo(msg, err=True)
 
-    figures = ingest_figures(frames, points, batch, repeats, echo=say)
+    figures = ingest_figures(frames, points, batch, repeats, echo=say, peer=open3d, startup_runs=startup_runs)
     print_table(rows_table(figures))
     print_table(rows_table(size_rows(ints(sizes, "--sizes"), points, echo=say)))
 

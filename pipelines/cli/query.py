@@ -46,7 +46,7 @@ def query(
         if not sql.strip():
             fail("SQL: '-' reads the query from stdin, and stdin was empty")
     st = open_store(store, create=False)
-    print_table(st.query(sql), format)
+    print_table(st.rows(sql), format)  # rows of plain types are read without pyarrow (storage.sandbox.Rows)
     for line in stale_note(st, sql):
         typer.echo(line, err=True)
 
