@@ -8,6 +8,7 @@ import json
 import math
 import sys
 import time
+from decimal import Decimal
 from enum import Enum
 
 import typer
@@ -75,10 +76,13 @@ def format_table(table, fmt: Fmt = Fmt.table, max_width: int | None = None, shri
             w.writerow(["" if r[c] is None else r[c] for c in cols])
     elif fmt is Fmt.json:
         def clean(v):
+            if isinstance(v, Decimal):  # DECIMAL columns: numbers, as JSON has them
+                v = float(v)
             if isinstance(v, float) and not math.isfinite(v):
                 return None
             return v.isoformat() if hasattr(v, "isoformat") else v
-        json.dump([{c: clean(r[c]) for c in cols} for r in rows], out, indent=1)
+        # default=str: a value JSON has no type for (a BLOB, a UUID) is written as its text, never a traceback
+        json.dump([{c: clean(r[c]) for c in cols} for r in rows], out, indent=1, default=str)
         out.write("\n")
     else:
         cells = [[fmt_number(r[c], c) for c in cols] for r in rows]
