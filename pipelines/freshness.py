@@ -115,11 +115,19 @@ def _runs_changed(store, launcher_id: str, cover: dict | None) -> bool:
         return True
 
 
+def compute_launcher(store, launcher_id: str, limits: "MaintenanceLimits", config: "FleetConfig"):
+    """``pipelines.fleet.compute_launcher``, imported when a refresh runs (it loads the refresh's
+    libraries, which the staleness check of a query never needs)."""
+    from .fleet import compute_launcher as compute
+
+    return compute(store, launcher_id, limits, config)
+
+
 def refresh_one(store, launcher_id: str, limits: "MaintenanceLimits", config: "FleetConfig | None" = None) -> dict:
     """Recompute and store one launcher's fleet datasets with its refresh state (module docstring).
     Returns the counts of ``pipelines.fleet.compute_launcher`` (``config``: default ``FleetConfig()``);
     raises :class:`FleetRefreshError`."""
-    from .fleet import FleetConfig, compute_launcher
+    from .fleet import FleetConfig
 
     config = config or FleetConfig()
     started = _now()

@@ -329,14 +329,26 @@ def ingest_runs(paths: Iterable[str | Path], store: BoreStore, catalog: Catalog,
         reports.append(ingest_run(d, store, catalog, config, front_end, thresholds, allow_move))
         if progress is not None:
             progress("done", reports[-1], i, len(dirs))
-    touched = list(dict.fromkeys([lid for r in reports if r.ok for lid in (r.launcher_id, r.moved_from) if lid]
-                                 + (refresh_stale(store) if refresh else [])))
+    touched = list(dict.fromkeys(lid for r in reports if r.ok for lid in (r.launcher_id, r.moved_from) if lid))
     done, synced, source = FleetRefresh(), {}, None
-    if refresh and touched:
+    if not refresh:
+        return BatchReport(tuple(reports), done.refreshed, synced, source, done.failed)
+    lim = None
+    if touched:
         if progress is not None:
             progress("refresh", None, len(dirs), len(dirs))
         lim = limits if limits is not None else load_limits(store.root)
         done = refresh_fleet(store, touched, lim)
+    # then the launchers an earlier command left stale (asked after the refresh: the same state of the
+    # store as the alert sync's, so its query connection serves both)
+    stale = [lid for lid in refresh_stale(store) if lid not in done.refreshed and lid not in done.failed]
+    if stale:
+        if progress is not None and not touched:
+            progress("refresh", None, len(dirs), len(dirs))
+        lim = lim or (limits if limits is not None else load_limits(store.root))
+        more = refresh_fleet(store, stale, lim)
+        done = FleetRefresh({**done.refreshed, **more.refreshed}, {**done.failed, **more.failed})
+    if lim is not None:
         synced = sync_alerts(store, catalog, list(done.refreshed))
         source = lim.source
     return BatchReport(tuple(reports), done.refreshed, synced, source, done.failed)

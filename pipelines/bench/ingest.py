@@ -3,9 +3,11 @@
 (a) one 833-frame x 2,000-point run: a whole ``bore ingest`` in a fresh process, start-up and the
 launcher refresh included (wall s and peak RSS MB, best of the repeats), and the same run
 registered by the Open3D peer (``pipelines.bench.open3d_peer``, a fresh process too, timed once in
-the same bench run): the speed-up is the peer's wall s over the median of ours (target >= 15x);
+the same bench run, between our repeats): the speed-up is the peer's wall s over the median of ours
+(target >= 15x);
 (b) a batch of 6 such runs of one launcher in one ``bore ingest`` call (total wall s, and s per run
-after the first: (total - single) / (n - 1)), against its **compute per run**: the median over the
+after the first: (total - single) / (n - 1), each batch timed right after a one-run ingest, the
+median of the repeats), against its **compute per run**: the median over the
 batch's runs after the first of the stage times each stored (``timings_s`` of its config.json:
 read_s + register_s + grid_s + straightness_summary_s, the run's own work, in-process); the batch
 may cost at most 1.3x that per run (checks, the store write, the catalog and the launcher refresh
@@ -114,19 +116,25 @@ def ingest_figures(frames: int = 833, points: int = 2000, batch: int = 6, repeat
         make_runs(root / "batch", batch, frames, points, seed=1)
         cmd = bore_command("ingest", single, "--store", root / "store-single")
         measure(cmd)  # one untimed ingest, so the numba cache is warm, as it is after installation
-        say(f"timing bore ingest of one run ({repeats} times)")
-        singles = [measure(cmd) for _ in range(max(1, repeats))]
-        wall, rss = min(r[0] for r in singles), min(r[1] for r in singles)
-        median_wall = statistics.median(r[0] for r in singles)
+        n = max(1, repeats)
+        before = (n + 1) // 2 if peer else n  # ours on both sides of the peer's run: the load drifts
+        say(f"timing bore ingest of one run ({n} times{', around the Open3D peer' if peer else ''})")
+        singles = [measure(cmd) for _ in range(before)]
         peer_wall = float("nan")
         if peer:
             say("timing the Open3D peer on the same run (once; about 30 s on a quiet 2-core machine)")
             peer_wall = measure(peer_command(single, root / "open3d-poses.parquet"))[0]
-        say(f"timing bore ingest of a batch of {batch} runs")
-        totals = [measure(bore_command("ingest", root / "batch", "--store", root / f"store-batch-{k}"))[0]
-                  for k in range(max(1, repeats))]
-        total, best = min(totals), totals.index(min(totals))
-        compute = compute_per_run_s(root / f"store-batch-{best}")
+        singles += [measure(cmd) for _ in range(n - before)]
+        wall, rss = min(r[0] for r in singles), min(r[1] for r in singles)
+        median_wall = statistics.median(r[0] for r in singles)
+        say(f"timing bore ingest of a batch of {batch} runs ({n} times, each beside a one-run ingest)")
+        totals, per_runs = [], []
+        for k in range(n):  # the batch and the one-run ingest it is compared with, back to back
+            one = measure(cmd)[0]
+            totals.append(measure(bore_command("ingest", root / "batch", "--store", root / f"store-batch-{k}"))[0])
+            per_runs.append((totals[-1] - one) / max(batch - 1, 1))
+        total, per_run = min(totals), statistics.median(per_runs)
+        compute = statistics.median(compute_per_run_s(root / f"store-batch-{k}") for k in range(n))
         say(f"timing bore query (best of {repeats})")
         q_wall, _ = best_of(bore_command("query", "--store", root / "store-batch-0", ONE_ROW_SQL), repeats)
         start_rows = []
@@ -144,16 +152,15 @@ def ingest_figures(frames: int = 833, points: int = 2000, batch: int = 6, repeat
     if peer:
         rows += [figure_row(None, "Open3D peer, the same run registered frame by frame: wall_s", peer_wall),
                  figure_row("ingest_speedup_over_open3d_x", "speed-up of bore ingest over the Open3D peer "
-                        "(its wall_s / our median, x)", peer_wall / median_wall)]
+                            "(its wall_s / our median, x)", peer_wall / median_wall)]
     rows.append(figure_row(None, f"bore ingest, a batch of {batch} such runs: total wall_s", total))
     if batch > 1:
-        per_run = (total - wall) / (batch - 1)
         rows += [figure_row("batch_s_per_run_after_first", "batch: s_per_run after the first ((total - one) / "
-                        f"{batch - 1})", per_run),
+                            f"{batch - 1}, median of {n})", per_run),
                  figure_row(None, "batch: compute per run after the first (read + register + grid + straightness, "
-                        "in-process, median): s", compute),
+                            "in-process, median): s", compute),
                  figure_row("batch_over_compute_x", "batch: s_per_run after the first / compute per run (x)",
-                        per_run / compute)]
+                            per_run / compute)]
     rows.append(figure_row("query_one_row_wall_s", f"bore query '{ONE_ROW_SQL}': wall_s", q_wall))
     return rows + start_rows
 
