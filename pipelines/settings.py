@@ -42,7 +42,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Mapping
 
 from analytics.errors import ConfigError
-from storage.open import open_store as _open_store
 
 if TYPE_CHECKING:
     from storage.base import BoreStore
@@ -125,6 +124,8 @@ def store_location(location: str | os.PathLike | None, settings: Settings | None
 
 def open_store(location: str | os.PathLike | None = None, settings: Settings | None = None) -> "BoreStore":
     """The store at ``location`` (default: the settings' ``store``)."""
+    from storage.open import open_store as _open_store  # DuckDB: only for a command that opens a store
+
     s = settings or get_settings()
     return _open_store(store_location(location, s), s3_endpoint=s.s3_endpoint, s3_region=s.s3_region)
 

@@ -8,7 +8,8 @@ Modules, by what they hold:
 * :mod:`storage.sandbox` read-only SQL: the statements allowed and the locked-down DuckDB connection
 * :mod:`storage.ids` the id policy and the reversible folder encoding
 * :mod:`storage.open` ``open_store(location)``: the one or the other, by location
-* :mod:`storage.tables`, :mod:`storage.fleet` the datasets' Arrow schemas
+* :mod:`storage.views` every dataset's columns and the views' SQL as plain text (no pyarrow: what
+  ``bore query`` needs); :mod:`storage.tables`, :mod:`storage.fleet` the datasets' Arrow schemas
 * :mod:`storage.files` atomic file writes and safe path components
 * :mod:`storage.catalog` (models in :mod:`storage.catalog_models`, migrations in ``storage/migrations``)
   the run catalog
