@@ -23,6 +23,7 @@ unfinished (``freshness.needs_refresh``).
 """
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import tempfile
@@ -185,7 +186,9 @@ def fail(catalog: Catalog, run_id: str, exc: BaseException) -> str:
     return reason
 
 
+@functools.lru_cache(maxsize=1)
 def _versions() -> dict:
+    """The software versions a stored run records (looked up once per process: a batch asks per run)."""
     out = {}
     for pkg in ("bore-health", "numpy", "scipy", "numba", "pyarrow", "duckdb"):
         try:
@@ -199,7 +202,7 @@ def _write(store: BoreStore, results: processing.RunResults, source: Path, allow
     """One run's tables, effective config and copies of run.json and the profile, into the store."""
     run = results.run
     config_doc = {
-        "config": results.config.as_dict(), "config_hash": results.config.hash(), "versions": _versions(),
+        "config": results.config.as_dict(), "config_hash": results.config.hash(), "versions": dict(_versions()),
         "timings_s": results.timings_s, "warnings": list(results.warnings),
         "skipped_frames": [{"frame": s.frame, "reason": s.reason} for s in run.skipped],
     }
