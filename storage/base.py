@@ -45,8 +45,16 @@ from .views import DATASETS, VIEW_SQL, view_statements
 if TYPE_CHECKING:  # pyarrow is loaded by what writes or returns Arrow, never to read a query's rows
     import pyarrow as pa
 
-__all__ = ["BoreStore", "RunEntry", "Rows", "check_move", "check_tables", "StoreState", "VIEW_SQL", "Location",
-           "fleet_key", "parquet_bytes", "run_key", "sql_string"]
+__all__ = ["BoreStore", "RunEntry", "Rows", "check_move", "check_tables", "StoreState", "VIEW_SCHEMAS", "VIEW_SQL",
+           "Location", "fleet_key", "parquet_bytes", "run_key", "sql_string"]
+
+
+def __getattr__(name: str):
+    if name == "VIEW_SCHEMAS":  # every view's Arrow schema (storage.views.VIEW_COLUMNS), built when asked for
+        from .views import VIEW_COLUMNS, arrow_schema
+
+        return {view: arrow_schema(cols) for view, cols in VIEW_COLUMNS.items()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 #: Where an object is: a ``Path`` in the folder store, a ``bucket/key`` string on S3.
 Location = Union[Path, str]
