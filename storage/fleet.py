@@ -110,11 +110,12 @@ FLEET_SCHEMAS: dict[str, pa.Schema] = {
 #: A launcher's stored runs in one text (count and an md5 of every run id with the time it was
 #: stored): what a refresh covered (``fleet_state.runs_fingerprint``) against what is stored now.
 #: The same SQL gives both, so they are equal exactly when no run was stored, replaced, moved or
-#: removed since.
+#: removed since. (``first(... ORDER BY ...)``, not ``arg_max`` over a tuple: DuckDB 1.0 has no
+#: arg_max on a STRUCT, and users open ``bore.duckdb`` with any DuckDB pyproject.toml allows.)
 RUNS_FINGERPRINT_SQL = (
     "SELECT launcher_id, count(*) AS n_runs, coalesce(md5(string_agg(run_id || '@' || "
     "coalesce(CAST(epoch_us(ingested_at) AS VARCHAR), ''), ',' ORDER BY run_id)), '') AS runs_fingerprint, "
-    "arg_max(run_id, (shot_count, started_at, run_id)) AS last_run_id FROM runs GROUP BY launcher_id")
+    "first(run_id ORDER BY shot_count DESC, started_at DESC, run_id DESC) AS last_run_id FROM runs GROUP BY launcher_id")
 
 #: Views over the fleet datasets (created after them, ``storage.base.VIEW_SQL``). ``fleet_status``:
 #: one row per launcher with runs or a refresh state; ``stale`` when its fleet datasets do not show

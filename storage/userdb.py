@@ -14,11 +14,25 @@ shows, so the next writer finishes the job when a writer died between the commit
 A user's query sees the state of the last ``_current.parquet`` written, whole; a version deleted after
 its grace period while a query of ``bore.duckdb`` is being planned can make that query fail once (the
 store's own queries, ``Store.query``, never read a version their manifest does not name).
+
+**Copied or moved, and read by every DuckDB we allow.** The views name no absolute path: each finds the
+store from the path of the database file DuckDB opened, which DuckDB gives (in every version from 1.0) as
+the default ``temp_directory``, ``<database>.tmp`` (:data:`ROOT_SQL`; glob characters of the folder's
+name escaped at query time). So ``cp -a store elsewhere`` (or ``mv``) then ``duckdb elsewhere/bore.duckdb``
+reads the copy's files, from any working directory. A relative path in a view would be resolved against
+the process's working directory, not the database's folder (DuckDB 1.0 and 2.0, measured): it would read
+whichever store the user stands in. Opened any other way (``ATTACH``ed to another session, or with
+``temp_directory`` set), the views refuse in one line rather than guess. ``_current.parquet`` lists each
+current file by its key, the end of its path from ``run_id=`` or ``fleet/`` on (:func:`file_key`), so the
+listing holds for any copy. The database is written in storage format ``v1.0.0``
+(``storage_compatibility_version``), which every DuckDB allowed by ``pyproject.toml`` (1.0 to 2.x) reads;
+DuckDB 2 writes ``v2.0.0`` by default, which DuckDB 1.x refuses ("version number 69").
 """
 from __future__ import annotations
 
 import hashlib
 import os
+import re
 import tempfile
 
 import duckdb
@@ -30,40 +44,81 @@ from .fleet import FLEET_SCHEMAS
 from .sandbox import duckdb_path
 from .tables import DATASETS
 
-__all__ = ["CURRENT", "STAMP", "refresh", "up_to_date"]
+__all__ = ["CURRENT", "STAMP", "ROOT_SQL", "file_key", "refresh", "up_to_date"]
 
 CURRENT = "_current.parquet"
 STAMP = "bore.duckdb.views"
+NAME = "bore.duckdb"
+#: The storage format bore.duckdb is written in: the oldest DuckDB allowed (1.0) reads it.
+STORAGE_VERSION = "v1.0.0"
+
+_WRONG_OPEN = (f"{NAME} finds the store's files from its own path, which DuckDB gives as temp_directory "
+               f"(default: the database file + .tmp): open the file itself (duckdb STORE/{NAME}), not ATTACHed, "
+               "and leave temp_directory at its default")
+#: The store's folder, as DuckDB names the database file it opened, with a trailing ``/`` (or ``''``:
+#: the working directory); an error when DuckDB did not open ``bore.duckdb`` itself.
+ROOT_SQL = (f"(CASE WHEN ends_with(current_setting('temp_directory'), {sql_string(NAME + '.tmp')}) "
+            f"THEN regexp_replace(current_setting('temp_directory'), '[^/]*$', '') "
+            f"ELSE error({sql_string(_WRONG_OPEN)}) END)")
+#: The same, glob characters escaped as storage.sandbox.duckdb_path does (``*`` -> ``[*]``).
+_GLOB_SQL = f"regexp_replace({ROOT_SQL}, '([*?\\[])', '[\\1]', 'g')"
+#: A current file's key: its path from ``run_id=`` (runs) or ``fleet/`` (fleet datasets) on.
+_KEYS = {"run": r"run_id=[^/]*/(v=[^/]*/)?[^/]*$", "fleet": r"fleet/([^/]*/)?[^/]*$"}
 
 
-def _current_files(root, man) -> list[str]:
-    files = [f"{root}/{r['path']}/{name}" for r in man.runs.values() for name in r["files"]
-             if name.endswith(".parquet")]
-    return sorted(files + [f"{root}/{p}" for p in man.fleet.values()])
+def file_key(rel: str) -> str:
+    """The key ``_current.parquet`` lists a file by (a run's or fleet dataset's path relative to the
+    store): what the views' ``regexp_extract(filename, ...)`` gives for it, from any copy of the store."""
+    for kind in ("run", "fleet"):
+        m = re.search(_KEYS[kind], rel) if rel.startswith("runs/" if kind == "run" else "fleet/") else None
+        if m:
+            return m.group(0)
+    raise ValueError(f"not a run or fleet file of the store: {rel!r}")
+
+
+def _at_root(rel: str) -> str:
+    """``rel`` (relative to the store, its characters escaped for a glob or not) at the store's root."""
+    return f"({_GLOB_SQL} || {sql_string(rel)})"
+
+
+def _current_files(man) -> list[str]:
+    files = [f"{r['path']}/{name}" for r in man.runs.values() for name in r["files"] if name.endswith(".parquet")]
+    return sorted(file_key(f) for f in files + list(man.fleet.values()))
 
 
 def _sources(store, man) -> dict[str, str]:
-    root, esc = store.root, duckdb_path(str(store.root))  # a glob over the root: its own characters escaped
-    keep = f"filename IN (SELECT file FROM read_parquet({sql_string(duckdb_path(f'{root}/{CURRENT}'))}))"
+    current = f"(SELECT file FROM read_parquet({_at_root(CURRENT)}))"
     paths: dict[str, list[str]] = {}
     for name in DATASETS:
         runs = [r for r in man.runs.values() if f"{name}.parquet" in r["files"]]
-        globs = [f"{esc}/runs/*/*/*/v=*/{name}.parquet"] if any("/v=" in r["path"] for r in runs) else []
-        paths[name] = globs + sorted(duckdb_path(f"{root}/{r['path']}/{name}.parquet")
+        globs = [_at_root(f"runs/*/*/*/v=*/{name}.parquet")] if any("/v=" in r["path"] for r in runs) else []
+        paths[name] = globs + sorted(_at_root(duckdb_path(f"{r['path']}/{name}.parquet"))
                                      for r in runs if "/v=" not in r["path"])
     for name in FLEET_SCHEMAS:
         p = man.fleet.get(name)
-        paths[name] = [] if p is None else [f"{esc}/fleet/{name}/*.parquet"] if p.startswith(f"fleet/{name}/") \
-            else [duckdb_path(f"{root}/{p}")]
+        paths[name] = [] if p is None else [_at_root(f"fleet/{name}/*.parquet")] if p.startswith(f"fleet/{name}/") \
+            else [_at_root(duckdb_path(p))]
     out = {}
     for name, ps in paths.items():
         if not ps:
-            out[name] = f"read_parquet({sql_string(duckdb_path(str(store._schema_file(name))))})"
+            schema = store._schema_file(name).relative_to(store.root).as_posix()
+            out[name] = f"read_parquet({_at_root(duckdb_path(schema))})"
             continue
-        listed = ", ".join(sql_string(p) for p in ps)
-        out[name] = (f"(SELECT * FROM read_parquet([{listed}], hive_partitioning = false, union_by_name = true, "
-                     f"filename = true) WHERE {keep})")
+        key = _KEYS["run" if name in DATASETS else "fleet"]
+        out[name] = (f"(SELECT * FROM read_parquet([{', '.join(ps)}], hive_partitioning = false, "
+                     f"union_by_name = true, filename = true) "
+                     f"WHERE regexp_extract(filename, {sql_string(key)}) IN {current})")
     return out
+
+
+def _config(root) -> dict:
+    """The writer's settings: the views bind against the store (temp_directory as when a user opens
+    ``STORE/bore.duckdb``), and the file is written in :data:`STORAGE_VERSION` (DuckDB 1.0 knows no
+    such setting: it writes that format anyway)."""
+    cfg = {"temp_directory": str(root / f"{NAME}.tmp")}
+    if tuple(int(x) for x in re.findall(r"\d+", duckdb.__version__)[:2]) >= (1, 1):
+        cfg["storage_compatibility_version"] = STORAGE_VERSION
+    return cfg
 
 
 def _stamp(root) -> tuple[str, str]:
@@ -82,7 +137,7 @@ def up_to_date(root, man) -> bool:
 def refresh(store, man) -> None:
     """Write ``_current.parquet`` for ``man``, and ``bore.duckdb`` when its views' text changed."""
     root = store.root
-    files = pa.table({"file": pa.array(_current_files(root, man), pa.string())})
+    files = pa.table({"file": pa.array(_current_files(man), pa.string())})
     atomic_write_bytes(root / CURRENT, parquet_bytes(files), fsync=False)  # derived: rebuilt by the next writer
     sources = _sources(store, man)
     stmts = store._view_statements(None, None, sources)
@@ -93,7 +148,7 @@ def refresh(store, man) -> None:
         os.close(fd)
         os.unlink(tmp)
         try:
-            con = duckdb.connect(tmp)
+            con = duckdb.connect(tmp, config=_config(root))
             for stmt in stmts:
                 con.execute(stmt)
             con.close()
