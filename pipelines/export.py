@@ -15,19 +15,28 @@ What comes from where:
 Files (coordinates in mm in bore coordinates, except GLB; colours :func:`analytics.surface.deviation_rgb`):
 
 =========  ====================================================================================
-``ply``    points: binary PLY, double x y z, uchar red green blue, float ``deviation_um``
-           (CloudCompare shows it as a scalar field), written by Open3D
+``ply``    points: binary PLY, double x y z, uchar red green blue, float ``scalar_deviation_um``
+           (CloudCompare's name for a scalar field: it loads it as the field ``deviation_um``; a
+           property without the ``scalar_`` prefix it does not load), written by Open3D
 ``pcd``    points: binary PCD, fields x y z (double), rgb, ``deviation_um``, written by Open3D
-``xyz``    points: text, ``x y z r g b deviation_um`` a line (r g b 0-255), after a ``//X Y Z R G B
-           deviation_um`` header line: CloudCompare's own ASCII layout (Open3D's xyz writers keep
-           no colour or value). Open3D reads the x y z of it
-mesh       ``ply`` (with ``deviation_um``), ``obj`` (colours only), ``glb`` (metres, ``_DEVIATION_UM``):
-           written by :mod:`pipelines.mesh_files` (why not by Open3D: see there)
+``xyz``    points: text, ``x,y,z,r,g,b,deviation_um`` a line (r g b 0-255), after a
+           ``//X,Y,Z,R,G,B,deviation_um`` header line: CloudCompare's ASCII layout with a comma
+           separator, the one CloudCompare 2.11 (Debian 12) takes the field's name from (with spaces
+           it names the field ``Scalar field``; it shows ``_`` as a space: ``deviation um``).
+           Open3D's xyz reader takes spaces only: ``numpy.loadtxt(f, delimiter=",", comments="//")``
+mesh       ``ply`` (``scalar_deviation_um`` and ``quality``), ``obj`` (colours only), ``glb`` (metres,
+           ``_DEVIATION_UM``): written by :mod:`pipelines.mesh_files` (why not by Open3D: see there)
 =========  ====================================================================================
+
+Every file is written to a temporary name beside it and renamed into place: a reader never sees
+half a file, and a failed export leaves what was there.
 """
 from __future__ import annotations
 
 import json
+import os
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +50,10 @@ from analytics.surface import BoreMesh, bore_points, cell_lookup, default_range_
 from .mesh_files import WRITERS
 
 POINT_FORMATS = ("ply", "pcd", "xyz")
+#: The per-point value's name in a PLY: CloudCompare loads a vertex property as a scalar field only
+#: when its name contains "scal", and drops the prefix ``scalar_`` (its own PLY writer adds it).
+PLY_VALUE = "scalar_deviation_um"
+XYZ_HEADER = "//X,Y,Z,R,G,B,deviation_um"
 MESH_FORMATS = ("ply", "obj", "glb")
 DEVIATION_MODES = ("cell", "point")
 
@@ -158,25 +171,42 @@ def _u8(rgb: np.ndarray) -> np.ndarray:
     return np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+@contextmanager
+def atomic_path(out: Path):
+    """A temporary path beside ``out`` (same suffix, for writers that go by it), renamed to ``out``
+    when the block succeeds and removed when it fails."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=out.suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600: an export is for others to open
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def write_points(out: Path, fmt: str, cloud: PointCloud, rgb: np.ndarray) -> Path:
     """Write ``cloud`` with colours ``rgb`` (N, 3) in [0, 1] as ``fmt`` (see the module's table)."""
     out = Path(out)
     _check_suffix(out, fmt, "--format")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if fmt == "xyz":
-        cols = np.column_stack([cloud.xyz_mm, _u8(rgb), cloud.deviation_um])
-        np.savetxt(out, cols, fmt=["%.6f", "%.6f", "%.6f", "%d", "%d", "%d", "%.3f"],
-                   header="//X Y Z R G B deviation_um", comments="")
-        return out
-    if fmt not in ("ply", "pcd"):
+    if fmt not in POINT_FORMATS:
         raise ValueError(f"point format must be one of {POINT_FORMATS}, got {fmt!r}")
-    o3d = _o3d()
-    pc = o3d.t.geometry.PointCloud()
-    pc.point.positions = o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_mm, np.float64))
-    pc.point.colors = o3d.core.Tensor(_u8(rgb))
-    pc.point.deviation_um = o3d.core.Tensor(np.ascontiguousarray(cloud.deviation_um, np.float32)[:, None])
-    if not o3d.t.io.write_point_cloud(str(out), pc, write_ascii=False, compressed=False):
-        raise BoreError("Open3D could not write the point cloud", file=str(out))
+    with atomic_path(out) as tmp:
+        if fmt == "xyz":
+            cols = np.column_stack([cloud.xyz_mm, _u8(rgb), cloud.deviation_um])
+            np.savetxt(tmp, cols, fmt=["%.6f", "%.6f", "%.6f", "%d", "%d", "%d", "%.3f"], delimiter=",",
+                       header=XYZ_HEADER, comments="")
+            return out
+        o3d = _o3d()
+        pc = o3d.t.geometry.PointCloud()
+        pc.point.positions = o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_mm, np.float64))
+        pc.point.colors = o3d.core.Tensor(_u8(rgb))
+        pc.point[PLY_VALUE if fmt == "ply" else "deviation_um"] = o3d.core.Tensor(
+            np.ascontiguousarray(cloud.deviation_um, np.float32)[:, None])
+        if not o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=False, compressed=False):
+            raise BoreError("Open3D could not write the point cloud", file=str(out))
     return out
 
 
@@ -185,10 +215,10 @@ def write_mesh(out: Path, fmt: str, mesh: BoreMesh, rgb: np.ndarray, range_um: f
     as ``fmt`` (:mod:`pipelines.mesh_files`)."""
     out = Path(out)
     _check_suffix(out, fmt, "--mesh")
-    out.parent.mkdir(parents=True, exist_ok=True)
     if fmt not in MESH_FORMATS:
         raise ValueError(f"mesh format must be one of {MESH_FORMATS}, got {fmt!r}")
-    WRITERS[fmt](out, mesh, rgb, range_um)
+    with atomic_path(out) as tmp:
+        WRITERS[fmt](tmp, mesh, rgb, range_um, name=out.stem)
     return out
 
 

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from analytics.deviation import ContourBins
 from analytics.surface import deviation_rgb
 from pipelines import export as ex
+from pipelines.mesh_files import srgb_to_linear
 from pipelines.cli import app
 from sensors.runformat import read_run
 from sensors.simulator import ScanConfig, default_foreign_body, save_run, simulate_run
@@ -66,7 +67,7 @@ def test_points_ply_are_the_stored_poses_and_recover_the_stored_grid(stored, tmp
     truth = _truth_points(store, run_dir)
     assert xyz.shape == truth.shape and e.n_items == len(truth)
     assert np.abs(xyz - truth).max() < 1 * UM
-    dev = pc.point.deviation_um.numpy().ravel()
+    dev = pc.point[ex.PLY_VALUE].numpy().ravel()
     # the median of the points' own deviations per (frame, bin) is the stored grid cell
     near = run.profile.closest(np.ascontiguousarray(xyz[:, :2]))
     bins = ContourBins.for_profile(run.profile, run.bin_mm).index(near.segment, near.s_mm)
@@ -92,20 +93,19 @@ def test_points_by_cell_carry_the_stored_values_in_every_format(stored, tmp_path
     pcd = ex.export_run(store, RUN, tmp_path / "c.pcd", points="pcd", range_um=100.0)
     xyz = ex.export_run(store, RUN, tmp_path / "c.xyz", points="xyz", range_um=100.0)
     a, b = o3d.t.io.read_point_cloud(str(ply.path)), o3d.t.io.read_point_cloud(str(pcd.path))
-    c = o3d.io.read_point_cloud(str(xyz.path))   # the legacy reader: x y z of each line
-    pa, pb, pc = a.point.positions.numpy(), b.point.positions.numpy(), np.asarray(c.points)
+    text = np.loadtxt(xyz.path, delimiter=",", comments="//")
+    pa, pb, pc = a.point.positions.numpy(), b.point.positions.numpy(), text[:, :3]
     assert len(pa) == len(pb) == len(pc) == ply.n_items
     assert np.abs(pa - pb).max() < 1 * UM and np.abs(pa - pc).max() < 1 * UM
-    dev = a.point.deviation_um.numpy().ravel()
+    dev = a.point[ex.PLY_VALUE].numpy().ravel()
     stored_values = set(np.round(store.query("SELECT deviation_um FROM deviation WHERE run_id = ?", [RUN])
                                  .column(0).to_numpy(), 3))
     finite = dev[np.isfinite(dev)]
     assert set(np.round(finite, 3)) <= stored_values          # every value is a cell's stored value
     assert np.isnan(dev).sum() == ply.n_no_value
     np.testing.assert_array_equal(dev, b.point.deviation_um.numpy().ravel())
-    text = np.loadtxt(xyz.path, comments="//")
     np.testing.assert_allclose(text[:, 6], dev, atol=5e-4)
-    assert open(xyz.path).readline().startswith("//X Y Z R G B deviation_um")
+    assert open(xyz.path).readline() == "//X,Y,Z,R,G,B,deviation_um\n"
     want = np.round(deviation_rgb(dev, 100.0) * 255)
     assert np.abs(a.point.colors.numpy() - want).max() == 0 and np.abs(text[:, 3:6] - want).max() == 0
     grey = a.point.colors.numpy()[np.isnan(dev)]
@@ -124,7 +124,7 @@ def test_mesh_vertices_are_the_grid_cells_on_the_design_contour(stored, tmp_path
     pts, nrm = run.profile.point_at(np.asarray(cells["s_mm"]))
     assert len(v) == len(cells["frame"]) == e.n_items
     assert np.abs(v - np.column_stack([pts, cells["z_mm"]])).max() < 1 * UM
-    values = o3d.t.io.read_point_cloud(str(e.path)).point.deviation_um.numpy().ravel()
+    values = o3d.t.io.read_point_cloud(str(e.path)).point[ex.PLY_VALUE].numpy().ravel()
     np.testing.assert_array_equal(values, np.asarray(cells["deviation_um"], np.float32))
     assert np.abs(np.asarray(m.vertex_colors) - _mpl_rgb(cells["deviation_um"], e.range_um)).max() < 4 / 255
     # triangles join neighbouring cells (next frame, next bin, around the closed contour), facing outward
@@ -142,8 +142,9 @@ def test_mesh_vertices_are_the_grid_cells_on_the_design_contour(stored, tmp_path
 def test_mesh_obj_and_glb_read_back(stored, tmp_path):
     store, _, run = stored
     surf = ex.stored_mesh(run)
-    rgb = deviation_rgb(surf.deviation_um, run.range_um)
+    srgb = deviation_rgb(surf.deviation_um, run.range_um)
     for fmt, scale in (("obj", 1.0), ("glb", 1000.0)):
+        rgb = srgb if fmt == "obj" else srgb_to_linear(srgb)   # glTF's COLOR_0 is linear
         e = ex.export_run(store, RUN, tmp_path / f"m.{fmt}", mesh=fmt)
         m = o3d.io.read_triangle_mesh(str(e.path))
         v, t = np.asarray(m.vertices) * scale, np.asarray(m.triangles)
@@ -159,6 +160,19 @@ def test_mesh_obj_and_glb_read_back(stored, tmp_path):
     view = doc["bufferViews"][acc["bufferView"]]
     data = np.frombuffer(blob[28 + n:], "<f4", count=acc["count"], offset=view["byteOffset"])
     np.testing.assert_array_equal(data, surf.deviation_um.astype(np.float32))
+    # unlit, with a lit fallback that shows the vertex colours (not glTF's default metallic 1)
+    assert doc["extensionsUsed"] == ["KHR_materials_unlit"] and "extensionsRequired" not in doc
+    mat = doc["materials"][doc["meshes"][0]["primitives"][0]["material"]]
+    assert "KHR_materials_unlit" in mat["extensions"]
+    assert mat["pbrMetallicRoughness"] == {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0,
+                                           "roughnessFactor": 1.0}
+
+
+def test_srgb_to_linear_is_the_srgb_transfer_function():
+    c = np.array([0.0, 0.04045, 0.5, 1.0, 103 / 255])
+    want = [0.0, 0.04045 / 12.92, ((0.5 + 0.055) / 1.055) ** 2.4, 1.0, ((103 / 255 + 0.055) / 1.055) ** 2.4]
+    np.testing.assert_allclose(srgb_to_linear(c), want, rtol=1e-12)
+    assert srgb_to_linear(np.array([0.5]))[0] == pytest.approx(0.21404, abs=1e-5)   # the familiar mid-grey
 
 
 def test_mesh_displaced_moves_vertices_along_the_normal(stored):
@@ -180,6 +194,19 @@ def test_bore_export_command(stored, tmp_path, monkeypatch):
     assert r.exit_code == 2 and "x.ply: expected a file ending in .pcd" in r.output
     r = CliRunner().invoke(app, ["export", "L09-000000-z", "--store", str(store.root), "--mesh", "ply"])
     assert r.exit_code == 2 and "is not in the store" in r.output
+
+
+def test_exports_are_written_whole_or_not_at_all(stored, tmp_path, monkeypatch):
+    store, _, _ = stored
+    out = tmp_path / "m.ply"
+    out.write_bytes(b"what was there")
+
+    def broken(*a, **k):
+        raise OSError("disk full")
+    monkeypatch.setitem(ex.WRITERS, "ply", broken)
+    with pytest.raises(OSError, match="disk full"):
+        ex.export_run(store, RUN, out, mesh="ply")
+    assert out.read_bytes() == b"what was there" and sorted(p.name for p in tmp_path.iterdir()) == ["m.ply"]
 
 
 def test_export_points_need_the_run_folder(stored, tmp_path):
