@@ -34,19 +34,26 @@ $(STAMP): pyproject.toml | system-deps
 	touch $(STAMP)
 
 # From Debian, when missing: libusb-1.0 (open3d loads it at import time); redis-server and postgresql
-# (the loopback Celery deployment of tests/test_distributed.py and the PostgreSQL tests start them;
-# without them those tests skip and say why, so a failed install does not stop the build).
+# (the loopback Celery deployment of tests/test_distributed.py and the PostgreSQL tests start them);
+# chromium, cloudcompare and nodejs/npm (tests/test_export_viewers.py opens the exports in three.js
+# and CloudCompare; npm installs three.js and the glTF validator into .cache/). Without them those
+# tests skip and say why, so a failed install does not stop the build.
 system-deps:
 	@SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); PKGS=""; \
 	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || PKGS="$$PKGS libusb-1.0-0"; \
 	command -v redis-server >/dev/null || PKGS="$$PKGS redis-server"; \
 	ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || PKGS="$$PKGS postgresql"; \
+	test -x /usr/bin/chromium || PKGS="$$PKGS chromium"; \
+	command -v CloudCompare >/dev/null || PKGS="$$PKGS cloudcompare"; \
+	command -v npm >/dev/null || PKGS="$$PKGS nodejs npm"; \
 	if [ -n "$$PKGS" ] && command -v apt-get >/dev/null; then \
 		echo "installing Debian packages:$$PKGS"; \
-		{ $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$PKGS >/dev/null; } \
-			|| echo "note: could not install$$PKGS; the tests that need them will say so and skip"; \
+		$$SUDO apt-get update -qq || true; \
+		DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$PKGS >/dev/null 2>&1 || \
+		for p in $$PKGS; do DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$p >/dev/null \
+			|| echo "note: could not install $$p; the tests that need it will say so and skip"; done; \
 	fi; \
 	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || { echo "libusb-1.0-0 is needed by open3d"; exit 1; }
 
 clean:
-	rm -rf $(VENV) $(DEMO_DIR) bore-store .pytest_cache dagster-local
+	rm -rf $(VENV) $(DEMO_DIR) bore-store .pytest_cache dagster-local .cache
