@@ -33,7 +33,7 @@ from ..fleet import alert_records, grid_step_mm, load_limits
 from ..fleet_quality import run_cells
 from ..plan import launcher_plan
 from . import maps, sections, trends
-from .html import CSS, esc, table
+from .html import CSS, esc, level_text, table
 
 __all__ = ["build_report", "write_report"]
 
@@ -124,7 +124,8 @@ def _trend_plots(q, tmap, plan_rows, open_alerts, limits, current):
         p = plans.get((region, metric))
         lv = limits.levels_for(region, metric) if limits else None
         flag = " - OPEN ALERT" if (region, metric) in alerted else ""
-        title = f"{'straightness' if region == 'bore' else region} {metric}: {p['level'] if p else 'no limits'}{flag}"
+        title = (f"{'straightness' if region == 'bore' else region} {metric}: "
+                 f"{level_text(p['level']) if p else 'no limits'}{flag}")
         out.append(trends.trend_plot(x, y, tmap.get((region, metric)), p, lv, title, current))
     return out
 

@@ -12,7 +12,7 @@ import matplotlib
 matplotlib.use("Agg")  # a headless report writer: never a window; set before pyplot is imported
 import matplotlib.pyplot as plt  # noqa: E402
 
-__all__ = ["CSS", "LEVEL_COLOURS", "badge", "esc", "fmt", "png", "table", "plt"]
+__all__ = ["CSS", "LEVEL_COLOURS", "badge", "esc", "fmt", "level_text", "no_forecast_reason", "png", "table", "plt"]
 
 LEVEL_COLOURS = {"watch": "#b38f00", "warning": "#d35400", "limit": "#c0392b"}
 
@@ -60,6 +60,18 @@ def fmt(v, nd: int = 1) -> str:
     if hasattr(v, "strftime"):
         return v.strftime("%Y-%m-%d %H:%M")
     return esc(v)
+
+
+def level_text(level: str | None) -> str:
+    """A level as words: ``none`` (and no level) is "within limits", as the badges say."""
+    return "within limits" if level in (None, "none") else str(level)
+
+
+def no_forecast_reason(status: str | None) -> str:
+    """Why a level has no forecast, without the stored status's own "no forecast: " (so that "no
+    forecast to watch: " + this reads once)."""
+    text = str(status or "unknown")
+    return text[len("no forecast: "):] if text.startswith("no forecast: ") else text
 
 
 def badge(level: str | None) -> str:

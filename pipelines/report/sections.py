@@ -7,7 +7,7 @@ import math
 from pipelines.inspections import inspection_rows
 from pipelines.plan import HORIZON_X, forecast_text, next_inspection_of, reached
 
-from .html import badge, esc, fmt, table
+from .html import badge, esc, fmt, no_forecast_reason, table
 
 __all__ = ["plan_section", "alerts_section", "findings_table", "events_section", "runs_section", "hot_spots_table",
            "where_link", "ack_index"]
@@ -38,7 +38,7 @@ def plan_section(rows: list[dict], launcher_id: str) -> str:
         cells.append(f"<td class='num'>{fmt(r['next_inspection_shot_count'], 0)}</td>")
         why = r["next_inspection_rule"]
         if r["next_level"] and not math.isfinite(r["next_level_shot_count"] or math.nan):
-            why += f"; no forecast to {r['next_level']}: {r['forecast_status']}"
+            why += f"; no forecast to {r['next_level']}: {no_forecast_reason(r['forecast_status'])}"
         cells.append(f"<td class='note'>{esc(why)}</td>")
         body.append("<tr>" + "".join(cells) + "</tr>")
     head = ("<tr><th>#</th><th>region</th><th>metric</th><th>latest value_um</th><th>level now</th>"

@@ -12,7 +12,7 @@ import numpy as np
 from analytics.limits import LEVELS
 from analytics.wear import fit_trend
 
-from .html import LEVEL_COLOURS, png, plt
+from .html import LEVEL_COLOURS, no_forecast_reason, png, plt
 
 __all__ = ["trend_plot", "straightness_plot", "levels_shown", "robust_range"]
 
@@ -102,7 +102,7 @@ def trend_plot(x, y, trend: dict | None, plan: dict | None, levels, title: str, 
     ax.set_xlim(min(first, start) - 0.03 * span, x_hi)
     if plan and not show_fc and nxt:
         text = f"{nxt} forecast {nf:,.0f} shots, off the plot →" if nf is not None and math.isfinite(nf) else \
-            f"no forecast to {nxt}: {plan.get('forecast_status')}"
+            f"no forecast to {nxt}: {no_forecast_reason(plan.get('forecast_status'))}"
         ax.text(0.99, 0.98, text, transform=ax.transAxes, ha="right", va="top", fontsize=7, color="0.3",
                 bbox=dict(facecolor="white", alpha=0.8, lw=0, pad=1))
     ax.set_xlabel("shot_count")
@@ -137,8 +137,13 @@ def straightness_plot(curves, levels: dict, plan: dict) -> str:
         z, last = np.asarray(curves[-1][1], float), np.asarray(curves[-1][2 if metric.endswith("side_um") else 3], float)
         if np.isfinite(last).any():
             i = int(np.nanargmax(np.abs(last)))
+            # aligned towards the inside of the plot, so that a maximum near either end of the bore
+            # keeps its label within the axes
+            zs = z[np.isfinite(z)]
+            where = (z[i] - zs.min()) / max(float(np.ptp(zs)), 1e-9) if zs.size else 0.5
+            ha = "left" if where < 0.3 else "right" if where > 0.7 else "center"
             ax.annotate(f"latest max |{name.split('_')[0]}| {abs(last[i]):,.0f} um at z {z[i]:,.0f} mm", (z[i], last[i]),
-                        xytext=(0, -14 if last[i] < 0 else 10), textcoords="offset points", ha="center",
+                        xytext=(0, -14 if last[i] < 0 else 10), textcoords="offset points", ha=ha,
                         fontsize=8, bbox=dict(facecolor="white", alpha=0.8, lw=0, pad=1))
         top = max([float(np.abs(vals).max()) if vals.size else 1.0] + [v for _, v in shown])
         ax.set_ylim(-1.1 * top, 1.1 * top)
