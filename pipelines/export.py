@@ -158,6 +158,8 @@ def registered_points(run: StoredRun, run_dir: Path | None = None, deviation: st
 def _check_suffix(out: Path, fmt: str, what: str) -> None:
     if out.suffix.lower() != f".{fmt}":
         raise BoreError(f"expected a file ending in .{fmt} for {what} {fmt}", file=str(out))
+    if out.is_dir():
+        raise BoreError(f"is a folder; expected a file ending in .{fmt} for {what} {fmt}", file=str(out))
 
 
 def _o3d():
