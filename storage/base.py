@@ -1,61 +1,54 @@
 """The store interface (:class:`BoreStore`) and everything the stores have in common.
 
 Two stores implement it: the folder store (``storage.store.Store``) and the S3 object store
-(``storage.objectstore.ObjectStore``). What they share lives here once: the run layout relative to
-the store's root, the required-tables check, serialising tables to Parquet, reading a run's files,
-the fleet-table merge, the views (their columns and :data:`VIEW_SQL`), snapshots, the cross-launcher
-guard and running a read-only query. A store overrides only what differs: where a key is
-(:meth:`BoreStore._location`), how an object is written and opened, what its last committed state is
-(:meth:`BoreStore._state`: which version of which run is current), how a run is made current or
-deleted, and what each view reads from (:meth:`BoreStore._view_sources`).
+(``storage.objectstore.ObjectStore``). Both keep the same layout relative to their root and the same
+committed state, a manifest (storage/manifest.py; layout and guarantees: docs/storage.md). What they
+share lives here once: writing a run or a launcher's fleet results as new write-once objects plus
+operations on the manifest, reading a run's files and a launcher's fleet files, splitting the old
+layout's fleet files by launcher, the required-tables check, serialising tables to Parquet, snapshots,
+and the views and ``query`` (storage/querying.py). A store provides only what differs: where a key is
+(:meth:`_location`), how an object is opened and staged, its last committed state (:meth:`_state`),
+how a transaction commits (:meth:`_transaction`: the folder store under its lock, S3 by a conditional
+PUT), its refresh lease (:meth:`refresh_lease`), and what each view reads from (:meth:`_view_sources`).
 
 **Identities.** Partition folders name ids by ``storage.ids.encode_id`` (reversible, injective); the
 views read ``run_id``, ``launcher_id`` and ``shot_count`` from the data files (``hive_partitioning =
 false``), never from folder names. A run_id is one run in the whole store: writing it under another
-launcher than the one it is stored under is refused (``write_run(..., allow_move=True)`` moves it).
+launcher than the one it is stored under is refused (``write_run(..., allow_move=True)`` moves it),
+checked against the very manifest the commit replaces.
 
-**Reading.** Every read works on one :class:`StoreState` (the set of current run versions), taken
-without any lock: each query (or, inside ``with store.snapshot():``, every query and
-``read_run_table`` of that block) sees one committed state whole. ``query`` runs ONE read-only
-statement on a sandboxed connection (``storage.sandbox``).
-
-Values reach SQL as bound parameters (``query(sql, params)``). The only literal built by hand is a
-file path in the views' DDL, through :func:`sql_string` (and ``storage.sandbox.duckdb_path``).
+**Reading.** Every read works on one :class:`StoreState` (one manifest), taken without any lock: each
+query (or, inside ``with store.snapshot():``, every query and read of that block) sees one committed
+state whole. ``query`` runs ONE read-only statement on a sandboxed connection (``storage.sandbox``).
 """
 from __future__ import annotations
 
 import abc
 import itertools
 import threading
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, ContextManager, Iterable, Iterator, Mapping, Sequence, Union
+from typing import Any, BinaryIO, ContextManager, Iterable, Iterator, Mapping, Union
 
-import duckdb
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
 
-from .fleet import FLEET_SCHEMAS, FLEET_VIEW_SQL, conform, merge_launcher_rows
-from .ids import encode_id
-from .sandbox import read_only_statement, sandboxed_connection
-from .tables import DATASETS, SCHEMAS
+from .fleet import FLEET_SCHEMAS, conform
+from .layout import check_move, fleet_file, is_private, run_key
+from .manifest import LEGACY_FLEET, AddRun, Changes, DropRun, Manifest, PutFleet, ReplaceLegacyFleet, new_version
+from .querying import VIEW_SCHEMAS, VIEW_SQL, Querying, sql_string
+from .tables import DATASETS
 
-__all__ = ["BoreStore", "RunEntry", "check_move", "check_tables", "StoreState", "VIEW_SCHEMAS", "VIEW_SQL", "Location", "fleet_key",
-           "parquet_bytes", "run_key", "sql_string"]
-
-#: Views computed in SQL over the datasets, created after them (name -> SELECT). ``wear_trends`` and
-#: ``alerts`` are fleet datasets (storage/fleet.py), filled by pipelines/fleet.py after each ingest.
-VIEW_SQL: dict[str, str] = dict(FLEET_VIEW_SQL)  # fleet_status (storage/fleet.py)
-
-#: One view per stored dataset, with exactly these columns: the per-run datasets, then the fleet ones.
-VIEW_SCHEMAS: dict[str, pa.Schema] = {**SCHEMAS, **FLEET_SCHEMAS}
+__all__ = ["BoreStore", "FleetEntry", "RunEntry", "check_move", "check_tables", "StoreState", "VIEW_SCHEMAS",
+           "VIEW_SQL", "Location", "parquet_bytes", "run_key", "sql_string"]
 
 #: Where an object is: a ``Path`` in the folder store, a ``bucket/key`` string on S3.
 Location = Union[Path, str]
+
 
 @dataclass(frozen=True)
 class RunEntry:
@@ -71,40 +64,22 @@ class RunEntry:
 
 
 @dataclass(frozen=True)
+class FleetEntry:
+    """One launcher's fleet results as a state lists them: ``version`` changes with every write of
+    them; ``files`` where each dataset (and private file) is."""
+    version: str
+    files: Mapping[str, Location]
+
+
+@dataclass(frozen=True)
 class StoreState:
-    """A committed state of a store: the current version of every run. ``token`` identifies it (two
-    states with equal tokens are the same); ``fleet``: where each fleet dataset is (None: not yet
-    written); ``cache``: what a store keeps with the state (the S3 store: the fleet tables read)."""
+    """A committed state of a store (one manifest). ``token`` identifies it (two states with equal
+    tokens are the same); ``fleet``: each launcher's fleet results (the old layout's files, every
+    launcher in each, under ``storage.manifest.LEGACY_FLEET``); ``cache``: what a store keeps with it."""
     token: Any
     runs: Mapping[str, RunEntry]
-    fleet: Mapping[str, Any]
+    fleet: Mapping[str, FleetEntry]
     cache: dict = field(default_factory=dict, compare=False)
-
-
-#: Query parameters: a list for ``?`` / ``$1`` placeholders, a dict for ``$name``.
-Params = Union[Sequence[Any], Mapping[str, Any], None]
-
-
-def sql_string(value: Any) -> str:
-    """``str(value)`` as a SQL string literal: in single quotes, each single quote doubled.
-
-    The ONE place in ``storage/`` that writes a value into SQL text. It exists for the views' DDL
-    (``CREATE VIEW ... FROM read_parquet('<path>')``), which cannot take bound parameters; every
-    other value goes to DuckDB or SQLAlchemy as a bound parameter. Glob characters (``*?[``) in a
-    path are not escaped here (``storage.sandbox.duckdb_path`` does that)."""
-    return "'" + str(value).replace("'", "''") + "'"
-
-
-def run_key(launcher_id: str, shot_count: int, run_id: str) -> str:
-    """A run's folder relative to the store's root: partitioned by launcher and shot count, each id
-    encoded by ``storage.ids.encode_id``. Each version of the run is a folder ``v=<version>/`` below it."""
-    return (f"runs/launcher_id={encode_id(launcher_id)}/shot_count={int(shot_count)}"
-            f"/run_id={encode_id(run_id)}")
-
-
-def fleet_key(name: str) -> str:
-    """A fleet dataset's file relative to the store's root."""
-    return f"fleet/{name}.parquet"
 
 
 def parquet_bytes(table: pa.Table) -> bytes:
@@ -115,15 +90,6 @@ def parquet_bytes(table: pa.Table) -> bytes:
     strings = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
     pq.write_table(table, buf, compression="zstd", use_dictionary=strings)
     return buf.getvalue().to_pybytes()
-
-
-def check_move(stored: str | None, run_id: str, launcher_id: str, allow_move: bool) -> None:
-    """Refuse (``StoreError`` naming both launchers) to store ``run_id`` under ``launcher_id`` when it
-    is ``stored`` under another launcher, unless ``allow_move``."""
-    if stored is not None and stored != launcher_id and not allow_move:
-        raise StoreError(f"run {run_id!r} is stored under launcher {stored!r}; refusing to store it under "
-                         f"launcher {launcher_id!r} (a run_id is one run in the whole store; move it on purpose "
-                         "with allow_move)")
 
 
 def check_tables(run_id: str, launcher_id: str, shot_count: int, tables: Mapping[str, pa.Table]) -> None:
@@ -140,13 +106,15 @@ def check_tables(run_id: str, launcher_id: str, shot_count: int, tables: Mapping
                     raise StoreError(f"run {run_id!r}: table {name} has {col} {got[:3]!r}, expected {want!r}")
 
 
-class BoreStore(abc.ABC):
-    """A store of inspection runs and fleet datasets, queried with DuckDB SQL over its views
-    (``runs``, ``poses``, ``deviation``, ``straightness``, ``region_summary``, ``wear_trends``,
-    ``alerts``, ``findings``, ``wear_rate_map``, ``maintenance_plan``)."""
+class BoreStore(Querying, abc.ABC):
+    """A store of inspection runs and per-launcher fleet datasets, queried with DuckDB SQL over its
+    views (``runs``, ``poses``, ``deviation``, ``straightness``, ``region_summary``, ``wear_trends``,
+    ``alerts``, ``findings``, ``wear_rate_map``, ``maintenance_plan``, ...)."""
 
     #: Where the store is, as users name it: the folder (``Path``) or the ``s3://bucket/prefix`` URL.
     root: Location
+    #: How long a replaced version stays for readers still on an older state (seconds).
+    grace_s: float = 900.0
 
     # ------------------------------------------------------------------ what each store provides
     @abc.abstractmethod
@@ -162,22 +130,24 @@ class BoreStore(abc.ABC):
         """The object at ``location`` opened for random-access reading."""
 
     @abc.abstractmethod
-    def _put(self, location: Location, data: bytes) -> None:
-        """Write one object whole; readers see the old or the new content, never a part."""
-
-    @abc.abstractmethod
     def _state(self) -> StoreState:
         """The last committed state, read without any lock."""
 
     @abc.abstractmethod
-    def _write_run(self, run_id: str, launcher_id: str, shot_count: int,
-                   objects: Iterable[tuple[str, bytes]], allow_move: bool) -> Location:
-        """Make ``objects`` (file name, content) the current version of the run, atomically, after
-        :func:`check_move` against the state it replaces, and return its location."""
+    def _transaction(self) -> ContextManager[Changes]:
+        """A transaction: objects staged in the block (:meth:`_stage`) and operations added to it are
+        committed when it ends (replayed on the latest manifest), or the staged objects are removed if
+        it raises (a refusal by an operation included)."""
 
     @abc.abstractmethod
-    def delete_run(self, run_id: str) -> bool:
-        """Remove a run from the store; True if it was there."""
+    def _stage(self, txn: Changes, key: str, data: bytes) -> None:
+        """Write a new object at ``key`` (relative to the root) for ``txn`` to commit; nothing names it
+        until the commit."""
+
+    @abc.abstractmethod
+    def refresh_lease(self, launcher_id: str, wait_s: float) -> ContextManager["storage.lease.Lease"]:  # noqa: F821
+        """Hold the launcher's refresh lease for the block (one refresh of a launcher at a time across
+        processes and hosts), waiting up to ``wait_s`` seconds for another holder (``LeaseTimeout``)."""
 
     @abc.abstractmethod
     def vacuum(self) -> int:
@@ -188,13 +158,13 @@ class BoreStore(abc.ABC):
         """For every view of :data:`VIEW_SCHEMAS`, the SQL it selects from on DuckDB connection
         ``con`` for ``state`` (a ``read_parquet(...)`` call, or a relation registered on ``con``)."""
 
+    def _public(self, location: Location) -> Location:
+        """A location as ``write_run`` returns it (the S3 store: an ``s3://`` URL)."""
+        return location
+
     def _view_files(self, state: StoreState) -> list[str]:
         """The local files the views of ``state`` read (the only files a query may open)."""
         return []
-
-    def _writing(self) -> ContextManager[None]:
-        """Held around every write (the folder store's lock); none by default."""
-        return nullcontext()
 
     # ------------------------------------------------------------------ states and snapshots
     def _pins(self) -> threading.local:
@@ -210,11 +180,11 @@ class BoreStore(abc.ABC):
 
     @contextmanager
     def snapshot(self) -> Iterator[StoreState]:
-        """Inside the block, every ``query``, ``read_run_table``, ``read_run_bytes`` and ``run_paths``
-        of this store object (in this thread) reads the state committed when the block was entered,
-        whatever is written meanwhile. Nested blocks keep the outer snapshot. Writes are not affected:
-        they always start from the latest committed state. A snapshot is good for the store's grace
-        period (the folder store keeps replaced versions ``Store.grace_s`` seconds)."""
+        """Inside the block, every ``query``, ``read_run_table``, ``read_run_bytes``, ``run_paths``,
+        ``read_fleet`` and ``fleet_entry`` of this store object (in this thread) reads the state
+        committed when the block was entered, whatever is written meanwhile. Nested blocks keep the
+        outer snapshot. Writes are not affected: they always apply to the latest committed state. A
+        snapshot is good for the store's grace period (replaced versions stay ``grace_s`` seconds)."""
         pins = self._pins()
         if getattr(pins, "state", None) is not None:
             yield pins.state
@@ -241,23 +211,48 @@ class BoreStore(abc.ABC):
         entry = self._state().runs.get(run_id)
         return entry.launcher_id if entry else None
 
+    def _add_run(self, txn: Changes, run_id: str, launcher_id: str, shot_count: int, objects, allow_move: bool) -> str:
+        rel = f"{run_key(launcher_id, shot_count, run_id)}/v={new_version()}"
+        names = []
+        for name, data in objects:
+            self._stage(txn, f"{rel}/{name}", data)
+            names.append(name)
+        txn.ops.append(AddRun(run_id, launcher_id, int(shot_count), rel, names, allow_move))
+        return rel
 
     def write_run(self, run_id: str, launcher_id: str, shot_count: int, tables: dict[str, pa.Table],
                   files: dict[str, bytes], allow_move: bool = False) -> Location:
-        """Write one run's tables (every dataset of ``storage.tables.DATASETS``) and files, replacing
-        any earlier version of the run, atomically. Returns where the run now is. A run_id stored under
-        another launcher is refused (``StoreError`` naming both) unless ``allow_move``."""
+        """Write one run's tables (every dataset of ``storage.tables.DATASETS``) and files as a new
+        version, and make it the current one in one commit. Returns where the run now is. A run_id
+        stored under another launcher is refused (``StoreError`` naming both) unless ``allow_move``;
+        the rule is checked against the state the commit replaces, and a refused write leaves nothing."""
         check_tables(run_id, launcher_id, shot_count, tables)
         # lazily, one table's Parquet bytes at a time
         objects = itertools.chain(((f"{name}.parquet", parquet_bytes(t)) for name, t in tables.items()),
                                   files.items())
-        return self._write_run(run_id, launcher_id, shot_count, objects, allow_move)
+        with self._transaction() as txn:
+            rel = self._add_run(txn, run_id, launcher_id, shot_count, objects, allow_move)
+        return self._public(self._location(rel))
 
     def write_runs(self, runs: Iterable[tuple[str, str, int, dict[str, pa.Table], dict[str, bytes]]],
                    allow_move: bool = False) -> list[Location]:
-        """``write_run`` for each ``(run_id, launcher_id, shot_count, tables, files)``; the folder store
-        commits them at once (for bulk loads such as ``bore bench fleet``)."""
-        return [self.write_run(*run, allow_move=allow_move) for run in runs]
+        """``write_run`` for each ``(run_id, launcher_id, shot_count, tables, files)``, in ONE commit
+        (for bulk loads such as ``bore bench fleet``)."""
+        rels = []
+        with self._transaction() as txn:
+            for run_id, launcher_id, shot_count, tables, files in runs:
+                check_tables(run_id, launcher_id, shot_count, tables)
+                objects = itertools.chain(((f"{n}.parquet", parquet_bytes(t)) for n, t in tables.items()),
+                                          files.items())
+                rels.append(self._add_run(txn, run_id, launcher_id, shot_count, objects, allow_move))
+        return [self._public(self._location(r)) for r in rels]
+
+    def delete_run(self, run_id: str) -> bool:
+        """Remove a run from the store (its files go after the grace period); True if it was there."""
+        op = DropRun(run_id)
+        with self._transaction() as txn:
+            txn.ops.append(op)
+        return op.present
 
     def _run_file(self, run_id: str, name: str) -> str:
         paths = self.run_paths(run_id)
@@ -275,96 +270,76 @@ class BoreStore(abc.ABC):
         with self._open(self._run_file(run_id, name)) as fh:
             return fh.read()
 
-    # ------------------------------------------------------------------ fleet datasets
-    def _read_fleet(self, name: str, state: StoreState | None = None) -> pa.Table | None:
-        """Fleet dataset ``name`` as ``state`` (default: the latest) has it, or None if never written."""
-        location = (state or self._state()).fleet.get(name)
-        if location is None or not self._exists(location):
+    # ------------------------------------------------------------------ fleet results, per launcher
+    def fleet_entry(self, launcher_id: str, state: StoreState | None = None) -> FleetEntry | None:
+        """The launcher's fleet results in ``state`` (default: the snapshot's, else the latest)."""
+        return (state or self._read_state()).fleet.get(launcher_id)
+
+    def read_fleet(self, launcher_id: str, name: str, state: StoreState | None = None):
+        """Fleet dataset ``name`` of one launcher (a table with the dataset's columns), or its private
+        file ``name`` (``_...``: bytes), as ``state`` has it; None if never written."""
+        entry = self.fleet_entry(launcher_id, state)
+        location = entry.files.get(name) if entry else None
+        if location is None:
             return None
         with self._open(location) as fh:
-            return conform(name, pq.ParquetFile(fh).read())
+            return fh.read() if is_private(name) else conform(name, pq.ParquetFile(fh).read())
 
-    def _merged_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None,
-                      state: StoreState) -> Iterator[tuple[str, bytes]]:
-        """Each dataset of ``tables`` with ``launcher_id``'s rows (or all rows) replaced, as Parquet."""
-        for name, table in tables.items():
-            old = self._read_fleet(name, state) if launcher_id is not None else None
-            yield name, parquet_bytes(merge_launcher_rows(name, old, launcher_id, table))
+    def write_fleet(self, tables: Mapping[str, Any], launcher_id: str | None = None,
+                    expect: str | None = None) -> str | None:
+        """Replace datasets of one launcher's fleet results (``tables``: name -> table with that
+        dataset's columns, or a private name ``_...`` -> bytes), keeping its other datasets, in one
+        commit of new write-once files. ``expect``: the launcher's entry version the tables were
+        computed from (``""``: none yet); another write of the launcher in between makes the commit a
+        ``storage.manifest.FleetConflict`` (None: no such condition). Returns the new version.
+        ``launcher_id`` None: each launcher of the tables' ``launcher_id`` column, one commit each."""
+        if launcher_id is None:
+            launchers = sorted({lid for t in tables.values() if isinstance(t, pa.Table)
+                                for lid in pc.unique(t["launcher_id"]).to_pylist() if lid is not None})
+            for lid in launchers:
+                self.write_fleet({n: t.filter(pc.equal(t["launcher_id"], lid)) for n, t in tables.items()
+                                  if isinstance(t, pa.Table)}, lid)
+            return None
+        unknown = [n for n in tables if not is_private(n) and n not in FLEET_SCHEMAS]
+        if unknown:
+            raise StoreError(f"unknown fleet dataset(s) {unknown}; expected {sorted(FLEET_SCHEMAS)}")
+        version = new_version()
+        with self._transaction() as txn:
+            files = {}
+            for name, value in tables.items():
+                data = bytes(value) if is_private(name) else parquet_bytes(conform(name, value))
+                files[name] = fleet_file(launcher_id, version, name)
+                self._stage(txn, files[name], data)
+            txn.ops.append(PutFleet(launcher_id, files, version, expect))
+        return version
 
-    def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
-        """Replace ``launcher_id``'s rows (or all rows) of fleet datasets, each dataset rewritten whole
-        from the latest committed state (never a snapshot). The folder store commits them at once
-        under its lock; on S3 there is no lock: one fleet refresh at a time per store (the Dagster
-        fleet job is a single run)."""
-        with self._writing():
-            for name, data in self._merged_fleet(tables, launcher_id, self._state()):
-                self._put(self._location(fleet_key(name)), data)
+    def _split_legacy_fleet(self, txn: Changes, base: Manifest) -> None:
+        """When ``base`` still has the old layout's fleet files (every launcher in each), stage them
+        split by launcher and put the operation that swaps them in first (storage/manifest.py)."""
+        legacy = base.fleet.get(LEGACY_FLEET)
+        if legacy is None or any(isinstance(op, ReplaceLegacyFleet) and op.legacy == legacy for op in txn.ops):
+            return
+        version = new_version()
+        entries: dict[str, dict[str, str]] = {}
+        for name, rel in sorted(legacy["files"].items()):
+            location = self._location(rel)
+            if name not in FLEET_SCHEMAS or not self._exists(location):
+                continue
+            with self._open(location) as fh:
+                table = conform(name, pq.ParquetFile(fh).read())
+            for lid in pc.unique(table["launcher_id"]).to_pylist():
+                if lid is None:
+                    continue
+                path = fleet_file(lid, version, name)
+                self._stage(txn, path, parquet_bytes(table.filter(pc.equal(table["launcher_id"], lid))))
+                entries.setdefault(lid, {})[name] = path
+        txn.ops.insert(0, ReplaceLegacyFleet(legacy, entries, version))
 
-    # ------------------------------------------------------------------ views and queries
-    def _view_statements(self, con, state: StoreState | None, sources: dict[str, str] | None = None) -> list[str]:
-        """The CREATE VIEW statements of every view over ``sources`` (default: :meth:`_view_sources` of
-        ``state``; ``con`` is where sources get registered, if any)."""
-        sources = sources if sources is not None else self._view_sources(con, state)
-        out = []
-        for name, schema in VIEW_SCHEMAS.items():
-            cols = ", ".join(f'"{f.name}"' for f in schema)
-            out.append(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM {sources[name]}")
-        out.extend(f"CREATE OR REPLACE VIEW {name} AS {sql}" for name, sql in VIEW_SQL.items())
+    # ------------------------------------------------------------------ views
+    def _dataset_files(self, state: StoreState) -> dict[str, list[str]]:
+        """Every view's files in ``state``: each current run's file of the dataset, each launcher's."""
+        out = {name: sorted(f"{e.location}/{name}.parquet" for e in state.runs.values() if e.has(f"{name}.parquet"))
+               for name in DATASETS}
+        for name in FLEET_SCHEMAS:
+            out[name] = sorted(str(e.files[name]) for e in state.fleet.values() if name in e.files)
         return out
-
-    def _sandbox(self, state: StoreState):
-        """A new sandboxed connection (``storage.sandbox``) with the views of ``state``."""
-        def setup(con):
-            for stmt in self._view_statements(con, state):
-                con.execute(stmt)
-        return sandboxed_connection(self._view_files(state), setup)
-
-    def connect(self):
-        """An in-memory DuckDB connection with the store's views (of the snapshot inside
-        ``snapshot()``), sandboxed like ``query``'s: it can read the views' files and nothing else,
-        write no file and change no setting (yours to use and close)."""
-        return self._sandbox(self._read_state())
-
-    #: Whether ``query`` may reuse a connection for the next query of the same state: the folder
-    #: store's views read files by path, valid as long as the state is (a cursor per query of a
-    #: cached connection, ~20 ms saved). The S3 store registers Arrow datasets on its connection,
-    #: which cursors do not see: it connects afresh for every query.
-    reuse_connection: bool = False
-
-    def _views_connection(self, state: StoreState):
-        """The connection ``query`` uses for ``state``: a cursor of a cached connection while the state
-        is the same (the two latest states are kept, for a snapshot beside the latest), else new."""
-        if not self.reuse_connection:
-            return self._sandbox(state)
-        lock = self.__dict__.setdefault("_cache_lock", threading.Lock())
-        with lock:
-            cache: dict = self.__dict__.setdefault("_connections", {})
-            con = cache.get(state.token)
-        if con is None:
-            con = self._sandbox(state)
-            with lock:
-                cache[state.token] = con
-                while len(cache) > 2:  # dropped, not closed: a query of another thread may be on a cursor
-                    cache.pop(next(iter(cache)))
-        return con.cursor()
-
-    def query(self, sql: str, params: Params = None) -> pa.Table:
-        """Run ONE read-only DuckDB statement (``storage.sandbox.READ_ONLY_KINDS``) over the views of
-        the last committed state (of the snapshot inside ``snapshot()``); returns an Arrow table.
-        Anything else is refused with a one-line ``StoreError``. ``params`` are bound to the
-        placeholders (``?`` or ``$1`` from a list, ``$name`` from a dict), never pasted into ``sql``:
-        ``store.query("SELECT * FROM runs WHERE launcher_id = ?", [launcher_id])``."""
-        read_only_statement(sql)
-        if params is not None and not isinstance(params, Mapping):
-            params = list(params)
-        con = self._views_connection(self._read_state())
-        try:
-            rel = con.sql(sql, params=params)
-            if rel is None:  # a statement without a result
-                return pa.table({})
-            fetch = getattr(rel, "to_arrow_table", None) or rel.arrow  # duckdb 2.x / 1.x
-            return fetch()
-        except duckdb.Error as exc:
-            raise StoreError(f"query failed: {str(exc).splitlines()[0]}") from None
-        finally:
-            con.close()

@@ -12,7 +12,7 @@ import re
 import tempfile
 from pathlib import Path
 
-__all__ = ["SAFE_ID", "atomic_write_bytes", "path_component"]
+__all__ = ["SAFE_ID", "atomic_write_bytes", "fsync_dir", "make_dirs", "path_component", "write_new_file"]
 
 
 def _umask() -> int:
@@ -57,3 +57,43 @@ def path_component(value: str) -> str:
     from .ids import encode_id
 
     return encode_id(value)
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a folder's entries durable (a new or renamed file in it survives a power loss)."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_new_file(path: Path, data: bytes, fsync: bool = True) -> None:
+    """Create ``path`` (it must not exist: write-once) with ``data``; fsynced unless ``fsync=False``
+    (the folder holding it is the caller's to fsync)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        if fsync:
+            os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def make_dirs(path: Path) -> list[Path]:
+    """``mkdir -p path``; returns the folders it created, outermost first."""
+    missing = []
+    p = Path(path)
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    created = []
+    for d in reversed(missing):
+        try:
+            d.mkdir()
+            created.append(d)
+        except FileExistsError:
+            pass
+    return created

@@ -1,18 +1,37 @@
-"""Who holds a processing attempt or a fleet refresh, and whether that holder is still alive.
+"""Who holds a processing attempt or a fleet refresh, whether that holder is still alive, and the
+per-launcher refresh leases that make one refresh of a launcher at a time (docs/storage.md).
 
 An **owner** is the text ``host:pid:start``: the host name, the process id and the process's start
 time (``/proc/<pid>/stat`` field 22, clock ticks since boot; empty where there is no ``/proc``), so
 that a pid reused by a later process is not taken for the owner. :func:`owner_alive` answers for an
 owner on this host (the process exists and started at that time) and says "cannot tell" (None) for
 another host's, where the caller falls back to a lease that expires (storage/catalog.py).
+
+**Refresh leases** (``BoreStore.refresh_lease``): the folder store holds an ``flock`` on
+``STORE/.leases/<launcher>.lock`` (released by the kernel when its process dies); the S3 store a
+conditional object ``_leases/launcher_id=<launcher>.json`` with an expiry (:class:`ObjectLease`):
+taken by a create-if-absent PUT, or by a PUT conditional on the ETag of an expired or released one,
+renewed by the same compare-and-swap every third of its time to live, released by writing it expired.
+A holder that could not renew in time has lost it (:meth:`Lease.check` raises :class:`LeaseLost`).
 """
 from __future__ import annotations
 
+import fcntl
+import json
 import os
 import socket
-from typing import Optional
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterator, Optional
 
-__all__ = ["this_owner", "owner_alive", "parse_owner"]
+from analytics.errors import StoreError
+
+__all__ = ["Lease", "LeaseLost", "LeaseTimeout", "ObjectLease", "file_lease", "owner_alive", "parse_owner",
+           "this_owner"]
 
 
 def _start_ticks(pid: int) -> Optional[str]:
@@ -69,3 +88,139 @@ def owner_alive(owner: Optional[str]) -> Optional[bool]:
     except PermissionError:
         return True
     return True
+
+
+# ---------------------------------------------------------------------------- refresh leases
+class LeaseTimeout(StoreError):
+    """Another process held the launcher's refresh lease for longer than the caller would wait."""
+
+
+class LeaseLost(StoreError):
+    """This process's lease expired before it could renew it (another may hold it now)."""
+
+
+@dataclass
+class Lease:
+    """A held refresh lease: ``waited_s`` how long taking it waited for another holder."""
+    launcher_id: str
+    owner: str
+    waited_s: float = 0.0
+    lost: threading.Event = field(default_factory=threading.Event)
+
+    def check(self) -> None:
+        """Raise :class:`LeaseLost` if the lease was lost (before a commit that it guards)."""
+        if self.lost.is_set():
+            raise LeaseLost(f"launcher {self.launcher_id}: the refresh lease expired before it could be renewed")
+
+
+def _when(epoch_s: float) -> str:
+    return datetime.fromtimestamp(epoch_s, timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+@contextmanager
+def file_lease(path: Path, launcher_id: str, wait_s: float) -> Iterator[Lease]:
+    """The folder store's lease: an exclusive ``flock`` on ``path``, waiting up to ``wait_s``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    owner = this_owner()
+    with open(path, "a+") as fh:
+        t0 = time.monotonic()
+        pause = 0.02
+        while True:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() - t0 >= wait_s:
+                    fh.seek(0)
+                    holder = fh.read().strip() or "another process"
+                    raise LeaseTimeout(f"launcher {launcher_id}: its refresh is held by {holder} (waited "
+                                       f"{wait_s:.0f} s)", file=str(path)) from None
+                time.sleep(pause)
+                pause = min(pause * 1.5, 0.5)
+        waited = time.monotonic() - t0
+        try:
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"{owner} since {_when(time.time())}\n")
+            fh.flush()
+            yield Lease(launcher_id, owner, waited)
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+class ObjectLease:
+    """The S3 store's lease: object ``key`` of ``objects`` (a ``storage.s3cas.S3Objects``) holding
+    ``{"launcher_id", "owner", "expires_at"}`` (epoch seconds, by the holder's clock: hosts' clocks
+    must agree to well within ``ttl_s``)."""
+
+    def __init__(self, objects, key: str, launcher_id: str, ttl_s: float = 60.0):
+        self.objects, self.key, self.launcher_id, self.ttl_s = objects, key, launcher_id, float(ttl_s)
+        self.etag: str | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _body(self, owner: str, expires_at: float) -> bytes:
+        return json.dumps({"launcher_id": self.launcher_id, "owner": owner, "expires_at": expires_at}).encode()
+
+    def acquire(self, wait_s: float) -> Lease:
+        from .s3cas import Conflict
+
+        owner = this_owner()
+        t0 = time.monotonic()
+        pause = 0.05
+        while True:
+            got = self.objects.get(self.key)
+            try:
+                if got is None:
+                    self.etag = self.objects.put(self.key, self._body(owner, time.time() + self.ttl_s), if_absent=True)
+                    break
+                raw, etag = got
+                try:
+                    doc = json.loads(raw)
+                    expires, holder = float(doc["expires_at"]), str(doc.get("owner"))
+                except (ValueError, KeyError, TypeError):
+                    expires, holder = 0.0, "?"  # unreadable: taken over like an expired one
+                if expires <= time.time():
+                    self.etag = self.objects.put(self.key, self._body(owner, time.time() + self.ttl_s), if_match=etag)
+                    break
+            except Conflict:
+                continue  # another process took or renewed it in between: look again
+            if time.monotonic() - t0 >= wait_s:
+                raise LeaseTimeout(f"launcher {self.launcher_id}: its refresh is held by {holder} until "
+                                   f"{_when(expires)} (waited {wait_s:.0f} s)", file=f"s3://{self.objects.bucket}/{self.key}")
+            time.sleep(min(pause, max(0.01, expires - time.time()) + 0.01))
+            pause = min(pause * 1.5, 1.0)
+        lease = Lease(self.launcher_id, owner, time.monotonic() - t0)
+        self._thread = threading.Thread(target=self._renew, args=(lease,), daemon=True,
+                                        name=f"bore-lease-{self.launcher_id}")
+        self._thread.start()
+        return lease
+
+    def _renew(self, lease: Lease) -> None:
+        from .s3cas import Conflict
+
+        deadline = time.time() + self.ttl_s
+        while not self._stop.wait(self.ttl_s / 3):
+            try:
+                expires = time.time() + self.ttl_s
+                self.etag = self.objects.put(self.key, self._body(lease.owner, expires), if_match=self.etag)
+                deadline = expires
+            except Conflict:
+                lease.lost.set()
+                return
+            except StoreError:  # the server did not answer: try again, unless it is too late
+                if time.time() >= deadline:
+                    lease.lost.set()
+                    return
+
+    def release(self, lease: Lease) -> None:
+        from .s3cas import Conflict
+
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        if not lease.lost.is_set():
+            try:
+                self.objects.put(self.key, self._body(lease.owner, 0.0), if_match=self.etag)
+            except (Conflict, StoreError):
+                pass  # lost meanwhile, or the server is away: it expires by itself

@@ -1,47 +1,44 @@
 """The store on S3-compatible object storage (MinIO, AWS S3, moto): ``s3://bucket/prefix`` (a
 :class:`storage.base.BoreStore`, opened by ``storage.open_store`` for an ``s3://`` location).
 
-Same datasets, schemas and partition layout as the folder store (``storage.store``), written with
-pyarrow's S3 filesystem; DuckDB reads them as registered pyarrow datasets (the views are the same
-SQL). DuckDB's own httpfs extension is NOT used: it is downloaded from the internet on first use
-(blocked where this was built) and the PyPI build of it (``duckdb-extension-httpfs``) is made for an
-older DuckDB than the one installed here.
-
-Layout under ``s3://bucket/prefix/``::
+Same layout, datasets, schemas and manifest as the folder store (docs/storage.md)::
 
     runs/launcher_id=L01/shot_count=600/run_id=L01-000600-a/v=<version>/<dataset>.parquet, config.json, ...
-    _current/run_id=L01-000600-a/<version>.json      (pointer: which version is current; or a deletion)
+    fleet/launcher_id=L01/v=<version>/<dataset>.parquet, _refresh.bin
+    _manifest.json                          THE committed state (storage/manifest.py)
+    _leases/launcher_id=L01.json            a launcher's refresh lease (storage/lease.py)
 
-``<version>`` is ``<UTC nanoseconds, 20 digits>-<random hex>``; for each run the pointer with the
-largest version wins. What is atomic here, and what is not:
+Data objects are written with pyarrow's S3 filesystem under fresh keys and never overwritten; DuckDB
+reads them as registered pyarrow datasets (the views are the same SQL). DuckDB's httpfs extension is
+NOT used: it is downloaded from the internet on first use (blocked where this was built) and the PyPI
+build of it is made for an older DuckDB than the one installed here.
 
-* Writing a run puts every object under a fresh ``v=<version>/`` prefix first, then ONE pointer
-  object. A reader lists ``_current/`` once and sees either the old version or the new one, never
-  a half-written run (S3 PUTs are atomic per object and LIST is strongly consistent on AWS S3 and
-  MinIO). Older versions and their pointers are deleted after the switch.
-* A crash before the pointer leaves only unreferenced objects under a new ``v=`` prefix, invisible
-  to readers and removed by ``vacuum()``.
-* A version replaced (or deleted) stays, with its pointer, :attr:`ObjectStore.grace_s` seconds (15
-  minutes) after the pointer that superseded it, for readers that listed the pointers before the
-  switch (a query, or ``with store.snapshot():``); the next write of the run or ``vacuum()`` removes
-  it after that.
-* Two writers of DIFFERENT runs never touch the same object. Two writers of the SAME run at once:
-  the later version (by the writers' clocks) wins; both write complete versions, so the store stays
-  consistent, but which one wins depends on clock skew. The deployment serialises store writes with
-  the Dagster pool ``bore_store``; there is no cross-host lock on S3 itself.
-* Pointer keys name the run by ``storage.ids.encode_id``; the pointer's content holds the exact ids
-  (pointers of the older, lossy encoding are read alike: their content is what counts). A run_id is
-  one run in the whole store: ``write_run`` refuses one stored under another launcher unless
-  ``allow_move`` (checked against the pointers listed just before; there is no lock on S3).
-* Inside ``snapshot()`` the fleet tables are read once, at the first query, and kept with the snapshot.
+**Commits are a compare-and-swap that S3 performs.** A writer puts its new objects, then replaces
+``_manifest.json`` with a PUT conditional on the ETag it read (``If-Match``; the first manifest with
+``If-None-Match: *``), through boto3 (storage/s3cas.py: pyarrow cannot send these headers). When
+another commit came in between, S3 refuses it (412) and the writer reads the new manifest, replays its
+operations on it (storage/manifest.py: the same-run rule and a fleet write's expected version are
+checked again, there) and tries again; :attr:`ObjectStore.commits` counts attempts and conflicts.
+So two writers never lose each other's work, and a reader's one GET of the manifest is one committed
+state whole; every object it names is write-once, so reading it in several ranged requests is safe.
+
+* A crash before the manifest leaves only objects no manifest names, invisible to readers and
+  removed by ``vacuum()`` (after an hour, so a write in progress is never touched).
+* A version replaced (or deleted) stays :attr:`ObjectStore.grace_s` seconds (15 minutes) after the
+  commit that retired it, for readers on an older manifest; the first commit after that deletes it.
+* **Stores of the old layout** (per-run pointers ``_current/run_id=<id>/<version>.json``, one
+  ``fleet/<dataset>.parquet`` per dataset holding every launcher, no ``_manifest.json``) read as they
+  are; the first writer commits them as the first manifest (``If-None-Match: *``: one writer does)
+  and splits the fleet files by launcher. Writers of the old version must be stopped first: what
+  they write after that is not in the manifest (``vacuum`` keeps every version a pointer names).
 """
 from __future__ import annotations
 
 import json
+import random
 import time
-import uuid
-from dataclasses import dataclass
-from typing import Iterable, Optional
+from contextlib import contextmanager
+from typing import Iterator, Optional
 from urllib.parse import urlparse
 
 import pyarrow as pa
@@ -49,12 +46,17 @@ import pyarrow.fs as pafs
 
 from analytics.errors import StoreError
 
-from .base import BoreStore, RunEntry, StoreState, check_move, fleet_key
-from .ids import encode_id
+from .base import BoreStore, FleetEntry, RunEntry, StoreState
 from .fleet import FLEET_SCHEMAS
-from .tables import DATASETS, SCHEMAS
+from .ids import encode_id
+from .lease import ObjectLease
+from .manifest import LEGACY_FLEET, Changes, Manifest, new_version
+from .s3cas import NOT_MODIFIED, Conflict, S3Objects
+from .tables import SCHEMAS
 
 __all__ = ["ObjectStore", "s3_filesystem"]
+
+MANIFEST_KEY = "_manifest.json"
 
 
 def s3_filesystem(endpoint: Optional[str] = None, *, region: str = "us-east-1") -> pafs.S3FileSystem:
@@ -64,32 +66,30 @@ def s3_filesystem(endpoint: Optional[str] = None, *, region: str = "us-east-1") 
     read by the caller (pipelines/settings.py) and passed in."""
     kwargs: dict = {"allow_bucket_creation": True, "region": region, "connect_timeout": 10, "request_timeout": 60}
     if endpoint:
-        u = urlparse(endpoint if "://" in endpoint else f"http://{endpoint}")
-        if not u.hostname:
-            raise StoreError(f"expected a URL like http://host:9000, got {endpoint!r}", field="BORE_S3_ENDPOINT")
-        kwargs.update(endpoint_override=u.netloc, scheme=u.scheme or "http", force_virtual_addressing=False)
+        kwargs.update(endpoint_override=_netloc(endpoint), scheme=urlparse(_url(endpoint)).scheme or "http",
+                      force_virtual_addressing=False)
     return pafs.S3FileSystem(**kwargs)
 
 
-def _version() -> str:
-    return f"{time.time_ns():020d}-{uuid.uuid4().hex[:12]}"
+def _url(endpoint: str) -> str:
+    return endpoint if "://" in endpoint else f"http://{endpoint}"
 
 
-@dataclass(frozen=True)
-class _Pointer:
-    run_id: str
-    version: str
-    key: str           # the pointer object
-    path: Optional[str]  # the version's folder (None: the run was deleted)
-    launcher_id: Optional[str]
-    shot_count: Optional[int]
+def _netloc(endpoint: str) -> str:
+    u = urlparse(_url(endpoint))
+    if not u.hostname:
+        raise StoreError(f"expected a URL like http://host:9000, got {endpoint!r}", field="BORE_S3_ENDPOINT")
+    return u.netloc
 
 
 class ObjectStore(BoreStore):
     """A store at ``s3://bucket/prefix`` (see the module docstring). ``endpoint`` and ``region`` go to
-    :func:`s3_filesystem` unless a ``filesystem`` is given."""
+    :func:`s3_filesystem` and the conditional-request client unless a ``filesystem`` is given."""
 
-    grace_s: float = 900.0
+    #: A refresh lease's time to live (s); its holder renews it every third of that.
+    lease_ttl_s: float = 60.0
+    #: Give up a commit after this many lost compare-and-swaps in a row.
+    max_commit_attempts: int = 200
 
     def __init__(self, url: str, *, endpoint: Optional[str] = None, region: str = "us-east-1",
                  filesystem: Optional[pafs.FileSystem] = None, grace_s: Optional[float] = None):
@@ -98,11 +98,17 @@ class ObjectStore(BoreStore):
         u = urlparse(url)
         if u.scheme != "s3" or not u.netloc:
             raise StoreError(f"expected a store URL like s3://bucket/prefix, got {url!r}", field="store")
+        if endpoint:
+            _netloc(endpoint)
         self.url = url.rstrip("/")
         self.bucket = u.netloc
-        self.base = f"{u.netloc}/{u.path.strip('/')}".rstrip("/")
+        self.prefix = u.path.strip("/")
+        self.base = f"{u.netloc}/{self.prefix}".rstrip("/")
         self.root = self.url  # what users see as the store's location
         self.fs = filesystem or s3_filesystem(endpoint, region=region)
+        self.objects = S3Objects(self.bucket, _url(endpoint) if endpoint else None, region)
+        self.commits = {"attempts": 0, "conflicts": 0, "committed": 0}
+        self._last: tuple[str, StoreState] | None = None
         try:
             info = self.fs.get_file_info(self.bucket)
             if info.type == pafs.FileType.NotFound:
@@ -111,8 +117,15 @@ class ObjectStore(BoreStore):
             raise StoreError(f"cannot reach the object store: {str(exc).splitlines()[0]}", file=self.url) from None
 
     # ------------------------------------------------------------------ objects
+    def _key(self, rel: str) -> str:
+        """The S3 key (within the bucket) of ``rel``."""
+        return f"{self.prefix}/{rel}" if self.prefix else rel
+
     def _location(self, key: str) -> str:
         return f"{self.base}/{key}"
+
+    def _public(self, location) -> str:
+        return f"s3://{location}"
 
     def _exists(self, location) -> bool:
         return self.fs.get_file_info(location).type == pafs.FileType.File
@@ -121,131 +134,173 @@ class ObjectStore(BoreStore):
         return self.fs.open_input_file(location)
 
     def _put(self, location, data: bytes) -> None:
-        with self.fs.open_output_stream(location) as fh:
-            fh.write(data)
-
-    def _delete_dir(self, folder: str) -> None:
         try:
-            self.fs.delete_dir(folder)
+            with self.fs.open_output_stream(location) as fh:
+                fh.write(data)
+        except OSError as exc:
+            raise StoreError(f"writing failed: {str(exc).splitlines()[0]}", file=f"s3://{location}") from None
+
+    def _remove(self, rel: str) -> None:
+        """Delete a version folder (``.../v=...`` or an old layout's run folder) or one object."""
+        location = self._location(rel)
+        last = rel.rsplit("/", 1)[-1]
+        try:
+            if last.startswith(("v=", "run_id=")):
+                self.fs.delete_dir(location)
+            else:
+                self.fs.delete_file(location)
         except (OSError, FileNotFoundError):
             pass
 
-    # ------------------------------------------------------------------ pointers
-    def _pointer_key(self, run_id: str, version: str) -> str:
-        return self._location(f"_current/run_id={encode_id(run_id)}/{version}.json")
+    # ------------------------------------------------------------------ the committed state
+    def _manifest(self) -> tuple[Manifest, Optional[str]]:
+        """The latest manifest and its ETag (no ``_manifest.json`` yet: the old layout's, and None)."""
+        got = self.objects.get(self._key(MANIFEST_KEY))
+        if got is None:
+            return self._legacy_manifest(), None
+        raw, etag = got
+        return Manifest.loads(raw, f"{self.url}/{MANIFEST_KEY}"), etag
 
-    def _pointers(self) -> dict[str, list[_Pointer]]:
-        """Every pointer object, by run id, newest version first (one LIST, then a GET per pointer)."""
+    def _to_state(self, man: Manifest) -> StoreState:
+        runs = {rid: RunEntry(r["launcher_id"], int(r["shot_count"]), self._location(r["path"]),
+                              tuple(r["files"]) if r.get("files") is not None else None)
+                for rid, r in man.runs.items()}
+        fleet = {lid: FleetEntry(e["version"], {n: self._location(p) for n, p in e["files"].items()})
+                 for lid, e in man.fleet.items()}
+        return StoreState(man.commit, runs, fleet)
+
+    def _state(self) -> StoreState:
+        """One GET of the manifest (a 304 when it is the one already read)."""
+        last = self._last
+        got = self.objects.get(self._key(MANIFEST_KEY), if_none_match=last[0] if last else None)
+        if got is NOT_MODIFIED:
+            return last[1]
+        if got is None:
+            return self._to_state(self._legacy_manifest())
+        raw, etag = got
+        state = self._to_state(Manifest.loads(raw, f"{self.url}/{MANIFEST_KEY}"))
+        self._last = (etag, state)
+        return state
+
+    def _legacy_manifest(self) -> Manifest:
+        """The old layout's state: the newest pointer of each run (one LIST, a GET per pointer) and
+        the fleet files ``fleet/<dataset>.parquet`` (every launcher in each)."""
+        newest: dict[str, tuple[str, dict]] = {}
+        for rid, name, doc in self._pointers():
+            if rid not in newest or name > newest[rid][0]:
+                newest[rid] = (name, doc)
+        runs = {rid: {"launcher_id": d["launcher_id"], "shot_count": int(d["shot_count"]),
+                      "path": d["path"].removeprefix(f"{self.base}/"), "files": None}
+                for rid, (_, d) in newest.items() if d.get("path")}
+        files = {n: f"fleet/{n}.parquet" for n in FLEET_SCHEMAS if self._exists(self._location(f"fleet/{n}.parquet"))}
+        fleet = {LEGACY_FLEET: {"version": "legacy", "files": files}} if files else {}
+        token = "legacy-" + ",".join(sorted(f"{rid}@{n}" for rid, (n, _) in newest.items()))
+        return Manifest(0, token, runs, fleet, [])
+
+    def _pointers(self) -> Iterator[tuple[str, str, dict]]:
+        """Every pointer object of the old layout: (run id, pointer name, its content)."""
         sel = pafs.FileSelector(self._location("_current"), recursive=True, allow_not_found=True)
-        out: dict[str, list[_Pointer]] = {}
         for info in self.fs.get_file_info(sel):
             if info.type != pafs.FileType.File or not info.path.endswith(".json"):
                 continue
             parent, name = info.path.rsplit("/", 1)
-            run_id = parent.rsplit("/", 1)[1].removeprefix("run_id=")
             with self.fs.open_input_stream(info.path) as fh:
                 doc = json.loads(fh.read())
-            out.setdefault(doc.get("run_id", run_id), []).append(
-                _Pointer(doc.get("run_id", run_id), name[:-5], info.path, doc.get("path"), doc.get("launcher_id"),
-                         doc.get("shot_count")))
-        for v in out.values():
-            v.sort(key=lambda p: p.version, reverse=True)
-        return out
+            yield doc.get("run_id", parent.rsplit("/", 1)[1].removeprefix("run_id=")), name, doc
 
-    def _current(self) -> dict[str, _Pointer]:
-        return {rid: ps[0] for rid, ps in self._pointers().items() if ps[0].path}
-
-    def _state(self) -> StoreState:
-        """The current pointers (one LIST); the fleet objects are read when first needed and kept."""
-        current = self._current()
-        runs = {rid: RunEntry(p.launcher_id, p.shot_count, p.path) for rid, p in current.items()}
-        fleet = {name: self._location(fleet_key(name)) for name in FLEET_SCHEMAS}
-        return StoreState(tuple(sorted((rid, p.version) for rid, p in current.items())), runs, fleet)
-
-    def _fleet_table(self, name: str, state: StoreState) -> pa.Table:
-        if name not in state.cache:
-            table = self._read_fleet(name, state)
-            state.cache[name] = table if table is not None else FLEET_SCHEMAS[name].empty_table()
-        return state.cache[name]
-
-    def _expired(self, pointers: list[_Pointer]) -> list[_Pointer]:
-        """The older pointers of one run (newest first) superseded more than ``grace_s`` ago."""
-        cutoff = time.time_ns() - int(self.grace_s * 1e9)
-        return [old for newer, old in zip(pointers, pointers[1:]) if int(newer.version[:20]) < cutoff]
-
-    def _drop(self, pointers: list[_Pointer]) -> None:
-        for p in pointers:
-            if p.path:
-                self._delete_dir(p.path)
-            try:
-                self.fs.delete_file(p.key)
-            except (OSError, FileNotFoundError):
-                pass
-
-    # ------------------------------------------------------------------ writes
-    def _write_run(self, run_id: str, launcher_id: str, shot_count: int,
-                   objects: Iterable[tuple[str, bytes]], allow_move: bool) -> str:
-        """Write one run under a fresh version, switch its pointer, then delete the versions
-        superseded more than ``grace_s`` ago."""
-        before = self._pointers().get(run_id, [])
-        check_move(before[0].launcher_id if before and before[0].path else None, run_id, launcher_id, allow_move)
-        version = _version()
-        folder = f"{self.run_path(launcher_id, shot_count, run_id)}/v={version}"
+    # ------------------------------------------------------------------ transactions
+    @contextmanager
+    def _transaction(self) -> Iterator[Changes]:
+        txn = Changes()
         try:
-            for name, data in objects:
-                self._put(f"{folder}/{name}", data)
-            self._put(self._pointer_key(run_id, version), json.dumps(
-                {"run_id": run_id, "path": folder, "launcher_id": launcher_id, "shot_count": int(shot_count)}).encode())
-        except OSError as exc:
-            self._delete_dir(folder)
-            raise StoreError(f"writing run {run_id} failed: {str(exc).splitlines()[0]}", file=self.url) from None
-        self._drop(self._expired([_Pointer(run_id, version, "", folder, launcher_id, shot_count)] + before))
-        return f"s3://{folder}"
+            yield txn
+            if txn.changed:
+                self._commit(txn)
+        except BaseException:
+            for key in txn.staged:
+                self.objects.delete(self._key(key))
+            raise
 
-    def delete_run(self, run_id: str) -> bool:
-        """Remove a run: a deletion pointer first (readers stop seeing it), then its objects."""
-        old = self._pointers().get(run_id, [])
-        present = bool(old and old[0].path)
-        if present:
-            version = _version()
-            self._put(self._pointer_key(run_id, version), json.dumps({"run_id": run_id, "path": None}).encode())
-            self._drop(self._expired([_Pointer(run_id, version, "", None, None, None)] + old))
-        return present
+    def _stage(self, txn: Changes, key: str, data: bytes) -> None:
+        txn.staged.append(key)
+        self._put(self._location(key), data)
+
+    def _commit(self, txn: Changes) -> Manifest:
+        """Replay ``txn`` on the latest manifest and put it conditionally, until one put wins."""
+        for attempt in range(1, self.max_commit_attempts + 1):
+            base, etag = self._manifest()
+            self._split_legacy_fleet(txn, base)
+            new, expired = txn.apply(base, self.grace_s)  # a refusal propagates: the staged objects go
+            self.commits["attempts"] += 1
+            try:
+                self.objects.put(self._key(MANIFEST_KEY), new.dumps(), if_match=etag, if_absent=etag is None)
+                break
+            except Conflict:
+                self.commits["conflicts"] += 1
+                if self._manifest()[0].commit == new.commit:  # our PUT did land (a retried request)
+                    break
+                time.sleep(random.uniform(0, min(0.5, 0.01 * 2 ** min(attempt, 6))))
+        else:
+            raise StoreError(f"commit failed: {self.max_commit_attempts} other commits came first", file=self.url)
+        self.commits["committed"] += 1
+        live = new.referenced()
+        for op in txn.ops:  # a split another writer did first: ours is not named
+            if getattr(op, "applied", True) is False:
+                for path in (p for files in op.entries.values() for p in files.values()):
+                    if path not in live:
+                        self.objects.delete(self._key(path))
+        for rel in expired:
+            self._remove(rel)
+        return new
+
+    def refresh_lease(self, launcher_id: str, wait_s: float):
+        @contextmanager
+        def held():
+            lease = ObjectLease(self.objects, self._key(f"_leases/launcher_id={encode_id(launcher_id)}.json"),
+                                launcher_id, self.lease_ttl_s)
+            got = lease.acquire(wait_s)
+            try:
+                yield got
+            finally:
+                lease.release(got)
+        return held()
 
     def vacuum(self) -> int:
-        """Delete versions superseded more than ``grace_s`` ago and leftovers of writes that crashed
-        before their pointer (only those older than one hour, so a write in progress is never
-        touched). Returns the number of version folders removed."""
-        ptrs = self._pointers()
-        for ps in ptrs.values():
-            self._drop(self._expired(ps))
-        ptrs = self._pointers()
-        keep = {p.path for ps in ptrs.values() for p in ps if p.path}
+        """Commit the manifest (the old layout's first one, or without the retired versions whose
+        grace period is over, deleting those), then delete objects no manifest names that are older
+        than one hour (so a write in progress is never touched). Returns how many were removed."""
+        with self._transaction() as txn:
+            txn.force = True
+        keep = self._manifest()[0].referenced()
+        keep |= {d["path"].removeprefix(f"{self.base}/") for _, _, d in self._pointers() if d.get("path")}
         cutoff = time.time_ns() - 3600 * 10**9
-        removed = 0
-        sel = pafs.FileSelector(self._location("runs"), recursive=True, allow_not_found=True)
-        for info in self.fs.get_file_info(sel):
-            last = info.path.rsplit("/", 1)[-1]
-            if info.type == pafs.FileType.Directory and last.startswith("v=") and info.path not in keep:
-                if int(last[2:22]) < cutoff:
-                    self._delete_dir(info.path)
-                    removed += 1
-        return removed
+        stray: set[str] = set()
+        for top in ("runs", "fleet"):
+            sel = pafs.FileSelector(self._location(top), recursive=True, allow_not_found=True)
+            for info in self.fs.get_file_info(sel):
+                rel = info.path.removeprefix(f"{self.base}/")
+                parts = rel.split("/")
+                at = next((i for i, p in enumerate(parts) if p.startswith("v=")), None)
+                if info.type != pafs.FileType.File or at is None or not parts[at][2:22].isdigit():
+                    continue
+                folder = "/".join(parts[:at + 1])
+                if rel not in keep and folder not in keep and int(parts[at][2:22]) < cutoff:
+                    stray.add(folder if top == "runs" else rel)
+        for rel in sorted(stray):
+            self._remove(rel)
+        return len(stray)
 
     # ------------------------------------------------------------------ views
     def _view_sources(self, con, state: StoreState) -> dict[str, str]:
-        """pyarrow datasets of the current version of every run, and the fleet tables, registered on
-        ``con`` (DuckDB pushes projections and filters down into the dataset scans)."""
+        """pyarrow datasets of the current files of every dataset, registered on ``con`` (DuckDB
+        pushes projections and filters down into the dataset scans)."""
         import pyarrow.dataset as ds
 
         out = {}
-        for name in DATASETS:
-            files = [f"{e.location}/{name}.parquet" for e in state.runs.values()]
-            dset = ds.dataset(files, schema=SCHEMAS[name], format="parquet", filesystem=self.fs) if files \
-                else ds.dataset(SCHEMAS[name].empty_table())
+        schemas = {**SCHEMAS, **FLEET_SCHEMAS}
+        for name, files in self._dataset_files(state).items():
+            dset = ds.dataset(files, schema=schemas[name], format="parquet", filesystem=self.fs) if files \
+                else ds.dataset(schemas[name].empty_table())
             con.register(f"_ds_{name}", dset)
             out[name] = f"_ds_{name}"
-        for name in FLEET_SCHEMAS:
-            con.register(f"_fleet_{name}", self._fleet_table(name, state))
-            out[name] = f"_fleet_{name}"
         return out

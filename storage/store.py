@@ -1,46 +1,44 @@
 """The folder store: Parquet datasets on disk, DuckDB views over them (a :class:`storage.base.BoreStore`).
 
-Layout (every run version in its own immutable folder, partitioned by launcher and shot count,
-``storage.base.run_key``; ids encoded by ``storage.ids.encode_id``)::
+Layout (docs/storage.md; every run version and every write of a launcher's fleet results in its own
+write-once folder; ids encoded by ``storage.ids.encode_id``)::
 
     STORE/
-      manifest.json        THE committed state: which version of each run and fleet dataset is current
-                           (storage/manifest.py); replaced atomically by every commit
+      manifest.json        THE committed state (storage/manifest.py); replaced atomically by every commit
       runs/launcher_id=L01/shot_count=600/run_id=L01-000600-a/v=<version>/
           runs.parquet poses.parquet deviation.parquet straightness.parquet region_summary.parquet
           config.json   (the effective configuration, its hash and the software versions)
           run.json profile.json   (copies of the run's own metadata and design profile)
-      fleet/<dataset>/<version>.parquet  (storage/fleet.py)
+      fleet/launcher_id=L01/v=<version>/<dataset>.parquet, _refresh.bin   (storage/fleet.py)
       _schema/<dataset>.parquet   (empty files giving each dataset's columns)
       bore.duckdb, _current.parquet   (the views for opening with DuckDB directly, storage/userdb.py)
       .lock                       (one writer at a time; readers never take it)
+      .leases/<launcher>.lock     (one refresh of a launcher at a time, storage/lease.py)
       .staging/                   (intents of writes in progress)
 
-**Commits (Iceberg-style).** A writer takes the lock, recovers (below), writes the new version's files
-into a NEW folder ``v=<version>/`` (nothing a reader can see yet: no manifest names it), then replaces
-``manifest.json`` (temp file, fsync, rename). That rename is the commit: one atomic switch, so a
-reader sees the old version of a run or the new one whole, never the runs row of one with the poses
-of the other, and never a folder moved away under it. The version replaced goes to the manifest's
-``retired`` list and stays on disk :attr:`Store.grace_s` seconds (15 minutes by default) for readers
-still on an older manifest; a later writer deletes it. Re-ingesting replaces; a run moving partition
-(a corrected shot count) is one switch too.
+**Commits.** A writer takes the lock, recovers (below), writes its new files into NEW folders (nothing
+a reader can see yet: no manifest names them), makes them durable (each file, then its folder and the
+folders it created, fsynced), then replaces ``manifest.json`` (temp file, fsync, rename, fsync of the
+store folder). That rename is the commit: one atomic switch, so a reader sees the old version of a
+run or the new one whole. Replaced versions go to the manifest's ``retired`` list and stay on disk
+:attr:`Store.grace_s` seconds (15 minutes by default) for readers still on an older manifest; a
+later writer deletes them. ``durable=False`` leaves out the fsyncs of the data files and folders
+(docs/storage.md has the measured cost).
 
-**Readers** take no lock and never wait for a writer: a query reads ``manifest.json`` (a few kB),
-and builds its views from that one manifest (explicit file lists, ``hive_partitioning = false``: the
-ids come from the data). While the manifest's bytes are unchanged the query reuses a cached,
-sandboxed connection (``storage.sandbox``). ``with store.snapshot():`` pins one manifest for a block
-of reads (``storage.base.BoreStore.snapshot``).
+**Readers** take no lock and never wait for a writer: a query reads ``manifest.json`` and builds its
+views from that one manifest (explicit file lists, ``hive_partitioning = false``: the ids come from
+the data). While the manifest's bytes are unchanged the query reuses a cached, sandboxed connection.
 
 **Crash safety.** A ``kill -9`` at any moment leaves the last committed manifest, which names only
-complete versions. Before writing its files a writer records an intent (``.staging/<version>.intent``,
-the paths it will create); the next writer (any write, or :meth:`Store.vacuum`) removes the paths of
-intents that no manifest names, and brings ``bore.duckdb`` up to date if the crash came between
-the commit and its refresh. Data files are written without fsync (a process crash cannot lose them once
-written; after a power loss the file system's ordering decides); the manifest is fsynced.
+complete versions. Before writing a folder a writer records an intent (``.staging/<id>.intent``, the
+path it will create); the next writer (any write, or :meth:`Store.vacuum`) removes the paths of
+intents that no manifest names, and brings ``bore.duckdb`` up to date if the crash came between the
+commit and its refresh.
 
-**Stores of the old layout** (run files directly in ``run_id=<lossy encoding>/``, no manifest) keep
-every run: readers list their folders and read the ids from ``runs.parquet``; the first writer
-commits that list as the first manifest, and the folders stay where they are (storage/manifest.py).
+**Stores of older layouts** open as they are: without a manifest (run files directly in
+``run_id=<lossy encoding>/``) readers list the run folders; a ``bore-store-manifest/1`` names one
+fleet file per dataset holding every launcher. The first writer commits the runs as they are and
+splits those fleet files by launcher (storage/manifest.py).
 
 **Any root works**: quotes, brackets, spaces, ``*``, Unicode. No glob runs over the root; file paths
 reach DuckDB escaped (``storage.sandbox.duckdb_path``) and as SQL literals (``sql_string``).
@@ -53,7 +51,7 @@ import shutil
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterator
 
 import duckdb
 import pyarrow as pa
@@ -62,31 +60,33 @@ import pyarrow.parquet as pq
 from analytics.errors import StoreError
 
 from . import userdb
-from .base import VIEW_SCHEMAS, VIEW_SQL, BoreStore, RunEntry, StoreState, check_tables, parquet_bytes, sql_string
-from .files import atomic_write_bytes
+from .base import VIEW_SCHEMAS, VIEW_SQL, BoreStore, FleetEntry, RunEntry, StoreState, parquet_bytes, sql_string
+from .files import atomic_write_bytes, fsync_dir, make_dirs, write_new_file
 from .fleet import FLEET_SCHEMAS
+from .ids import encode_id
+from .lease import file_lease
 from .manifest import MANIFEST, Changes, Manifest, legacy_manifest, legacy_origin, new_version
 from .sandbox import duckdb_path
-from .tables import DATASETS
 
 __all__ = ["Store", "VIEW_SQL"]
 
 
 class Store(BoreStore):
     """A store folder. Opening it creates it when missing; it takes no lock and repairs nothing (the
-    next writer does). ``grace_s``: how long a replaced version stays for readers still using it."""
+    next writer does). ``grace_s``: how long a replaced version stays for readers still using it;
+    ``durable``: fsync a commit's data files and folders before the manifest that names them."""
 
-    reuse_connection = True  # the views read files by path (see BoreStore.reuse_connection)
-    grace_s: float = 900.0
+    reuse_connection = True  # the views read files by path (see Querying.reuse_connection)
 
-    def __init__(self, root: str | os.PathLike, *, grace_s: float | None = None):
+    def __init__(self, root: str | os.PathLike, *, grace_s: float | None = None, durable: bool = True):
         self.root = Path(root).absolute()
+        self.durable = bool(durable)
         if grace_s is not None:
             self.grace_s = float(grace_s)
         if self.root.exists() and not self.root.is_dir():
             raise StoreError("exists and is not a folder", file=str(self.root))
         try:
-            for sub in ("runs", "fleet", "_schema", ".staging"):
+            for sub in ("runs", "fleet", "_schema", ".staging", ".leases"):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"cannot create the store: {exc.strerror}", file=str(self.root)) from None
@@ -110,9 +110,6 @@ class Store(BoreStore):
     def _open(self, location):
         return pa.OSFile(str(location), "rb")
 
-    def _put(self, location, data: bytes) -> None:
-        atomic_write_bytes(Path(location), data)
-
     # ------------------------------------------------------------------ the committed state
     def _manifest(self) -> tuple[bytes | None, Manifest]:
         """The raw and parsed manifest (no manifest yet: ``None`` and the old layout's runs)."""
@@ -126,7 +123,9 @@ class Store(BoreStore):
         runs = {rid: RunEntry(r["launcher_id"], int(r["shot_count"]), self.root / r["path"],
                               tuple(r["files"]) if r.get("files") is not None else None)
                 for rid, r in man.runs.items()}
-        return StoreState(man.commit, runs, {name: self.root / p for name, p in man.fleet.items()})
+        fleet = {lid: FleetEntry(e["version"], {n: self.root / p for n, p in e["files"].items()})
+                 for lid, e in man.fleet.items()}
+        return StoreState(man.commit, runs, fleet)
 
     def _state(self) -> StoreState:
         try:
@@ -151,39 +150,56 @@ class Store(BoreStore):
             finally:
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
+    def refresh_lease(self, launcher_id: str, wait_s: float):
+        return file_lease(self.root / ".leases" / f"{encode_id(launcher_id)}.lock", launcher_id, wait_s)
+
     @contextmanager
-    def _transaction(self) -> Iterator["Changes"]:
-        """Lock, recover, and hand out the latest manifest to change; commit when the block ends
-        (if anything changed), or undo what it wrote if it raises."""
+    def _transaction(self) -> Iterator[Changes]:
+        """Lock, recover, and hand out a transaction; commit it on the latest manifest when the block
+        ends (if anything changed), or undo what it wrote if it raises."""
         with self.lock():
-            txn = Changes(self.root, self._recover())
+            base = self._recover()
+            txn = Changes()
             try:
                 yield txn
                 if txn.changed:
-                    self._commit(txn)
+                    self._split_legacy_fleet(txn, base)
+                    new, expired = txn.apply(base, self.grace_s)
+                    self._commit(txn, new, expired)
             except BaseException:
                 self._undo_intents()
                 raise
             for intent in txn.intents:
                 intent.unlink(missing_ok=True)
 
-    def _commit(self, txn: "Changes") -> Manifest:
-        """Replace ``manifest.json`` (the switch), then refresh ``bore.duckdb`` (storage/userdb.py; if
-        that fails, the run is stored all the same and the next writer refreshes it). Versions retired
-        more than ``grace_s`` ago are deleted first (only a snapshot held longer still reads them)."""
-        now = time.time()
-        old = txn.base
-        expired = [r for r in old.retired if now - float(r["since"]) > self.grace_s]
-        for r in expired:
-            self._remove(r["path"])
-        retired = [r for r in old.retired if r not in expired] + [{"path": p, "since": now} for p in txn.retire]
-        new = Manifest(old.generation + 1, new_version(), txn.runs, txn.fleet, retired)
+    def _stage(self, txn: Changes, key: str, data: bytes) -> None:
+        """Write a new file of a new version folder (``.../v=<version>/<name>``); the folder's intent
+        is recorded before it is created."""
+        folder_rel, _, name = key.rpartition("/")
+        folder = self.root / folder_rel
+        if folder_rel not in txn.staged:
+            intent = self.root / ".staging" / f"{new_version()}.intent"
+            intent.write_bytes((folder_rel + "\n").encode("utf-8"))  # one small write: whole or absent after a kill
+            txn.intents.append(intent)
+            txn.staged.append(folder_rel)
+            txn.dirs.extend(make_dirs(folder))
+        write_new_file(folder / name, data, fsync=self.durable)
+
+    def _commit(self, txn: Changes, new: Manifest, expired: list[str]) -> None:
+        """Make the staged folders durable, replace ``manifest.json`` (the switch), refresh
+        ``bore.duckdb`` (storage/userdb.py; if that fails, the next writer redoes it), then delete the
+        versions whose grace period is over."""
+        if self.durable:
+            for d in dict.fromkeys([*(self.root / s for s in txn.staged), *(d.parent for d in txn.dirs)]):
+                fsync_dir(d)
         atomic_write_bytes(self.root / MANIFEST, new.dumps())
+        fsync_dir(self.root)
         try:
             userdb.refresh(self, new)
         except (OSError, duckdb.Error):
             pass  # bore.duckdb is derived: its stamp still names the old commit, so _recover redoes it
-        return new
+        for rel in expired:
+            self._remove(rel)
 
     def _remove(self, rel: str) -> None:
         """Delete a version (a folder ``v=...``, a fleet file, or a run folder of the old layout: its
@@ -209,6 +225,7 @@ class Store(BoreStore):
         """Remove what intents of unfinished writes created and no committed manifest names."""
         _, man = self._manifest()
         keep = man.referenced()
+        keep |= {p.rpartition("/")[0] for p in keep}  # a fleet file keeps its version folder
         n = 0
         for intent in sorted((self.root / ".staging").glob("*.intent")):
             try:
@@ -252,6 +269,7 @@ class Store(BoreStore):
         man = legacy_manifest(self.root)
         new = Manifest(1, new_version(), man.runs, man.fleet, [])
         atomic_write_bytes(self.root / MANIFEST, new.dumps())
+        fsync_dir(self.root)
         return new
 
     def vacuum(self) -> int:
@@ -263,46 +281,21 @@ class Store(BoreStore):
             man = self._recover(counts)
             n = counts[0]
             keep = man.referenced()
-            now = time.time()
-            expired = [r for r in man.retired if now - float(r["since"]) > self.grace_s]
             stray = [p.relative_to(self.root).as_posix() for p in self.root.glob("runs/*/*/*/v=*")]
+            stray += [p.relative_to(self.root).as_posix() for p in self.root.glob("fleet/*/v=*/*")]
             stray += [p.relative_to(self.root).as_posix() for p in self.root.glob("fleet/*/*.parquet")]
             stray = [p for p in stray if p not in keep]
-            for rel in [r["path"] for r in expired] + stray:
+            for rel in stray:
                 self._remove(rel)
+            txn = Changes()
+            new, expired = txn.apply(man, self.grace_s)
             if expired:
-                new = Manifest(man.generation + 1, new_version(), man.runs, man.fleet,
-                               [r for r in man.retired if r not in expired])
                 atomic_write_bytes(self.root / MANIFEST, new.dumps())
+                fsync_dir(self.root)
                 userdb.refresh(self, new)
+                for rel in expired:
+                    self._remove(rel)
             return n + len(expired) + len(stray)
-
-    # ------------------------------------------------------------------ runs
-    def _write_run(self, run_id: str, launcher_id: str, shot_count: int,
-                   objects: Iterable[tuple[str, bytes]], allow_move: bool) -> Path:
-        with self._transaction() as txn:
-            return txn.add_run(run_id, launcher_id, shot_count, objects, allow_move)
-
-    def write_runs(self, runs, allow_move: bool = False) -> list[Path]:
-        """Many runs in one commit (``BoreStore.write_runs``)."""
-        out = []
-        with self._transaction() as txn:
-            for run_id, launcher_id, shot_count, tables, files in runs:
-                check_tables(run_id, launcher_id, shot_count, tables)
-                objects = [(f"{name}.parquet", parquet_bytes(t)) for name, t in tables.items()] + list(files.items())
-                out.append(txn.add_run(run_id, launcher_id, shot_count, objects, allow_move))
-        return out
-
-    def delete_run(self, run_id: str) -> bool:
-        with self._transaction() as txn:
-            return txn.drop_run(run_id)
-
-    def write_fleet(self, tables: dict[str, pa.Table], launcher_id: str | None = None) -> None:
-        """Replace ``launcher_id``'s rows (or all rows) of fleet datasets: each dataset a new file, all
-        committed in one switch, merged with the latest committed state under the lock."""
-        with self._transaction() as txn:
-            for name, data in self._merged_fleet(tables, launcher_id, self._to_state(txn.base)):
-                txn.put_fleet(name, data)
 
     # ------------------------------------------------------------------ views
     def _view_sources(self, con, state: StoreState) -> dict[str, str]:
@@ -314,14 +307,6 @@ class Store(BoreStore):
                 out[name] = f"read_parquet([{listed}], hive_partitioning = false, union_by_name = true)"
             else:
                 out[name] = f"read_parquet({sql_string(duckdb_path(str(self._schema_file(name))))})"
-        return out
-
-    def _dataset_files(self, state: StoreState) -> dict[str, list[str]]:
-        out = {name: sorted(f"{e.location}/{name}.parquet" for e in state.runs.values() if e.has(f"{name}.parquet"))
-               for name in DATASETS}
-        for name in FLEET_SCHEMAS:
-            loc = state.fleet.get(name)
-            out[name] = [str(loc)] if loc is not None else []
         return out
 
     def _view_files(self, state: StoreState) -> list[str]:

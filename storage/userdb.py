@@ -3,7 +3,7 @@
 
 Rewriting a DuckDB file costs 0.2-0.6 s on this machine, too much for every commit, so its views do
 not name the current files: each reads a glob over the version folders (``runs/*/*/*/v=*/<dataset>
-.parquet``, ``fleet/<dataset>/*.parquet``; ``hive_partitioning = false``: the ids come from the data)
+.parquet``, ``fleet/*/v=*/<dataset>.parquet``; ``hive_partitioning = false``: the ids come from the data)
 and keeps the rows of the files listed in ``STORE/_current.parquet`` (one column ``file``: the current
 version's files of every run and fleet dataset), which every commit rewrites atomically (a few ms).
 Run folders and fleet files of the old layout that are still current are listed by name. The
@@ -39,7 +39,8 @@ STAMP = "bore.duckdb.views"
 def _current_files(root, man) -> list[str]:
     files = [f"{root}/{r['path']}/{name}" for r in man.runs.values() for name in r["files"]
              if name.endswith(".parquet")]
-    return sorted(files + [f"{root}/{p}" for p in man.fleet.values()])
+    return sorted(files + [f"{root}/{p}" for e in man.fleet.values() for p in e["files"].values()
+                           if p.endswith(".parquet")])
 
 
 def _sources(store, man) -> dict[str, str]:
@@ -52,9 +53,9 @@ def _sources(store, man) -> dict[str, str]:
         paths[name] = globs + sorted(duckdb_path(f"{root}/{r['path']}/{name}.parquet")
                                      for r in runs if "/v=" not in r["path"])
     for name in FLEET_SCHEMAS:
-        p = man.fleet.get(name)
-        paths[name] = [] if p is None else [f"{esc}/fleet/{name}/*.parquet"] if p.startswith(f"fleet/{name}/") \
-            else [duckdb_path(f"{root}/{p}")]
+        ps = [e["files"][name] for e in man.fleet.values() if name in e["files"]]
+        paths[name] = ([f"{esc}/fleet/*/v=*/{name}.parquet"] if any("/v=" in p for p in ps) else []) + \
+            sorted(duckdb_path(f"{root}/{p}") for p in ps if "/v=" not in p)
     out = {}
     for name, ps in paths.items():
         if not ps:

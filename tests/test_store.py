@@ -151,7 +151,8 @@ def test_both_stores_implement_the_interface(tmp_path):
     assert isinstance(store, Store) and isinstance(store, BoreStore) and issubclass(ObjectStore, BoreStore)
     for cls in (Store, ObjectStore):
         assert not cls.__abstractmethods__
-    assert {"_location", "_exists", "_open", "_put", "_state", "_write_run", "delete_run", "vacuum",
+    # what differs between the backends; writing runs and fleet results is shared (storage/base.py)
+    assert {"_location", "_exists", "_open", "_state", "_transaction", "_stage", "refresh_lease", "vacuum",
             "_view_sources"} == set(BoreStore.__abstractmethods__)
 
     class Half(BoreStore):  # forgot everything but where keys are

@@ -117,19 +117,16 @@ def test_a_writer_killed_leaves_the_last_committed_state(tmp_path, where):
     _write(Store(root), 9)
     code = textwrap.dedent(f"""
         import os, signal, numpy as np
-        import storage.manifest as m
         from storage.store import Store
         from tests.test_store_concurrency import _tables, RUN
         store = Store({str(root)!r})
         if {where!r} == "files":
-            real = m.Changes.add_run
-            def dying(self, run_id, launcher_id, shot_count, objects, allow_move):
-                objects = list(objects)
-                def half():
-                    yield objects[0]
+            real = Store._stage
+            def dying(self, txn, key, data):
+                real(self, txn, key, data)
+                if len(os.listdir(self.root / key.rpartition("/")[0])) == 2:
                     os.kill(os.getpid(), signal.SIGKILL)
-                return real(self, run_id, launcher_id, shot_count, half(), allow_move)
-            m.Changes.add_run = dying
+            Store._stage = dying
         else:
             import storage.userdb as u
             def dying(store, man):
