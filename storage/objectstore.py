@@ -142,15 +142,10 @@ class ObjectStore(BoreStore):
 
     def _remove(self, rel: str) -> None:
         """Delete a version folder (``.../v=...`` or an old layout's run folder) or one object."""
-        location = self._location(rel)
-        last = rel.rsplit("/", 1)[-1]
-        try:
-            if last.startswith(("v=", "run_id=")):
-                self.fs.delete_dir(location)
-            else:
-                self.fs.delete_file(location)
-        except (OSError, FileNotFoundError):
-            pass
+        if rel.rsplit("/", 1)[-1].startswith(("v=", "run_id=")):
+            self.objects.delete_prefix(self._key(rel))
+        else:
+            self.objects.delete(self._key(rel))
 
     # ------------------------------------------------------------------ the committed state
     def _manifest(self) -> tuple[Manifest, Optional[str]]:

@@ -84,9 +84,23 @@ class S3Objects:
             raise self._fail("writing", key, exc) from None
 
     def delete(self, key: str) -> None:
+        """Delete one object (best effort: what is left is vacuumed later)."""
         import botocore.exceptions as bex
 
         try:
             self.client.delete_object(Bucket=self.bucket, Key=key)
+        except (bex.ClientError, bex.BotoCoreError):
+            pass
+
+    def delete_prefix(self, prefix: str) -> None:
+        """Delete every object under ``prefix/`` (best effort), without leaving folder markers."""
+        import botocore.exceptions as bex
+
+        try:
+            for page in self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket,
+                                                                               Prefix=prefix.rstrip("/") + "/"):
+                keys = [{"Key": o["Key"]} for o in page.get("Contents", [])]
+                if keys:
+                    self.client.delete_objects(Bucket=self.bucket, Delete={"Objects": keys, "Quiet": True})
         except (bex.ClientError, bex.BotoCoreError):
             pass

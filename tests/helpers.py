@@ -57,27 +57,47 @@ def scale_profile(k: float):
     return fn
 
 
+class _AtomicConditionalWrites:
+    """WSGI middleware for moto: one conditional write (``If-Match`` / ``If-None-Match``) at a time.
+
+    moto 5.2.7 checks a PUT's condition and then stores the object in two steps without a lock
+    (``moto/s3/responses.py``, ``put_object``), so two conditional PUTs in two server threads could
+    both pass; AWS S3 and MinIO decide them atomically. Serialising them gives the loopback server
+    S3's guarantee (every write of the store's manifest and leases is conditional). Reads and plain
+    writes stay concurrent."""
+
+    def __init__(self, app):
+        import threading
+
+        self.app, self.lock = app, threading.Lock()
+
+    def __call__(self, environ, start_response):
+        conditional = environ.get("REQUEST_METHOD") in ("PUT", "POST", "DELETE") and (
+            "HTTP_IF_MATCH" in environ or "HTTP_IF_NONE_MATCH" in environ)
+        if not conditional:
+            return self.app(environ, start_response)
+        with self.lock:
+            return list(self.app(environ, start_response))
+
+
 @contextlib.contextmanager
 def moto_server():
-    """A loopback S3 server (moto) on a free port, until the block ends; yields its endpoint URL."""
+    """A loopback S3 server (moto) on a free port, until the block ends; yields its endpoint URL.
+    Conditional writes are atomic, as on S3 (:class:`_AtomicConditionalWrites`); request logs off."""
+    import logging
     import socket
-    import time
+    import threading
 
-    from moto.server import ThreadedMotoServer
+    from moto.moto_server.werkzeug_app import DomainDispatcherApplication, MotoRequestHandler, create_backend_app
+    from werkzeug.serving import make_server
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    app = _AtomicConditionalWrites(DomainDispatcherApplication(create_backend_app))
+    server = make_server("127.0.0.1", 0, app, threaded=True, request_handler=MotoRequestHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True, name="moto-server")
+    thread.start()
     try:
-        deadline = time.time() + 20
-        while time.time() < deadline:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.1)
-        yield f"http://127.0.0.1:{port}"
+        yield f"http://127.0.0.1:{server.server_address[1]}"
     finally:
-        server.stop()
+        server.shutdown()
+        thread.join()

@@ -102,28 +102,33 @@ def test_reingest_replaces_and_old_objects_go(s3_env, tmp_path, launcher):
     store.vacuum()
     assert fs.get_file_info(first.removeprefix("s3://")).type == pafs.FileType.NotFound
     assert fs.get_file_info(second.removeprefix("s3://")).type == pafs.FileType.Directory
-    pointers = fs.get_file_info(pafs.FileSelector(f"{base}/_current", recursive=True))
-    assert len([p for p in pointers if p.type == pafs.FileType.File]) == 1
+    man, _ = store._manifest()
+    assert list(man.runs) == ["L01-000600-a"] and man.retired == []
+    assert not [i for i in fs.get_file_info(pafs.FileSelector(f"{base}/_current", allow_not_found=True))]
 
 
-def test_write_that_dies_before_its_pointer_is_invisible(s3_env, tmp_path, launcher, monkeypatch):
+def test_write_that_dies_before_its_commit_is_invisible_and_leaves_nothing(s3_env, tmp_path, launcher, monkeypatch):
     store = _open(s3_env, "crash")
     path = _run(tmp_path, launcher, 900)
     ingest_ok(path, store)
     before = _sorted(store.query("SELECT * FROM deviation"), ["frame", "bin"])
-    real_put = store._put
+    objects_before = {i.path for i in store.fs.get_file_info(pafs.FileSelector(store.base, recursive=True))}
+    real_put = store.objects.put
 
-    def dying_put(key, data):
-        if "/_current/" in key:
-            raise OSError("connection reset (simulated)")
-        real_put(key, data)
+    def dying_put(key, data, **kw):
+        if key.endswith("_manifest.json"):
+            raise StoreError("writing failed: connection reset (simulated)", file=key)
+        return real_put(key, data, **kw)
 
-    monkeypatch.setattr(store, "_put", dying_put)
+    monkeypatch.setattr(store.objects, "put", dying_put)
     rep = ingest(_run(tmp_path / "b", launcher, 900, seed=1), store)
-    assert not rep.ok and "writing run L01-000900-a failed" in rep.reason
-    monkeypatch.setattr(store, "_put", real_put)
+    assert not rep.ok and "connection reset (simulated)" in rep.reason
+    monkeypatch.setattr(store.objects, "put", real_put)
     after = _sorted(_open(s3_env, "crash").query("SELECT * FROM deviation"), ["frame", "bin"])
     assert after.equals(before)  # readers still see the old version, whole
+    # the new version's objects were removed: the store holds what it held
+    objects_after = {i.path for i in store.fs.get_file_info(pafs.FileSelector(store.base, recursive=True))}
+    assert {p for p in objects_after - objects_before if not p.endswith("/")} == set()
 
 
 def test_leftover_of_a_crashed_write_is_vacuumed(s3_env, tmp_path, launcher):
