@@ -8,7 +8,7 @@ linearly in z between the two frames bracketing the node (frames sorted by z; a 
 is used).
 
 **Wear-rate map.** Per cell, the least-squares slope of the deviation against shot count over the
-runs that have the cell (at least ``min_runs``): um/shot.
+runs that have the cell (at least ``min_runs``): um/shot, from running sums (:class:`RateSums`).
 
 Change detection between two inspections on this grid is :mod:`analytics.findings`.
 """
@@ -20,7 +20,7 @@ import numpy as np
 
 from .errors import ConfigError, DegenerateFitError
 
-__all__ = ["ZGrid", "resample_z", "RateMap", "rate_map"]
+__all__ = ["ZGrid", "resample_z", "RateMap", "RateSums", "rate_map"]
 
 
 @dataclass(frozen=True)
@@ -111,25 +111,77 @@ class RateMap:
     n_runs: np.ndarray
 
 
+@dataclass
+class RateSums:
+    """The wear-rate map's least-squares fit as running sums, one run at a time (``add``), so that a
+    launcher's map after one more inspection costs one grid, not all of them.
+
+    Per cell (k, b) of nodes ``k0 + arange(K)``: ``n`` runs with a value, and over them the sums of
+    ``x = shots - x0`` (``sx``, ``sxx``: integers, exact) and of the deviation ``y`` (``sy``, ``sxy``).
+    The slope is ``(n sxy - sx sy) / (n sxx - sx^2)``, the denominator exact in integers (zero exactly
+    when every run of the cell has the same shot count). ``x0`` (the first run's shot count) keeps
+    the sums small. Adding the same grids in the same order gives the same bits, whichever process
+    adds them: the incremental fleet refresh relies on it (pipelines/fleet_fold.py)."""
+
+    step_mm: float
+    s_mm: np.ndarray
+    x0: int
+    k0: int = 0
+    n: np.ndarray | None = None
+    sx: np.ndarray | None = None
+    sxx: np.ndarray | None = None
+    sy: np.ndarray | None = None
+    sxy: np.ndarray | None = None
+
+    ARRAYS = ("n", "sx", "sxx", "sy", "sxy")
+
+    def add(self, grid: ZGrid, shots: int) -> None:
+        """Add one run's grid (same step and bins) at shot count ``shots`` (an integer)."""
+        if int(shots) != shots:
+            raise ValueError(f"expected an integer shot count, got {shots}")
+        if grid.step_mm != self.step_mm or (self.n is not None and grid.deviation_um.shape[1] != self.n.shape[1]):
+            raise ValueError("the grid must share the sums' z step and contour bins")
+        g0, g1 = grid.k0, grid.k0 + grid.deviation_um.shape[0]
+        if self.n is None:
+            self.k0, self.s_mm = g0, np.asarray(grid.s_mm, float)
+            shape = (g1 - g0, grid.deviation_um.shape[1])
+            self.n, self.sx, self.sxx = (np.zeros(shape, np.int64) for _ in range(3))
+            self.sy, self.sxy = np.zeros(shape), np.zeros(shape)
+        k0, k1 = min(self.k0, g0), max(self.k0 + self.n.shape[0], g1)
+        if (k0, k1) != (self.k0, self.k0 + self.n.shape[0]):  # the new run reaches further: widen
+            for name in self.ARRAYS:
+                old = getattr(self, name)
+                new = np.zeros((k1 - k0, old.shape[1]), old.dtype)
+                new[self.k0 - k0:self.k0 - k0 + old.shape[0]] = old
+                setattr(self, name, new)
+            self.k0 = k0
+        y = grid.window(self.k0, self.k0 + self.n.shape[0])
+        m = np.isfinite(y)
+        x = int(shots) - int(self.x0)
+        self.n += m
+        self.sx += np.where(m, x, 0)
+        self.sxx += np.where(m, x * x, 0)
+        self.sy += np.where(m, y, 0.0)
+        self.sxy += np.where(m, x * y, 0.0)
+
+    def rate_map(self, min_runs: int = 3) -> RateMap:
+        """The map: slope per cell, NaN for cells of fewer than ``min_runs`` runs or one shot count."""
+        den = self.n * self.sxx - self.sx * self.sx
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rate = (self.n * self.sxy - self.sx * self.sy) / den
+        rate = np.where((self.n >= min_runs) & (den > 0), rate, np.nan)
+        return RateMap((self.k0 + np.arange(self.n.shape[0])) * self.step_mm, np.asarray(self.s_mm, float),
+                       rate, self.n.copy())
+
+
 def rate_map(grids: list[ZGrid], shots, min_runs: int = 3) -> RateMap:
     """Least-squares slope of deviation against shot count per cell over ``grids`` (R runs, all on the
-    same step and bins) with shot counts ``shots`` (R,). Cells seen by fewer than ``min_runs`` runs
-    (or at a single shot count) are NaN."""
-    x = np.asarray(shots, float)
+    same step and bins) with integer shot counts ``shots`` (R,) (:class:`RateSums`). Cells seen by
+    fewer than ``min_runs`` runs (or at a single shot count) are NaN."""
+    x = np.asarray(shots)
     if len(grids) != x.size or not grids:
         raise ValueError(f"expected one shot count per grid, got {len(grids)} grids and {x.size} shot counts")
-    k0 = min(g.k0 for g in grids)
-    k1 = max(g.k0 + g.deviation_um.shape[0] for g in grids)
-    y = np.stack([g.window(k0, k1) for g in grids])  # (R, K, B)
-    m = np.isfinite(y)
-    n = m.sum(0)
-    xx = np.where(m, x[:, None, None], 0.0)
-    yy = np.where(m, y, 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        xm = xx.sum(0) / n
-        ym = yy.sum(0) / n
-        dx = np.where(m, x[:, None, None] - xm, 0.0)
-        sxx = (dx * dx).sum(0)
-        rate = (dx * (yy - np.where(m, ym, 0.0))).sum(0) / sxx
-    rate = np.where((n >= min_runs) & (sxx > 0), rate, np.nan)
-    return RateMap((k0 + np.arange(k1 - k0)) * grids[0].step_mm, grids[0].s_mm, rate, n)
+    sums = RateSums(grids[0].step_mm, grids[0].s_mm, int(x[0]))
+    for g, sh in zip(grids, x):
+        sums.add(g, int(sh))
+    return sums.rate_map(min_runs)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Epoch", "comparable_epochs", "epoch_rows", "profile_sha256"]
+__all__ = ["Epoch", "comparable_epochs", "epoch_rows", "group_epochs", "profile_sha256"]
 
 
 def profile_sha256(profile_doc: dict) -> str:
@@ -59,6 +59,19 @@ class Epoch:
         return [runs[i] for i in self.index], shots[ix], {k: v[ix] for k, v in obs.items()}
 
 
+def group_epochs(keys: list[tuple[str, float]], names: list[str]) -> list[Epoch]:
+    """The epochs of runs in inspection order given each run's key (profile geometry SHA-256,
+    ``bin_mm``) and profile name, in the order of their first run; the latest run's is ``current``."""
+    groups: dict[tuple[str, float], list[int]] = {}
+    first: dict[tuple[str, float], str] = {}
+    for i, (key, name) in enumerate(zip(keys, names)):
+        groups.setdefault(key, []).append(i)
+        first.setdefault(key, str(name or "profile"))  # the name its first run gives it
+    last = len(keys) - 1
+    return [Epoch(f"{first[k]}/{k[0][:8]}/bin_mm={k[1]:g}", first[k], k[0], k[1], tuple(ix), last in ix)
+            for k, ix in groups.items()]
+
+
 def comparable_epochs(store, launcher_id: str, runs: list[dict]) -> list[Epoch]:
     """The epochs of ``runs`` (one launcher's, in inspection order), in the order of their first run;
     the latest run's is ``current``."""
@@ -66,18 +79,13 @@ def comparable_epochs(store, launcher_id: str, runs: list[dict]) -> list[Epoch]:
         return []
     meta = {r["run_id"]: r for r in store.query(
         "SELECT run_id, bin_mm, profile_name FROM runs WHERE launcher_id = ?", [launcher_id]).to_pylist()}
-    keys: dict[tuple[str, float], list[int]] = {}
-    names: dict[tuple[str, float], str] = {}
-    for i, r in enumerate(runs):
+    keys, names = [], []
+    for r in runs:
         m = meta.get(r["run_id"], {})
-        sha = profile_sha256(json.loads(store.read_run_bytes(r["run_id"], "profile.json")))
-        bin_mm = float(m.get("bin_mm") or 1.0)
-        key = (sha, bin_mm)
-        keys.setdefault(key, []).append(i)
-        names.setdefault(key, str(m.get("profile_name") or "profile"))  # the name its first run gives it
-    last = len(runs) - 1
-    return [Epoch(f"{names[k]}/{k[0][:8]}/bin_mm={k[1]:g}", names[k], k[0], k[1], tuple(ix), last in ix)
-            for k, ix in keys.items()]
+        keys.append((profile_sha256(json.loads(store.read_run_bytes(r["run_id"], "profile.json"))),
+                     float(m.get("bin_mm") or 1.0)))
+        names.append(m.get("profile_name"))
+    return group_epochs(keys, names)
 
 
 def epoch_rows(launcher_id: str, epochs: list[Epoch], runs: list[dict], steps_mm: dict[str, float],

@@ -32,18 +32,18 @@ from analytics.limits import LEVELS, Alert, Levels, MaintenanceLimits, alert_epi
 from analytics.profile import RAIL_REGIONS
 from analytics.repeatability import icc
 from analytics.wear import TrendConfig, fit_trend
-from analytics.zgrid import ZGrid, rate_map, resample_z
+from analytics.zgrid import resample_z
 from sensors.trolley_geometry import TROLLEY
-from storage.fleet import FLEET_SCHEMAS
 
 from . import fleet_quality
-from .epochs import comparable_epochs, epoch_rows
-from .locate import locate_alerts, locate_findings
+from .epochs import comparable_epochs, epoch_rows, group_epochs
+from .fleet_carry import SUMMARY_METRICS, Carry, config_hash, cover, order_key, summarise_run
+from .fleet_fold import fold_epoch, rows_table
+from .locate import locate_alerts_with, nearest_frame
 from .plan import plan_rows
 from .settings import get_settings
 
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
-SUMMARY_METRICS = ("mean_um", "p01_um", "p99_um", "min_um", "max_um")
 
 
 @dataclass(frozen=True)
@@ -68,30 +68,6 @@ def load_limits(store_root: Path, path: Path | None = None) -> MaintenanceLimits
                 raise ConfigError(f"cannot read the limits: {exc.strerror}", file=str(p)) from None
             return MaintenanceLimits.from_toml(text, str(p))
     raise ConfigError("no limits file found", file=str(EXAMPLE_LIMITS))
-
-
-def _observations(store, launcher_id: str):
-    """Per run and (region, metric): the values, in inspection order."""
-    q, lid = store.query, [launcher_id]
-    runs = q("SELECT run_id, shot_count, started_at, step_mm FROM runs WHERE launcher_id = ? "
-             "ORDER BY shot_count, started_at, run_id", lid).to_pylist()
-    rs = q(f"SELECT run_id, region, {', '.join(SUMMARY_METRICS)} FROM region_summary "
-           "WHERE launcher_id = ?", lid).to_pylist()
-    st = q("SELECT s.run_id, max(abs(side_um)) AS max_abs_side_um, max(abs(arch_um)) AS max_abs_arch_um "
-           "FROM straightness s WHERE launcher_id = ? GROUP BY s.run_id", lid).to_pylist()
-    order = {r["run_id"]: i for i, r in enumerate(runs)}
-    obs: dict[tuple[str, str], np.ndarray] = {}
-    n = len(runs)
-    rs = [row for row in rs if row["run_id"] in order]  # a run stored meanwhile (no snapshot): next refresh
-    st = [row for row in st if row["run_id"] in order]
-    for row in rs:
-        for m in SUMMARY_METRICS:
-            obs.setdefault((row["region"], m), np.full(n, np.nan))[order[row["run_id"]]] = row[m]
-    for row in st:
-        for m in ("max_abs_side_um", "max_abs_arch_um"):
-            v = row[m]
-            obs.setdefault(("bore", m), np.full(n, np.nan))[order[row["run_id"]]] = np.nan if v is None else v
-    return runs, obs
 
 
 def maintenance_index(shots: np.ndarray, obs: dict, drop_um: float) -> int:
@@ -182,105 +158,131 @@ def run_grid(store, run_id: str, step_mm: float):
     return cells.zgrid, cells.bins
 
 
-def _epoch_results(store, launcher_id, runs, shots, obs, limits, config, fleet_rates, current: bool) -> dict:
-    """Trends, findings, wear-rate map (and rate alerts) of one comparable epoch's runs
-    (pipelines/epochs.py): the map and the alerts only for the ``current`` epoch."""
-    start = maintenance_index(shots, obs, config.reset_drop_um)
-    trends = _trend_rows(launcher_id, shots, obs, start, limits, config.trend)
-    alerts = [a for a in _alerts(launcher_id, runs, shots, obs, limits, fleet_rates) if a.kind != "level"] \
-        if current else []
-    # the plan is the current epoch's, from the same fits as its trends (pipelines/plan.py)
-    plan = plan_rows(launcher_id, runs, shots, obs, start, limits, config.trend) if current else []
-    # common z grid, wear-rate map and findings
-    grids: list[ZGrid] = []
-    finding_rows, map_rows, event_rows, event_alerts = [], {}, [], []
-    step = grid_step_mm(runs) if runs else None
-    if runs:
-        cells = [fleet_quality.run_cells(store, r["run_id"], step, config.change) for r in runs]
-        grids, bins = [c.zgrid for c in cells], cells[-1].bins
-        regions = np.asarray(bins.regions, dtype=object)
-        finding_rows = fleet_quality.finding_rows(launcher_id, runs, cells, config.change)
-        event_rows, event_alerts = fleet_quality.event_rows(launcher_id, runs, cells, step, config.events)
-        sub = grids[start:]
-        if current and len(sub) >= 1:
-            rm = rate_map(sub, shots[start:], config.rate_map_min_runs)
-            kk, bb = np.nonzero(rm.n_runs > 0)
-            latest = grids[-1]
-            k0 = int(round(rm.z_mm[0] / step))
-            lat = latest.window(k0, k0 + rm.z_mm.size)
-            map_rows = {"launcher_id": [launcher_id] * kk.size, "z_mm": rm.z_mm[kk], "s_mm": rm.s_mm[bb],
-                        "region": regions[bins.region[bb]].tolist(), "rate_um_per_shot": rm.rate_um_per_shot[kk, bb],
-                        "n_runs": rm.n_runs[kk, bb].astype(np.int64), "latest_um": lat[kk, bb]}
-    return {"trends": trends, "alerts": alerts, "findings": finding_rows, "map": map_rows, "step_mm": step,
-            "plan": plan, "events": event_rows, "event_alerts": event_alerts, "since": int(shots[start]) if shots.size else None}
+def _median(values: list[float]) -> float:
+    """The median as DuckDB's ``median`` takes it: NaN sorted last, the two middle values interpolated."""
+    v = np.sort(np.asarray(values, float))
+    pos = 0.5 * (v.size - 1)
+    lo, hi = v[int(np.floor(pos))], v[int(np.ceil(pos))]
+    return float(lo + (hi - lo) * (pos - np.floor(pos)))
 
 
-def _fleet_table(name, rows):
-    schema = FLEET_SCHEMAS[name]
-    if isinstance(rows, dict):
-        if not rows:
-            return schema.empty_table()
-        return pa.table({f.name: pa.array(rows[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
-    return pa.Table.from_pylist([{f.name: r.get(f.name) for f in schema} for r in rows], schema=schema)
+def _fleet_rates(store, launcher_id: str, state) -> dict:
+    """The fleet's rate per region and metric: the median over the other launchers' trends (their
+    ``wear_trends`` files, read directly: a launcher's refresh never scans the whole store)."""
+    vals: dict = {}
+    for lid, entry in sorted(state.fleet.items()):
+        if lid == launcher_id or "wear_trends" not in entry.files:
+            continue
+        t = store.read_fleet(lid, "wear_trends", state).to_pydict()
+        for other, region, metric, rate in zip(t["launcher_id"], t["region"], t["metric"], t["rate_um_per_shot"]):
+            if other != launcher_id and rate is not None:
+                vals.setdefault((region, metric), []).append(rate)
+    return {k: _median(v) for k, v in vals.items()}
 
 
 def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None = None,
-                     config: FleetConfig = FleetConfig()) -> tuple[dict[str, pa.Table], dict]:
-    """The fleet datasets of ``launcher_id`` recomputed from its stored runs (nothing written):
-    (tables by dataset name, counts for the caller). Everything that compares runs is computed per
-    comparable epoch (pipelines/epochs.py); level alerts over the whole history."""
+                     config: FleetConfig = FleetConfig(), previous: bytes | None = None) -> tuple[dict, dict]:
+    """The fleet datasets of ``launcher_id`` recomputed from its stored runs (nothing written): (tables
+    by dataset name, with the private ``_refresh`` carry for the next refresh, and counts for the
+    caller). ``previous``: the carry of the last refresh (``store.read_fleet(launcher_id, "_refresh")``;
+    None: everything from the runs). Runs are read from the store's state (the snapshot inside
+    ``store.snapshot()``), per run, never by a query over the whole store. Everything that compares
+    runs is computed per comparable epoch (pipelines/epochs.py; the fold: pipelines/fleet_fold.py);
+    level alerts over the whole history."""
     limits = limits or load_limits(store.root)
-    runs, obs = _observations(store, launcher_id)
-    shots = np.array([r["shot_count"] for r in runs], float)
-    epochs = comparable_epochs(store, launcher_id, runs)
-    # the fleet's rate per region and metric: median over the other launchers' trends
-    others = store.query("SELECT region, metric, median(rate_um_per_shot) AS r FROM wear_trends "
-                         "WHERE launcher_id <> ? AND rate_um_per_shot IS NOT NULL GROUP BY region, metric",
-                         [launcher_id]).to_pylist()
-    fleet_rates = {(o["region"], o["metric"]): o["r"] for o in others}
+    state = store.state()
+    carry = Carry.loads(previous, config_hash(config))
+    known = {s.run_id: s for s in carry.runs} if carry else {}
+    summaries = []
+    for rid, entry in sorted((rid, e) for rid, e in state.runs.items() if e.launcher_id == launcher_id):
+        s = known.get(rid)
+        summaries.append(s if s is not None and s.location == str(entry.location)
+                         else summarise_run(store, rid, str(entry.location)))
+    summaries.sort(key=order_key)
+    runs = [s.as_run() for s in summaries]
+    shots = np.array([s.shot_count for s in summaries], float)
+    obs = {}
+    for i, s in enumerate(summaries):
+        for key, v in s.obs.items():
+            obs.setdefault(tuple(key.split("|", 1)), np.full(len(runs), np.nan))[i] = v
+    epochs = group_epochs([s.epoch_key for s in summaries], [s.profile_name for s in summaries])
+    fleet_rates = _fleet_rates(store, launcher_id, state)
     alerts = [a for a in _alerts(launcher_id, runs, shots, obs, limits, fleet_rates) if a.kind == "level"]
-    trends, all_trends, finding_rows, map_rows, steps, since = [], [], [], {}, {}, {}
-    event_rows, event_alerts, plan = [], [], []
+    carried = {tuple(e.key): e for e in carry.epochs} if carry else {}
+    prior = store.read_fleet(launcher_id, "findings", state) if carried else None
+    seen_poses: dict = {}
+
+    def poses(run_id):
+        if run_id not in seen_poses:
+            t = store.read_run_table(run_id, "poses", ["frame", "z_mm"])
+            z = np.asarray(t.column("z_mm").to_numpy(zero_copy_only=False), float)
+            ok = np.isfinite(z)
+            seen_poses[run_id] = (np.asarray(t.column("frame").to_numpy(zero_copy_only=False))[ok], z[ok])
+        return seen_poses[run_id]
+
+    trends, all_trends, findings, map_rows, steps, since, plan = [], [], [], {}, {}, {}, []
+    event_rows, event_alerts, epoch_carry, reads, carried_runs = [], [], [], 0, 0
     for ep in epochs:
-        part = _epoch_results(store, launcher_id, *ep.take(runs, shots, obs), limits, config, fleet_rates,
-                              ep.current)
+        e_runs, e_shots, e_obs = ep.take(runs, shots, obs)
+        start = maintenance_index(e_shots, e_obs, config.reset_drop_um)
         tag = {"epoch": ep.epoch, "profile_name": ep.profile_name, "bin_mm": ep.bin_mm, "current_epoch": ep.current}
-        all_trends += [dict(t, **tag) for t in part["trends"]]
-        finding_rows += [dict(f, epoch=ep.epoch) for f in part["findings"]]
-        alerts += part["alerts"]
-        event_rows += part["events"]
-        event_alerts += part["event_alerts"]
-        steps[ep.epoch], since[ep.epoch] = part["step_mm"], part["since"]
+        part = [dict(t, **tag) for t in _trend_rows(launcher_id, e_shots, e_obs, start, limits, config.trend)]
+        all_trends += part
+        prev = carried.get((ep.profile_sha256, ep.bin_mm))
+        fold = fold_epoch(store, launcher_id, ep.epoch, [summaries[i] for i in ep.index], e_shots.astype(np.int64),
+                          start, grid_step_mm(e_runs), config, prev, prior, ep.current, poses)
+        carried_runs += fold.runs_carried
+        findings.append(fold.findings)
+        event_rows += fold.events
+        event_alerts += fold.event_alerts
+        epoch_carry.append(fold.carry)
+        reads += fold.runs_read
+        steps[ep.epoch], since[ep.epoch] = fold.carry.step_mm, int(e_shots[start]) if e_shots.size else None
         if ep.current:
-            trends = [dict(t, **tag) for t in part["trends"]]
-            map_rows = dict(part["map"], epoch=[ep.epoch] * len(part["map"]["z_mm"])) if part["map"] else {}
-            plan = part["plan"]
+            trends = part
+            map_rows = dict(fold.map_rows, epoch=[ep.epoch] * len(fold.map_rows["z_mm"])) if fold.map_rows else {}
+            alerts += [a for a in _alerts(launcher_id, e_runs, e_shots, e_obs, limits, fleet_rates) if a.kind != "level"]
+            # the plan is the current epoch's, from the same fits as its trends (pipelines/plan.py)
+            plan = plan_rows(launcher_id, e_runs, e_shots, e_obs, start, limits, config.trend)
     alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
     alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
-    alert_rows = locate_alerts(store, alert_rows)  # where: run, frame, z_mm, s_mm (pipelines/locate.py)
+    # where: run, frame, z_mm, s_mm (pipelines/locate.py), from what the fold keeps of each run
+    alert_rows = locate_alerts_with(alert_rows, {s.run_id: s.extremes for s in summaries},
+                                    {s.run_id: s.bows for s in summaries})
     # an event's alert is where the event is (its peak in the latest run that shows it)
-    alert_rows += locate_findings(store, [dict(a, limits_source=limits.source, z_peak_mm=e["z_mm"],
-                                               s_peak_mm=e["s_mm"]) for a, e in zip(event_alerts, event_rows)])
-    tables = {"wear_trends": _fleet_table("wear_trends", trends), "alerts": _fleet_table("alerts", alert_rows),
-              "events": _fleet_table("events", event_rows),
-              "findings": _fleet_table("findings", locate_findings(store, finding_rows)),
-              "wear_rate_map": _fleet_table("wear_rate_map", map_rows),
-              "epoch_trends": _fleet_table("epoch_trends", all_trends),
-              "epochs": _fleet_table("epochs", epoch_rows(launcher_id, epochs, runs, steps, since)),
-              "maintenance_plan": _fleet_table("maintenance_plan", plan)}
+    old_located, located = (carry.located if carry else {}), {}
+    for a, e in zip(event_alerts, event_rows):
+        key = repr(float(e["z_mm"]))
+        frame = old_located.get(a["run_id"], {}).get(key, "?")
+        if frame == "?":
+            frame = nearest_frame(*poses(a["run_id"]), e["z_mm"])
+        located.setdefault(a["run_id"], {})[key] = frame
+        alert_rows.append(dict(a, limits_source=limits.source, frame=frame, z_mm=e["z_mm"], s_mm=e["s_mm"]))
+    tables = {"wear_trends": rows_table("wear_trends", trends), "alerts": rows_table("alerts", alert_rows),
+              "events": rows_table("events", event_rows),
+              "findings": pa.concat_tables(findings).combine_chunks() if findings else rows_table("findings", []),
+              "wear_rate_map": rows_table("wear_rate_map", map_rows),
+              "epoch_trends": rows_table("epoch_trends", all_trends),
+              "epochs": rows_table("epochs", epoch_rows(launcher_id, epochs, runs, steps, since)),
+              "maintenance_plan": rows_table("maintenance_plan", plan)}
     current = next((e.epoch for e in epochs if e.current), None)
-    return tables, {"trends": len(trends), "alerts": len(alert_rows),
-                    "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": len(finding_rows),
-                    "events": len(event_rows), "epochs": len(epochs), "current_epoch": current,
-                    "n_runs": len(runs)}
+    counts = {"trends": len(trends), "alerts": len(alert_rows),
+              "open_alerts": sum(a["status"] == "open" for a in alert_rows), "findings": tables["findings"].num_rows,
+              "events": len(event_rows), "epochs": len(epochs), "current_epoch": current, **cover(summaries),
+              "runs_read": reads, "runs_carried": carried_runs}
+    tables["_refresh"] = Carry(config_hash(config), summaries, epoch_carry, located, counts).dumps()
+    return tables, counts
 
 
 def refresh_launcher(store, launcher_id: str, limits: MaintenanceLimits | None = None,
                      config: FleetConfig = FleetConfig()) -> dict:
     """Recompute and store the fleet datasets of ``launcher_id``. Returns counts for the caller.
     (``pipelines.freshness.refresh_one`` does the same and records the refresh state.)"""
-    tables, counts = compute_launcher(store, launcher_id, limits, config)
-    store.write_fleet(tables, launcher_id)
+    with store.snapshot():
+        entry = store.fleet_entry(launcher_id)
+        tables, counts = compute_launcher(store, launcher_id, limits, config,
+                                          previous=store.read_fleet(launcher_id, "_refresh"))
+    store.write_fleet(tables, launcher_id, expect=entry.version if entry else "")
     return counts
 
 

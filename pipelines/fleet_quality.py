@@ -1,7 +1,7 @@
 """The launcher refresh's measured-evidence part (issue 12): each stored run's usable cells on the
 common z grid, the change findings that rest on them (``analytics.findings``), and the events
-followed through the runs with their own alerts (``analytics.events``). ``pipelines.fleet`` calls
-these; the pure maths is in ``analytics/``."""
+followed through the runs with their own alerts (``analytics.events``). ``pipelines.fleet_fold``
+calls these one run (or one pair of consecutive runs) at a time; the pure maths is in ``analytics/``."""
 from __future__ import annotations
 
 import json
@@ -16,7 +16,8 @@ from analytics.findings import ChangeConfig, FrameCells, cell_sigma_um, detect_c
 from analytics.profile import BoreProfile
 from analytics.zgrid import ZGrid, resample_z
 
-__all__ = ["RunCells", "run_cells", "finding_rows", "event_rows", "EVENT_ALERT_LEVEL"]
+__all__ = ["RunCells", "run_cells", "pair_findings", "finding_rows", "run_event_list", "run_span",
+           "tracked_event_rows", "event_rows", "EVENT_ALERT_LEVEL"]
 
 #: the level of an event's alert (a foreign body or a deep pit needs looking at before the next shot)
 EVENT_ALERT_LEVEL = "warning"
@@ -36,16 +37,40 @@ class RunCells:
     deviation_um: np.ndarray
     event: np.ndarray
     level_um: np.ndarray
+    #: per region, where its largest and smallest cell are: (frame, z_mm, s_mm) of each (``with_extremes``)
+    extremes: dict | None = None
 
 
-def run_cells(store, run_id: str, step_mm: float, change: ChangeConfig = ChangeConfig()) -> RunCells:
-    """Read a stored run's deviation cells and put the usable ones (trusted, not events) on the grid."""
+def _extremes(table) -> dict:
+    """Per region of a run's deviation table: (frame, z_mm, s_mm) of its largest and of its smallest
+    measured cell (the first of equal ones), where the region's alerts point (pipelines/locate.py)."""
+    region = table.column("region").combine_chunks().dictionary_encode()
+    idx = region.indices.to_numpy(zero_copy_only=False)
+    v = table.column("deviation_um").to_numpy().astype(float)
+    frame, z, s = (table.column(c).to_numpy() for c in ("frame", "z_mm", "s_mm"))
+    ok = np.isfinite(v) & ~np.isnan(idx.astype(float))
+    out = {}
+    for r, name in enumerate(region.dictionary.to_pylist()):
+        rows = np.flatnonzero(ok & (idx == r))
+        if rows.size:
+            hi, lo = rows[np.argmax(v[rows])], rows[np.argmin(v[rows])]
+            out[name] = [int(frame[hi]), float(z[hi]), float(s[hi]), int(frame[lo]), float(z[lo]), float(s[lo])]
+    return out
+
+
+def run_cells(store, run_id: str, step_mm: float, change: ChangeConfig = ChangeConfig(),
+              with_extremes: bool = False) -> RunCells:
+    """Read a stored run's deviation cells and put the usable ones (trusted, not events) on the grid
+    (``with_extremes``: and where each region's extreme cells are)."""
+    extra = ["s_mm", "region"] if with_extremes else []
     try:
-        dev = store.read_run_table(run_id, "deviation", _COLUMNS).to_pydict()
+        table = store.read_run_table(run_id, "deviation", _COLUMNS + extra)
+        dev = {c: table.column(c).to_numpy() for c in _COLUMNS}
     except Exception:  # a run stored before the cells carried their support: all trusted, no events
-        dev = store.read_run_table(run_id, "deviation", _COLUMNS[:5]).to_pydict()
+        table = store.read_run_table(run_id, "deviation", _COLUMNS[:5] + extra)
+        dev = {c: table.column(c).to_numpy() for c in _COLUMNS[:5]}
         n = len(dev["frame"])
-        dev.update(spread_um=[0.0] * n, trusted=[True] * n, event=[False] * n)
+        dev.update(spread_um=np.zeros(n), trusted=np.ones(n, bool), event=np.zeros(n, bool))
     bin_mm = store.read_run_table(run_id, "runs", ["bin_mm"]).column(0)[0].as_py()
     profile = BoreProfile.from_dict(json.loads(store.read_run_bytes(run_id, "profile.json")))
     bins = ContourBins.for_profile(profile, bin_mm)
@@ -71,22 +96,28 @@ def run_cells(store, run_id: str, step_mm: float, change: ChangeConfig = ChangeC
         warnings.simplefilter("ignore", RuntimeWarning)
         level = np.nanmedian(dense, axis=0)
     return RunCells(resample_z(z, dense, step_mm, bin_mm, bins.centres_mm, dsig), FrameCells(z, dense, dsig),
-                    bins, z, dall, devt, np.nan_to_num(level))
+                    bins, z, dall, devt, np.nan_to_num(level), _extremes(table) if with_extremes else None)
+
+
+def pair_findings(launcher_id: str, previous: dict, run: dict, a: RunCells, b: RunCells,
+                  change: ChangeConfig) -> list[dict]:
+    """Findings between two consecutive inspections ``previous`` and ``run`` (dicts with run_id and
+    shot_count) from their cells ``a`` and ``b``, as rows of the ``findings`` dataset."""
+    regions = np.asarray(b.bins.regions, dtype=object)
+    out = []
+    for f in detect_changes(a.zgrid, b.zgrid, b.cells, b.bins, change):
+        d = asdict(f)
+        d["region"] = str(regions[d.pop("region_index")])
+        out.append(dict(d, launcher_id=launcher_id, run_id=run["run_id"], previous_run_id=previous["run_id"],
+                        shot_count=run["shot_count"], previous_shot_count=previous["shot_count"],
+                        threshold_um=change.threshold_um))
+    return out
 
 
 def finding_rows(launcher_id: str, runs: list[dict], data: list[RunCells], change: ChangeConfig) -> list[dict]:
     """Findings between consecutive inspections, as rows of the ``findings`` dataset."""
-    out = []
-    for i in range(1, len(runs)):
-        bins = data[i].bins
-        regions = np.asarray(bins.regions, dtype=object)
-        for f in detect_changes(data[i - 1].zgrid, data[i].zgrid, data[i].cells, bins, change):
-            d = asdict(f)
-            d["region"] = str(regions[d.pop("region_index")])
-            out.append(dict(d, launcher_id=launcher_id, run_id=runs[i]["run_id"],
-                            previous_run_id=runs[i - 1]["run_id"], shot_count=runs[i]["shot_count"],
-                            previous_shot_count=runs[i - 1]["shot_count"], threshold_um=change.threshold_um))
-    return out
+    return [row for i in range(1, len(runs))
+            for row in pair_findings(launcher_id, runs[i - 1], runs[i], data[i - 1], data[i], change)]
 
 
 def _event_message(launcher_id: str, region: str, t: TrackedEvent, runs: list[dict]) -> str:
@@ -100,19 +131,22 @@ def _event_message(launcher_id: str, region: str, t: TrackedEvent, runs: list[di
     return text + f", gone in run {runs[t.cleared_by]['run_id']}"
 
 
-def event_rows(launcher_id: str, runs: list[dict], data: list[RunCells], step_mm: float,
-               config: EventConfig = EventConfig()) -> tuple[list[dict], list[dict]]:
+def run_span(d: RunCells) -> tuple[float, float]:
+    """The span a run scanned (its first and last frame's z): where it can confirm or clear an event."""
+    return (float(np.nanmin(d.z_mm)), float(np.nanmax(d.z_mm))) if d.z_mm.size else (np.inf, -np.inf)
+
+
+def tracked_event_rows(launcher_id: str, runs: list[dict], per_run: list[list[Event]],
+                       spans: list[tuple[float, float]], regions: list[list[str]],
+                       config: EventConfig = EventConfig()) -> tuple[list[dict], list[dict]]:
     """The launcher's events followed through its runs (rows of ``events``) and their alerts (rows of
     ``alerts``, kind ``event``: open while the event persists, cleared by the first run that covers
-    its place without it)."""
-    per_run: list[list[Event]] = [run_events(d.z_mm, d.deviation_um, d.event, d.level_um, d.bins, step_mm, config)
-                                  for d in data]
-    spans = [(float(np.nanmin(d.z_mm)), float(np.nanmax(d.z_mm))) if d.z_mm.size else (np.inf, -np.inf)
-             for d in data]
+    its place without it), from each run's own events (``analytics.events.run_events``), scanned
+    span and contour regions."""
     rows, alerts = [], []
     for t in track_events(per_run, spans):
         e, fe = t.event, t.first_event
-        region = str(data[t.last].bins.regions[e.region_index])
+        region = str(regions[t.last][e.region_index])
         first, last = runs[t.first], runs[t.last]
         cleared = runs[t.cleared_by] if t.cleared_by is not None else None
         event_id = f"{first['run_id']}:z{fe.z_mm:.0f}:s{fe.s_mm:.0f}"
@@ -133,3 +167,15 @@ def event_rows(launcher_id: str, runs: list[dict], data: list[RunCells], step_mm
                        "cleared_shot_count": cleared["shot_count"] if cleared else None, "cleared_value": None,
                        "message": _event_message(launcher_id, region, t, runs)})
     return rows, alerts
+
+
+def run_event_list(d: RunCells, step_mm: float, config: EventConfig = EventConfig()) -> list[Event]:
+    """One run's events on its epoch's grid step (``analytics.events.run_events``)."""
+    return run_events(d.z_mm, d.deviation_um, d.event, d.level_um, d.bins, step_mm, config)
+
+
+def event_rows(launcher_id: str, runs: list[dict], data: list[RunCells], step_mm: float,
+               config: EventConfig = EventConfig()) -> tuple[list[dict], list[dict]]:
+    """:func:`tracked_event_rows` of runs whose cells are all at hand."""
+    return tracked_event_rows(launcher_id, runs, [run_event_list(d, step_mm, config) for d in data],
+                              [run_span(d) for d in data], [list(d.bins.regions) for d in data], config)

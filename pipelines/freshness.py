@@ -1,18 +1,24 @@
-"""Fleet refreshes that never stop each other, and trends that are never shown as current when stale.
+"""Fleet refreshes that never stop each other, never race, and trends that are never shown as current
+when stale.
 
-**One launcher at a time** (:func:`refresh_one`):
+**One launcher at a time** (:func:`refresh_one`), across processes and hosts:
 
-1. its ``fleet_state`` row becomes ``refreshing`` (owner ``host:pid:start``, start time);
-2. inside ``store.snapshot()`` (one consistent state of the store) its fleet datasets are recomputed
-   from its stored runs (``pipelines.fleet.compute_launcher``);
-3. they are written with the state ``current`` and what they cover: the count and the fingerprint of
-   the launcher's runs (``storage.fleet.RUNS_FINGERPRINT_SQL``), the state row last.
+1. the launcher's refresh lease is taken (``BoreStore.refresh_lease``: an ``flock`` in the folder
+   store, a conditional object with an expiry on S3), waiting up to :data:`LEASE_WAIT_S` for another
+   refresh of it; when one ran meanwhile and covers the runs stored now, there is nothing to do;
+2. its ``fleet_state`` row becomes ``refreshing`` (owner ``host:pid:start``, start time);
+3. inside ``store.snapshot()`` (one committed state) its fleet datasets are recomputed from what the
+   last refresh carried and the runs stored since (``pipelines.fleet.compute_launcher``: incremental,
+   equal to a refresh from scratch);
+4. they are written in one commit with the state ``current`` and what they cover (the count and the
+   fingerprint of the launcher's runs, ``storage.fleet.RUNS_FINGERPRINT_SQL``), on the condition that
+   no other write of the launcher's results came in between (``expect``: the version computed from);
+   if one did (a lease lost), the refresh is done again from the new state, up to :data:`RETRIES` times.
 
 A failure writes the state ``failed`` with a one-line reason naming the launcher and raises
 :class:`FleetRefreshError`; :func:`refresh_launchers` collects those, so one launcher's failure never
-stops another's refresh, and the stored runs are never touched. When runs of the launcher were
-stored while it was being refreshed (a store without snapshots: a read failed, or read data older
-than what is stored now), the refresh is done again, up to :data:`RETRIES` times.
+stops another's refresh, and the stored runs are never touched. A run stored while a refresh ran is
+covered by the refresh its own ingest does after it (which waits for the lease).
 
 **Stale** (view ``fleet_status``, :func:`fleet_status`): a launcher whose state is not ``current``
 (a refresh that died half-way, failed, or is running) or whose runs changed since its refresh (an
@@ -38,18 +44,21 @@ import pyarrow as pa
 from analytics.errors import BoreError
 from analytics.limits import MaintenanceLimits
 from storage.fleet import FLEET_SCHEMAS, RUNS_FINGERPRINT_SQL
-from storage.lease import owner_alive, this_owner
+from storage.lease import LeaseLost, LeaseTimeout, owner_alive, this_owner
+from storage.manifest import FleetConflict
 
 from .fleet import FleetConfig, compute_launcher
+from .fleet_carry import Carry, config_hash
 
 __all__ = ["FleetRefresh", "FleetRefreshError", "covered_runs", "fleet_status", "needs_refresh", "refresh_launchers",
            "refresh_one", "stale_launchers", "stale_note"]
 
 #: A refresh in progress whose owner this host cannot check is taken for dead after this long.
 REFRESH_LEASE = timedelta(hours=1)
-#: How many times a refresh is done again when runs were stored while it ran (a store without
-#: snapshots: a file replaced under a query, or data read half before and half after).
+#: How many times a refresh is done again when another write of the launcher's results came first.
 RETRIES = 3
+#: How long a refresh waits for another refresh of the same launcher (s).
+LEASE_WAIT_S = 900.0
 #: The fleet datasets' views; a query naming one is told when some launcher is stale.
 FLEET_VIEWS = tuple(FLEET_SCHEMAS)
 
@@ -98,47 +107,63 @@ def _reason(exc: BaseException) -> str:
     return text if isinstance(exc, BoreError) else f"unexpected {type(exc).__name__}: {text}"
 
 
-def _runs_changed(store, launcher_id: str, cover: dict | None) -> bool:
-    """Whether the launcher's runs are not (or may not be) the ones ``cover`` describes."""
-    if cover is None:
-        return True
-    try:
-        return covered_runs(store, launcher_id)["runs_fingerprint"] != cover["runs_fingerprint"]
-    except Exception:  # a run being written right now
-        return True
+def _done_meanwhile(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig) -> dict | None:
+    """The counts of a refresh another process finished while this one waited for the lease, when it
+    covers exactly the launcher's runs stored now against the same limits (else None)."""
+    state = store.state()
+    row = store.read_fleet(launcher_id, "fleet_state", state)
+    carry = Carry.loads(store.read_fleet(launcher_id, "_refresh", state), config_hash(config))
+    if row is None or carry is None or not row.num_rows:
+        return None
+    row = row.to_pylist()[0]
+    stored = {(rid, str(e.location)) for rid, e in state.runs.items() if e.launcher_id == launcher_id}
+    if row["state"] != "current" or row["limits_source"] != limits.source or \
+            stored != {(s.run_id, s.location) for s in carry.runs}:
+        return None
+    return dict(carry.counts)
 
 
-def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig = FleetConfig()) -> dict:
+def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig = FleetConfig(),
+                wait_s: float = LEASE_WAIT_S) -> dict:
     """Recompute and store one launcher's fleet datasets with its refresh state (module docstring).
     Returns the counts of ``pipelines.fleet.compute_launcher``; raises :class:`FleetRefreshError`."""
     started = _now()
     cover: dict | None = None
     try:
-        store.write_fleet({"fleet_state": _state(launcher_id, "refreshing", started)}, launcher_id)
-        for attempt in range(RETRIES + 1):
-            cover = None
+        with store.refresh_lease(launcher_id, wait_s) as lease:
+            if lease.waited_s > 0:
+                done = _done_meanwhile(store, launcher_id, limits, config)
+                if done is not None:
+                    return done
             try:
-                with store.snapshot():
-                    cover = covered_runs(store, launcher_id)
-                    tables, counts = compute_launcher(store, launcher_id, limits, config)
-            except Exception:
-                if attempt == RETRIES or not _runs_changed(store, launcher_id, cover):
-                    raise
-                time.sleep(0.2 * (attempt + 1))  # a run was being stored while it was read: again
-                continue
-            if attempt == RETRIES or not _runs_changed(store, launcher_id, cover):
-                break  # what was read is what is stored (else runs were stored meanwhile: again)
-        tables["fleet_state"] = _state(launcher_id, "current", started, cover, counts, limits.source)
-        store.write_fleet(tables, launcher_id)  # the state row last (dicts keep their order)
-        return counts
-    except Exception as exc:
-        reason = _reason(exc)
-        try:
-            store.write_fleet({"fleet_state": _state(launcher_id, "failed", started, cover, None,
-                                                     limits.source, reason)}, launcher_id)
-        except Exception as exc2:  # the store cannot even take the state: say so too
-            reason += f" (and its refresh state could not be written: {_reason(exc2)})"
-        raise FleetRefreshError(launcher_id, reason) from None
+                store.write_fleet({"fleet_state": _state(launcher_id, "refreshing", started)}, launcher_id)
+                for attempt in range(RETRIES + 1):
+                    with store.snapshot() as state:
+                        entry = store.fleet_entry(launcher_id)
+                        tables, counts = compute_launcher(store, launcher_id, limits, config,
+                                                          previous=store.read_fleet(launcher_id, "_refresh"))
+                    cover = {k: counts[k] for k in ("n_runs", "runs_fingerprint", "last_run_id")}
+                    tables["fleet_state"] = _state(launcher_id, "current", started, cover, counts, limits.source)
+                    lease.check()
+                    try:  # the state row last (dicts keep their order); one commit, if nobody wrote between
+                        store.write_fleet(tables, launcher_id, expect=entry.version if entry else "")
+                        return counts
+                    except FleetConflict:
+                        if attempt == RETRIES:
+                            raise
+                        del state
+            except LeaseLost:
+                raise
+            except Exception as exc:
+                reason = _reason(exc)
+                try:
+                    store.write_fleet({"fleet_state": _state(launcher_id, "failed", started, cover, None,
+                                                             limits.source, reason)}, launcher_id)
+                except Exception as exc2:  # the store cannot even take the state: say so too
+                    reason += f" (and its refresh state could not be written: {_reason(exc2)})"
+                raise FleetRefreshError(launcher_id, reason) from None
+    except (LeaseTimeout, LeaseLost) as exc:  # another refresh of it is (or may be) running: left to it
+        raise FleetRefreshError(launcher_id, str(exc)) from None
 
 
 def refresh_launchers(store, launchers, limits: MaintenanceLimits, config: FleetConfig = FleetConfig()) -> FleetRefresh:

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-__all__ = ["locate_alerts", "locate_findings"]
+__all__ = ["locate_alerts", "locate_findings", "locate_alerts_with", "nearest_frame", "place_findings"]
 
 LOW_METRICS = ("min_um", "p01_um")
 
@@ -74,3 +74,38 @@ def locate_findings(store, rows: list[dict]) -> list[dict]:
         frame = int(frames[np.argmin(np.abs(z - zp))]) if z.size and zp is not None and math.isfinite(zp) else None
         out.append(dict(f, frame=frame, z_mm=zp, s_mm=f["s_peak_mm"]))
     return out
+
+
+def locate_alerts_with(rows: list[dict], extremes: dict, bows: dict) -> list[dict]:
+    """:func:`locate_alerts` from what the refresh keeps per run (pipelines/fleet_carry.py):
+    ``extremes[run_id][region]`` the (frame, z, s) of its largest then smallest cell, ``bows[run_id]``
+    the (frame, z) of its largest ``|side_um|`` then ``|arch_um|``."""
+    out = []
+    for r in rows:
+        loc = {"frame": None, "z_mm": None, "s_mm": None}
+        if r["region"] == "bore":
+            b = bows.get(r["run_id"])
+            if b is not None:
+                i = 2 if "arch" in r["metric"] else 0
+                loc = {"frame": b[i], "z_mm": b[i + 1], "s_mm": None}
+        else:
+            c = (extremes.get(r["run_id"]) or {}).get(r["region"])
+            if c is not None:
+                i = 3 if _base(r["metric"]) in LOW_METRICS else 0
+                loc = {"frame": c[i], "z_mm": c[i + 1], "s_mm": c[i + 2]}
+        out.append(dict(r, **loc))
+    return out
+
+
+def nearest_frame(frames: np.ndarray, z: np.ndarray, z_mm) -> int | None:
+    """The frame whose z is nearest ``z_mm`` (the first of equals); None without frames or a z."""
+    if not z.size or z_mm is None or not math.isfinite(z_mm):
+        return None
+    return int(frames[np.argmin(np.abs(z - z_mm))])
+
+
+def place_findings(rows: list[dict], frames: np.ndarray, z: np.ndarray) -> list[dict]:
+    """Rows of ONE run (finding dicts with z_peak_mm, s_peak_mm) with the location columns set, from
+    that run's poses (``frames``, ``z``: the frames with a finite z)."""
+    return [dict(f, frame=nearest_frame(frames, z, f["z_peak_mm"]), z_mm=f["z_peak_mm"], s_mm=f["s_peak_mm"])
+            for f in rows]

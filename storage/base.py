@@ -178,6 +178,11 @@ class BoreStore(Querying, abc.ABC):
         pinned = getattr(self._pins(), "state", None)
         return pinned if pinned is not None else self._state()
 
+    def state(self) -> StoreState:
+        """The committed state reads use now: the snapshot's inside ``with self.snapshot():``, else the
+        latest (its runs and each launcher's fleet results, without reading any of them)."""
+        return self._read_state()
+
     @contextmanager
     def snapshot(self) -> Iterator[StoreState]:
         """Inside the block, every ``query``, ``read_run_table``, ``read_run_bytes``, ``run_paths``,
