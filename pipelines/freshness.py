@@ -157,6 +157,8 @@ def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: Flee
             except Exception as exc:
                 reason = _reason(exc)
                 try:
+                    if cover is None:  # what it failed on: the runs stored now (one query; failures only)
+                        cover = covered_runs(store, launcher_id)
                     store.write_fleet({"fleet_state": _state(launcher_id, "failed", started, cover, None,
                                                              limits.source, reason)}, launcher_id)
                 except Exception as exc2:  # the store cannot even take the state: say so too
