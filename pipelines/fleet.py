@@ -37,8 +37,8 @@ from sensors.trolley_geometry import TROLLEY
 
 from . import fleet_quality
 from .epochs import comparable_epochs, epoch_rows, group_epochs
-from .fleet_carry import SUMMARY_METRICS, Carry, config_hash, cover, order_key, summarise_run
-from .fleet_fold import fold_epoch, rows_table
+from .fleet_carry import SUMMARY_METRICS, Carry, config_hash, cover, order_key, summarise_run  # noqa: F401 (SUMMARY_METRICS: re-exported)
+from .fleet_fold import fold_epoch, repeat, rows_table
 from .locate import locate_alerts_with, nearest_frame
 from .plan import plan_rows
 from .settings import get_settings
@@ -170,13 +170,11 @@ def _fleet_rates(store, launcher_id: str, state) -> dict:
     """The fleet's rate per region and metric: the median over the other launchers' trends (their
     ``wear_trends`` files, read directly: a launcher's refresh never scans the whole store)."""
     vals: dict = {}
-    for lid, entry in sorted(state.fleet.items()):
-        if lid == launcher_id or "wear_trends" not in entry.files:
-            continue
-        t = store.read_fleet(lid, "wear_trends", state).to_pydict()
-        for other, region, metric, rate in zip(t["launcher_id"], t["region"], t["metric"], t["rate_um_per_shot"]):
-            if other != launcher_id and rate is not None:
-                vals.setdefault((region, metric), []).append(rate)
+    t = store.read_fleet_all("wear_trends", state, exclude=[launcher_id],
+                             columns=["launcher_id", "region", "metric", "rate_um_per_shot"]).to_pydict()
+    for other, region, metric, rate in zip(t["launcher_id"], t["region"], t["metric"], t["rate_um_per_shot"]):
+        if other != launcher_id and rate is not None:  # the old layout's file holds every launcher
+            vals.setdefault((region, metric), []).append(rate)
     return {k: _median(v) for k, v in vals.items()}
 
 
@@ -240,7 +238,7 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
         steps[ep.epoch], since[ep.epoch] = fold.carry.step_mm, int(e_shots[start]) if e_shots.size else None
         if ep.current:
             trends = part
-            map_rows = dict(fold.map_rows, epoch=[ep.epoch] * len(fold.map_rows["z_mm"])) if fold.map_rows else {}
+            map_rows = dict(fold.map_rows, epoch=repeat(ep.epoch, len(fold.map_rows["z_mm"]))) if fold.map_rows else {}
             alerts += [a for a in _alerts(launcher_id, e_runs, e_shots, e_obs, limits, fleet_rates) if a.kind != "level"]
             # the plan is the current epoch's, from the same fits as its trends (pipelines/plan.py)
             plan = plan_rows(launcher_id, e_runs, e_shots, e_obs, start, limits, config.trend)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -153,7 +153,7 @@ class Carry:
                              "s_mm": np.asarray(ep.sums.s_mm, float).tolist()}
                 arrays.update({f"e{i}_{n}": getattr(ep.sums, n) for n in RateSums.ARRAYS})
             eps.append(d)
-        doc = {"format": CARRY_FORMAT, "config": self.config, "runs": [asdict(s) for s in self.runs],
+        doc = {"format": CARRY_FORMAT, "config": self.config, "runs": [dict(s.__dict__) for s in self.runs],
                "epochs": eps, "located": self.located, "counts": self.counts}
         buf = io.BytesIO()
         np.savez(buf, doc=np.frombuffer(json.dumps(doc).encode("utf-8"), np.uint8), **arrays)

@@ -34,7 +34,7 @@ from . import fleet_quality
 from .fleet_carry import EpochCarry, RunSummary
 from .locate import place_findings
 
-__all__ = ["EpochFold", "fold_epoch", "rows_table"]
+__all__ = ["EpochFold", "fold_epoch", "repeat", "rows_table"]
 
 
 def rows_table(name: str, rows) -> pa.Table:
@@ -43,7 +43,8 @@ def rows_table(name: str, rows) -> pa.Table:
     if isinstance(rows, dict):
         if not rows:
             return schema.empty_table()
-        return pa.table({f.name: pa.array(rows[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
+        return pa.table({f.name: rows[f.name].cast(f.type) if isinstance(rows[f.name], pa.Array)
+                         else pa.array(rows[f.name], f.type, from_pandas=True) for f in schema}, schema=schema)
     return pa.Table.from_pylist([{f.name: r.get(f.name) for f in schema} for r in rows], schema=schema)
 
 
@@ -126,7 +127,12 @@ def _map_rows(launcher_id: str, sums: RateSums, latest: fleet_quality.RunCells, 
     kk, bb = np.nonzero(rm.n_runs > 0)
     k0 = int(round(rm.z_mm[0] / step))
     lat = latest.zgrid.window(k0, k0 + rm.z_mm.size)
-    regions = np.asarray(latest.bins.regions, dtype=object)
-    return {"launcher_id": [launcher_id] * kk.size, "z_mm": rm.z_mm[kk], "s_mm": rm.s_mm[bb],
-            "region": regions[latest.bins.region[bb]].tolist(), "rate_um_per_shot": rm.rate_um_per_shot[kk, bb],
-            "n_runs": rm.n_runs[kk, bb].astype(np.int64), "latest_um": lat[kk, bb]}
+    return {"launcher_id": repeat(launcher_id, kk.size), "z_mm": rm.z_mm[kk], "s_mm": rm.s_mm[bb],
+            "region": pa.array(list(latest.bins.regions), pa.string()).take(pa.array(latest.bins.region[bb])),
+            "rate_um_per_shot": rm.rate_um_per_shot[kk, bb], "n_runs": rm.n_runs[kk, bb].astype(np.int64),
+            "latest_um": lat[kk, bb]}
+
+
+def repeat(text: str, n: int) -> pa.Array:
+    """``n`` times ``text`` as an Arrow string array (a Python list of 200,000 strings is slow)."""
+    return pa.array([text], pa.string()).take(pa.array(np.zeros(n, np.int64)))

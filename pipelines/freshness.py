@@ -35,13 +35,12 @@ on exactly the runs stored now (it would fail again; ``bore refresh`` retries it
 from __future__ import annotations
 
 import re
-import time
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 
 import pyarrow as pa
 
-from analytics.errors import BoreError
+from analytics.errors import BoreError, StoreError
 from analytics.limits import MaintenanceLimits
 from storage.fleet import FLEET_SCHEMAS, RUNS_FINGERPRINT_SQL
 from storage.lease import LeaseLost, LeaseTimeout, owner_alive, this_owner
@@ -123,6 +122,14 @@ def _done_meanwhile(store, launcher_id: str, limits: MaintenanceLimits, config: 
     return dict(carry.counts)
 
 
+def _carried(store, launcher_id: str) -> bytes | None:
+    """What the launcher's last refresh carried (None: none, or gone: a refresh from scratch)."""
+    try:
+        return store.read_fleet(launcher_id, "_refresh")
+    except (OSError, StoreError):
+        return None
+
+
 def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig = FleetConfig(),
                 wait_s: float = LEASE_WAIT_S) -> dict:
     """Recompute and store one launcher's fleet datasets with its refresh state (module docstring).
@@ -141,7 +148,7 @@ def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: Flee
                     with store.snapshot() as state:
                         entry = store.fleet_entry(launcher_id)
                         tables, counts = compute_launcher(store, launcher_id, limits, config,
-                                                          previous=store.read_fleet(launcher_id, "_refresh"))
+                                                          previous=_carried(store, launcher_id))
                     cover = {k: counts[k] for k in ("n_runs", "runs_fingerprint", "last_run_id")}
                     tables["fleet_state"] = _state(launcher_id, "current", started, cover, counts, limits.source)
                     lease.check()

@@ -145,7 +145,7 @@ class BoreStore(Querying, abc.ABC):
         until the commit."""
 
     @abc.abstractmethod
-    def refresh_lease(self, launcher_id: str, wait_s: float) -> ContextManager["storage.lease.Lease"]:  # noqa: F821
+    def refresh_lease(self, launcher_id: str, wait_s: float) -> ContextManager[Any]:
         """Hold the launcher's refresh lease for the block (one refresh of a launcher at a time across
         processes and hosts), waiting up to ``wait_s`` seconds for another holder (``LeaseTimeout``)."""
 
@@ -157,6 +157,10 @@ class BoreStore(Querying, abc.ABC):
     def _view_sources(self, con, state: StoreState) -> dict[str, str]:
         """For every view of :data:`VIEW_SCHEMAS`, the SQL it selects from on DuckDB connection
         ``con`` for ``state`` (a ``read_parquet(...)`` call, or a relation registered on ``con``)."""
+
+    @abc.abstractmethod
+    def _filesystem(self):
+        """The ``pyarrow.fs`` file system the locations are on."""
 
     def _public(self, location: Location) -> Location:
         """A location as ``write_run`` returns it (the S3 store: an ``s3://`` URL)."""
@@ -289,6 +293,20 @@ class BoreStore(Querying, abc.ABC):
             return None
         with self._open(location) as fh:
             return fh.read() if is_private(name) else conform(name, pq.ParquetFile(fh).read())
+
+    def read_fleet_all(self, name: str, state: StoreState | None = None, exclude: Iterable[str] = (),
+                       columns: list[str] | None = None) -> pa.Table:
+        """Fleet dataset ``name`` of every launcher but ``exclude``, in one table (the files read in
+        parallel, without building the views)."""
+        import pyarrow.dataset as ds
+
+        state = state or self._read_state()
+        skip = set(exclude)
+        files = [str(e.files[name]) for lid, e in sorted(state.fleet.items()) if lid not in skip and name in e.files]
+        schema = FLEET_SCHEMAS[name]
+        if not files:
+            return schema.empty_table().select(columns or schema.names)
+        return ds.dataset(files, schema=schema, format="parquet", filesystem=self._filesystem()).to_table(columns=columns)
 
     def write_fleet(self, tables: Mapping[str, Any], launcher_id: str | None = None,
                     expect: str | None = None) -> str | None:

@@ -124,12 +124,13 @@ def file_lease(path: Path, launcher_id: str, wait_s: float) -> Iterator[Lease]:
     owner = this_owner()
     with open(path, "a+") as fh:
         t0 = time.monotonic()
-        pause = 0.02
+        pause, blocked = 0.02, False
         while True:
             try:
                 fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 break
             except BlockingIOError:
+                blocked = True
                 if time.monotonic() - t0 >= wait_s:
                     fh.seek(0)
                     holder = fh.read().strip() or "another process"
@@ -137,7 +138,7 @@ def file_lease(path: Path, launcher_id: str, wait_s: float) -> Iterator[Lease]:
                                        f"{wait_s:.0f} s)", file=str(path)) from None
                 time.sleep(pause)
                 pause = min(pause * 1.5, 0.5)
-        waited = time.monotonic() - t0
+        waited = time.monotonic() - t0 if blocked else 0.0
         try:
             fh.seek(0)
             fh.truncate()
@@ -167,7 +168,7 @@ class ObjectLease:
 
         owner = this_owner()
         t0 = time.monotonic()
-        pause = 0.05
+        pause, blocked = 0.05, False
         while True:
             got = self.objects.get(self.key)
             try:
@@ -188,9 +189,10 @@ class ObjectLease:
             if time.monotonic() - t0 >= wait_s:
                 raise LeaseTimeout(f"launcher {self.launcher_id}: its refresh is held by {holder} until "
                                    f"{_when(expires)} (waited {wait_s:.0f} s)", file=f"s3://{self.objects.bucket}/{self.key}")
+            blocked = True
             time.sleep(min(pause, max(0.01, expires - time.time()) + 0.01))
             pause = min(pause * 1.5, 1.0)
-        lease = Lease(self.launcher_id, owner, time.monotonic() - t0)
+        lease = Lease(self.launcher_id, owner, time.monotonic() - t0 if blocked else 0.0)
         self._thread = threading.Thread(target=self._renew, args=(lease,), daemon=True,
                                         name=f"bore-lease-{self.launcher_id}")
         self._thread.start()

@@ -17,7 +17,8 @@ Paths are relative to the store's root, ``/``-separated; ids are the exact text 
 path names a write-once object: nothing a manifest names is ever overwritten. Fleet results are
 partitioned by launcher (one entry each, ``version`` changes with every write of it); names starting
 with ``_`` are a launcher's private files (the incremental refresh's carry), not views. ``retired``
-lists what commits replaced, kept ``grace_s`` seconds for readers still on an older manifest.
+lists what commits replaced, kept ``grace_s`` seconds for readers still on an older manifest (a
+launcher's private files are deleted at once: no reader reads them).
 
 **Changes are operations, not results.** A writer stages its new objects, then describes its change
 as operations (:class:`AddRun`, :class:`DropRun`, :class:`PutFleet`) that :meth:`Changes.apply`
@@ -206,10 +207,13 @@ class Changes:
             op.apply(runs, fleet, retire)
         expired = [r for r in base.retired if now - float(r["since"]) > grace_s]
         live = {r["path"] for r in runs.values()} | {p for e in fleet.values() for p in e["files"].values()}
+        retire = [p for p in retire if p not in live]
+        # a launcher's private files are read by its next refresh only, never by a view: no grace
+        private = [p for p in retire if p.rsplit("/", 1)[-1].startswith("_")]
         retired = [r for r in base.retired if r not in expired] + [{"path": p, "since": now} for p in retire
-                                                                   if p not in live]
+                                                                   if p not in private]
         new = Manifest(base.generation + 1, new_version(), runs, fleet, retired)
-        return new, [r["path"] for r in expired if r["path"] not in live]
+        return new, [r["path"] for r in expired if r["path"] not in live] + private
 
 
 # ---------------------------------------------------------------------------- stores without a manifest

@@ -41,7 +41,6 @@ from contextlib import contextmanager
 from typing import Iterator, Optional
 from urllib.parse import urlparse
 
-import pyarrow as pa
 import pyarrow.fs as pafs
 
 from analytics.errors import StoreError
@@ -50,7 +49,7 @@ from .base import BoreStore, FleetEntry, RunEntry, StoreState
 from .fleet import FLEET_SCHEMAS
 from .ids import encode_id
 from .lease import ObjectLease
-from .manifest import LEGACY_FLEET, Changes, Manifest, new_version
+from .manifest import LEGACY_FLEET, Changes, Manifest
 from .s3cas import NOT_MODIFIED, Conflict, S3Objects
 from .tables import SCHEMAS
 
@@ -132,6 +131,9 @@ class ObjectStore(BoreStore):
 
     def _open(self, location):
         return self.fs.open_input_file(location)
+
+    def _filesystem(self):
+        return self.fs
 
     def _put(self, location, data: bytes) -> None:
         try:

@@ -48,7 +48,6 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
-import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -109,6 +108,11 @@ class Store(BoreStore):
 
     def _open(self, location):
         return pa.OSFile(str(location), "rb")
+
+    def _filesystem(self):
+        import pyarrow.fs as pafs
+
+        return pafs.LocalFileSystem()
 
     # ------------------------------------------------------------------ the committed state
     def _manifest(self) -> tuple[bytes | None, Manifest]:

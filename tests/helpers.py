@@ -85,7 +85,6 @@ def moto_server():
     """A loopback S3 server (moto) on a free port, until the block ends; yields its endpoint URL.
     Conditional writes are atomic, as on S3 (:class:`_AtomicConditionalWrites`); request logs off."""
     import logging
-    import socket
     import threading
 
     from moto.moto_server.werkzeug_app import DomainDispatcherApplication, MotoRequestHandler, create_backend_app

@@ -6,6 +6,7 @@ Runs are synthesised at the grid level (pipelines/bench/fleet_synth.py), so the 
 stored files of the real layout."""
 from __future__ import annotations
 
+import copy
 import threading
 
 import numpy as np
@@ -95,7 +96,7 @@ def test_incremental_refresh_after_each_run_equals_a_full_refresh(tmp_path, synt
     assert store.delete_run("L01-009000-a")
     assert assert_refresh_equals_full(store)["n_runs"] == 8
     # another comparable epoch (a design profile of another shape), then back to the first
-    p2 = profile.to_dict()
+    p2 = copy.deepcopy(profile.to_dict())  # the session's profile must stay as it is
     scale_profile(1.01)(p2)
     from analytics.bins import ContourBins
     from analytics.profile import BoreProfile

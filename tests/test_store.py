@@ -153,7 +153,7 @@ def test_both_stores_implement_the_interface(tmp_path):
         assert not cls.__abstractmethods__
     # what differs between the backends; writing runs and fleet results is shared (storage/base.py)
     assert {"_location", "_exists", "_open", "_state", "_transaction", "_stage", "refresh_lease", "vacuum",
-            "_view_sources"} == set(BoreStore.__abstractmethods__)
+            "_view_sources", "_filesystem"} == set(BoreStore.__abstractmethods__)
 
     class Half(BoreStore):  # forgot everything but where keys are
         def _location(self, key):

@@ -13,7 +13,7 @@ import pyarrow as pa
 from analytics.errors import StoreError
 from storage.store import Store
 
-from .fleet_synth import FleetSpec, _bins, synth_run_tables, synthesise  # noqa: F401  (re-exported)
+from .fleet_synth import FleetSpec, _bins, synth_run_tables, synthesise  # noqa: F401  (re-exported for the tests)
 from .targets import BENCH_TARGETS
 
 

@@ -131,14 +131,32 @@ def fleet(
     scale: float = typer.Option(1.0, min=1e-6, help="Fleet size relative to 20 launchers x 25 inspections x 833 "
                                                     "frames x ~250 bins (~100 M cells); 0.01 for a quick look."),
     repeat: int = typer.Option(3, min=1, help="Times each query runs (best and worst are shown)."),
+    queries: bool = typer.Option(True, "--queries/--no-queries", help="Time the queries on the synthesised fleet."),
+    refresh_runs: str = typer.Option("3,25,100", help="Runs of one launcher to time a new run's refresh against "
+                                                      "(comma-separated; empty: none)."),
+    refresh_launchers: int = typer.Option(50, min=0, help="And against one launcher of this many (3 runs each; "
+                                                          "0 or 1: not)."),
+    refresh_frames: int = typer.Option(833, min=10, help="Frames per run of the refresh cases."),
+    reference: bool = typer.Option(True, "--reference/--no-reference",
+                                   help="Time a plain ingest of one run of that size, the refresh's yardstick."),
 ):
-    """Time the queries users run on a synthesised fleet-size store.
+    """Time the queries users run on a synthesised fleet-size store, and a launcher's refresh after one
+    new run against the runs stored.
 
     The store is synthesised at the grid level (the real schemas and layout); the queries are a launcher's trend, the worst locations across the fleet, one run's map.
-    Prints the timings against their targets and the storage per inspection."""
+    Prints the timings against their targets and the storage per inspection; then the refresh after one new run (3, 25, 100 runs of one launcher; one of 50 launchers) against a refresh from scratch and a plain ingest of the run."""
     from pipelines.bench.fleet import run_fleet_bench
+    from pipelines.bench.refresh import run_refresh_bench
 
-    run_fleet_bench(store, scale, repeat, echo=typer.echo, print_table=print_table)
+    if queries:
+        run_fleet_bench(store, scale, repeat, echo=typer.echo, print_table=print_table)
+    runs = ints(refresh_runs, "--refresh-runs") if refresh_runs.strip() else []
+    if any(n < 2 for n in runs):
+        typer.echo("bore bench fleet: --refresh-runs: expected counts of at least 2 runs", err=True)
+        raise typer.Exit(2)
+    if runs or refresh_launchers > 1:
+        run_refresh_bench(runs, refresh_launchers, refresh_frames, reference, echo=lambda m: typer.echo(m, err=True),
+                          print_table=print_table)
 
 
 @bench_app.command("campaign", cls=BoreCommand)
