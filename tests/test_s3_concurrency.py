@@ -277,3 +277,54 @@ def test_concurrent_ingests_on_s3_lose_nothing_and_equal_a_sequential_ingest(s3_
         else:
             a, b = _view(s3, name), _view(local, name)
         assert a.num_rows == b.num_rows and not bit_equal(a, b), (name, bit_equal(a, b))
+
+
+def test_a_store_of_the_old_s3_layout_reads_and_two_first_writers_migrate_it(s3_env):
+    """Per-run pointers ``_current/run_id=<id>/<version>.json`` and one ``fleet/<dataset>.parquet``
+    per dataset holding every launcher, no manifest: read as they are; the first two writers, racing,
+    create the manifest (one by ``If-None-Match: *``, the other replaying on it) and split the fleet."""
+    import pyarrow.fs as pafs
+
+    from storage.base import parquet_bytes
+    from storage.ids import encode_id
+
+    src = _stores(s3_env, "legacy-src", 1)[0]
+    for li, k in ((0, 0), (0, 1), (1, 0)):
+        src.write_run(*_run(li, k))
+    limits = load_limits(src.root)
+    for lid in ("L01", "L02"):
+        freshness.refresh_one(src, lid, limits)
+    before = {n: _view(src, n) for n in FLEET_SCHEMAS}
+    old = _stores(s3_env, "legacy-old", 1)[0]
+    for rid, e in src.state().runs.items():
+        rel = e.location.removeprefix(src.base + "/")
+        for info in src.fs.get_file_info(pafs.FileSelector(e.location)):
+            src.fs.copy_file(info.path, f"{old.base}/{rel}/{info.base_name}")
+        version = rel.rsplit("/v=", 1)[1]
+        old._put(old._location(f"_current/run_id={encode_id(rid)}/{version}.json"), json.dumps(
+            {"run_id": rid, "path": f"{old.base}/{rel}", "launcher_id": e.launcher_id,
+             "shot_count": e.shot_count}).encode())
+    for name in FLEET_SCHEMAS:
+        old._put(old._location(f"fleet/{name}.parquet"), parquet_bytes(src.read_fleet_all(name)))
+    a, b = _stores(s3_env, "legacy-old")
+    assert a.objects.get(a._key("_manifest.json")) is None
+    assert sorted(a.query("SELECT run_id FROM runs").column(0).to_pylist()) == sorted(src.state().runs)
+    assert all(not bit_equal(_view(a, n), before[n]) for n in FLEET_SCHEMAS)
+
+    def writer(store, run):
+        def go(barrier):
+            _racing(store, barrier)
+            return store.write_run(*run)
+        return go
+    out = _race([writer(a, _run(0, 2)), writer(b, _run(1, 1))])
+    assert [o[0] for o in out] == ["ok", "ok"], out
+    assert a.commits["conflicts"] + b.commits["conflicts"] == 1
+    man, _ = a._manifest()
+    assert len(man.runs) == 5 and sorted(man.fleet) == ["L01", "L02"]
+    reader = _stores(s3_env, "legacy-old", 1)[0]
+    assert all(not bit_equal(_view(reader, n), before[n]) for n in FLEET_SCHEMAS)
+    # the split files of the loser were not named by the manifest: deleted
+    named = {p for e in man.fleet.values() for p in e["files"].values()}
+    listed = {i.path.removeprefix(reader.base + "/") for i in reader.fs.get_file_info(
+        pafs.FileSelector(f"{reader.base}/fleet", recursive=True)) if i.type == pafs.FileType.File}
+    assert listed - named == {f"fleet/{n}.parquet" for n in FLEET_SCHEMAS}  # the old files: their grace period
