@@ -110,8 +110,11 @@ def _done_meanwhile(store, launcher_id: str, limits: MaintenanceLimits, config: 
     """The counts of a refresh another process finished while this one waited for the lease, when it
     covers exactly the launcher's runs stored now against the same limits (else None)."""
     state = store.state()
-    row = store.read_fleet(launcher_id, "fleet_state", state)
-    carry = Carry.loads(store.read_fleet(launcher_id, "_refresh", state), config_hash(config))
+    try:
+        row = store.read_fleet(launcher_id, "fleet_state", state)
+        carry = Carry.loads(store.read_fleet(launcher_id, "_refresh", state), config_hash(config))
+    except (OSError, StoreError):  # replaced meanwhile: refresh
+        return None
     if row is None or carry is None or not row.num_rows:
         return None
     row = row.to_pylist()[0]
@@ -145,7 +148,7 @@ def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: Flee
             try:
                 store.write_fleet({"fleet_state": _state(launcher_id, "refreshing", started)}, launcher_id)
                 for attempt in range(RETRIES + 1):
-                    with store.snapshot() as state:
+                    with store.snapshot():
                         entry = store.fleet_entry(launcher_id)
                         tables, counts = compute_launcher(store, launcher_id, limits, config,
                                                           previous=_carried(store, launcher_id))
@@ -155,10 +158,9 @@ def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: Flee
                     try:  # the state row last (dicts keep their order); one commit, if nobody wrote between
                         store.write_fleet(tables, launcher_id, expect=entry.version if entry else "")
                         return counts
-                    except FleetConflict:
+                    except FleetConflict:  # another write of its results came first: again, from it
                         if attempt == RETRIES:
                             raise
-                        del state
             except LeaseLost:
                 raise
             except Exception as exc:

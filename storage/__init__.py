@@ -2,9 +2,12 @@
 
 Modules, by what they hold:
 
-* :mod:`storage.base` the store interface ``BoreStore`` and the code both stores share
-* :mod:`storage.store` the folder store ``Store`` (its committed state in :mod:`storage.manifest`, its
-  ``bore.duckdb`` in :mod:`storage.userdb`); :mod:`storage.objectstore` the S3 store ``ObjectStore``
+* :mod:`storage.base` the store interface ``BoreStore`` and the code both stores share (its read side,
+  the views and ``query``: :mod:`storage.querying`; where things are: :mod:`storage.layout`)
+* :mod:`storage.manifest` the committed state both stores keep, and the operations a commit replays
+* :mod:`storage.store` the folder store ``Store`` (its ``bore.duckdb`` in :mod:`storage.userdb`);
+  :mod:`storage.objectstore` the S3 store ``ObjectStore`` (its conditional PUTs: :mod:`storage.s3cas`)
+* :mod:`storage.lease` who holds a run's processing or a launcher's refresh, and the refresh leases
 * :mod:`storage.sandbox` read-only SQL: the statements allowed and the locked-down DuckDB connection
 * :mod:`storage.ids` the id policy and the reversible folder encoding
 * :mod:`storage.open` ``open_store(location)``: the one or the other, by location

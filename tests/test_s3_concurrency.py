@@ -180,6 +180,25 @@ def test_refresh_lease_waits_expires_and_times_out(s3_env):
             pass
 
 
+def test_a_lease_taken_over_is_lost_and_guards_the_commit(s3_env):
+    """A holder that stalled past its lease's expiry finds it taken at its next renewal: ``check``
+    (before every refresh commit) then refuses."""
+    from storage.lease import LeaseLost
+
+    [store] = _stores(s3_env, "lost", 1)
+    store.lease_ttl_s = 0.6  # renewed every 0.2 s
+    key = store._key("_leases/launcher_id=L01.json")
+    with store.refresh_lease("L01", 1.0) as lease:
+        lease.check()
+        raw, etag = store.objects.get(key)
+        store.objects.put(key, json.dumps({"launcher_id": "L01", "owner": "thief:1:1", "expires_at": time.time() + 60})
+                          .encode(), if_match=etag)
+        time.sleep(0.6)
+        with pytest.raises(LeaseLost, match="launcher L01: the refresh lease expired"):
+            lease.check()
+    assert json.loads(store.objects.get(key)[0])["owner"] == "thief:1:1"  # released without clobbering it
+
+
 # ---------------------------------------------------------------------------------------------- slow
 READER = textwrap.dedent("""
     import json, os, sys, time, traceback
