@@ -186,9 +186,18 @@ class ObjectStore(BoreStore):
         for rid, name, doc in self._pointers():
             if rid not in newest or name > newest[rid][0]:
                 newest[rid] = (name, doc)
-        runs = {rid: {"launcher_id": d["launcher_id"], "shot_count": int(d["shot_count"]),
-                      "path": d["path"].removeprefix(f"{self.base}/"), "files": None}
-                for rid, (_, d) in newest.items() if d.get("path")}
+        files_of: dict[str, list[str]] = {}  # one LIST of runs/: each version folder's files
+        sel = pafs.FileSelector(self._location("runs"), recursive=True, allow_not_found=True)
+        for info in self.fs.get_file_info(sel):
+            if info.type == pafs.FileType.File:
+                folder, _, name = info.path.removeprefix(f"{self.base}/").rpartition("/")
+                files_of.setdefault(folder, []).append(name)
+        runs = {}
+        for rid, (_, d) in newest.items():
+            if d.get("path"):
+                rel = d["path"].removeprefix(f"{self.base}/")
+                runs[rid] = {"launcher_id": d["launcher_id"], "shot_count": int(d["shot_count"]), "path": rel,
+                             "files": sorted(files_of.get(rel, []))}
         files = {n: f"fleet/{n}.parquet" for n in FLEET_SCHEMAS if self._exists(self._location(f"fleet/{n}.parquet"))}
         fleet = {LEGACY_FLEET: {"version": "legacy", "files": files}} if files else {}
         token = "legacy-" + ",".join(sorted(f"{rid}@{n}" for rid, (n, _) in newest.items()))
