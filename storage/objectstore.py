@@ -246,6 +246,16 @@ class ObjectStore(BoreStore):
                 if self._manifest()[0].commit == new.commit:  # our PUT did land (a retried request)
                     break
                 time.sleep(random.uniform(0, min(0.5, 0.01 * 2 ** min(attempt, 6))))
+            except StoreError as exc:  # no answer: did it land? (then the staged objects are named)
+                try:
+                    landed = self._manifest()[0].commit == new.commit
+                except StoreError:
+                    txn.staged.clear()  # unknown: keep them (vacuum removes them if unnamed)
+                    raise StoreError(f"commit outcome unknown ({exc.message}); run the write again",
+                                     file=self.url) from None
+                if not landed:
+                    raise
+                break
         else:
             raise StoreError(f"commit failed: {self.max_commit_attempts} other commits came first", file=self.url)
         self.commits["committed"] += 1

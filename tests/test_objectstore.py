@@ -227,3 +227,42 @@ def test_ids_are_exact_and_a_run_id_is_one_run_on_s3(s3_env, tmp_path, launcher)
     assert store.query("SELECT count(*) FROM runs").column(0).to_pylist() == [2]
     with pytest.raises(StoreError, match="refused"):
         store.query("SELECT * FROM read_text('/etc/hostname'); SELECT 1")
+
+
+def test_a_commit_whose_answer_is_lost_is_not_undone(s3_env, tmp_path, launcher, monkeypatch):
+    """The manifest PUT reaches S3 but its answer does not: the write checks whether its commit
+    landed (it did: the run is stored, its objects kept). When S3 cannot even be asked, the outcome
+    is unknown: one line says so, and the objects stay (vacuum removes them if unnamed)."""
+    store = _open(s3_env, "lost-answer")
+    real_put, real_get = store.objects.put, store.objects.get
+
+    def put_then_fail(key, data, **kw):
+        real_put(key, data, **kw)
+        if key.endswith("_manifest.json"):
+            raise StoreError("writing failed: read timeout (simulated)", file=key)
+
+    monkeypatch.setattr(store.objects, "put", put_then_fail)
+    rep = ingest_ok(_run(tmp_path, launcher, 300), store)
+    monkeypatch.setattr(store.objects, "put", real_put)
+    assert store.query("SELECT count(*) FROM runs").column(0).to_pylist() == [1]
+    assert store.read_run_table(rep.run_id, "runs", ["shot_count"]).column(0).to_pylist() == [300]
+
+    down = []
+
+    def fail(key, data, **kw):  # the server goes away as the manifest is put
+        down.append(key)
+        raise StoreError("writing failed: connection refused (simulated)", file=key)
+
+    def get_fails(key, **kw):
+        if down:
+            raise StoreError("reading failed: connection refused (simulated)", file=key)
+        return real_get(key, **kw)
+
+    monkeypatch.setattr(store.objects, "put", fail)
+    monkeypatch.setattr(store.objects, "get", get_fails)
+    with pytest.raises(StoreError, match="commit outcome unknown .*run the write again"):
+        store.write_run(*__import__("tests.test_s3_concurrency", fromlist=["_run"])._run(1, 0))
+    monkeypatch.setattr(store.objects, "get", real_get)
+    left = [i for i in store.fs.get_file_info(pafs.FileSelector(f"{store.base}/runs/launcher_id=L02", recursive=True))
+            if i.type == pafs.FileType.File]
+    assert left  # kept: the commit may have landed
