@@ -1,7 +1,8 @@
 """The fleet refresh's cost per new run against the runs stored (issue 22, item 2), for ``bore bench
 fleet``: a launcher with N-1 runs (synthesised at the grid level, pipelines/bench/fleet_synth.py) is
 refreshed once; then run N is stored and its refresh is timed (``freshness.refresh_one``: lease,
-state, incremental recompute, one commit), beside a refresh of the same N runs from scratch. The
+state, incremental recompute, commits), beside the recompute of the same N runs from scratch alone
+(``compute_launcher`` without a carry, nothing written). The
 same for one launcher among many. The reference is a plain ingest of one simulated run of the same
 size (in this process, after a warm-up, without the refresh): the target is a new run's refresh
 <= 2x that ingest, flat in N.
@@ -74,7 +75,7 @@ def refresh_case(n_runs: int, launchers: int, frames: int, limits) -> dict:
             compute_launcher(store, "L01", limits, previous=None)
         full_s = time.perf_counter() - t0
         return {"launchers": launchers, "runs_of_launcher": n_runs, "runs_stored": launchers * (n_runs - 1) + 1,
-                "new_run_refresh_s": new_s, "runs_read": counts["runs_read"], "full_refresh_s": full_s,
+                "new_run_refresh_s": new_s, "runs_read": counts["runs_read"], "scratch_compute_s": full_s,
                 "synthesis_s": synth_s, "priming_s": prime_s}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -96,12 +97,13 @@ def run_refresh_bench(runs: list[int], launchers: int, frames: int, reference: b
     for n, lc in cases:
         echo(f"refresh: {lc} launcher(s) x {n} runs of {frames} frames ...")
         rows.append(refresh_case(n, lc, frames, limits))
-    cols = ["launchers", "runs_of_launcher", "runs_stored", "new_run_refresh_s", "runs_read", "full_refresh_s"]
+    cols = ["launchers", "runs_of_launcher", "runs_stored", "new_run_refresh_s", "runs_read", "scratch_compute_s"]
     table = {c: [r[c] if not isinstance(r[c], float) else round(r[c], 3) for r in rows] for c in cols}
     if ref is not None:
         table["x_ingest"] = [round(r["new_run_refresh_s"] / ref, 3) for r in rows]
         table["ok"] = [r["new_run_refresh_s"] <= 2 * ref for r in rows]
         echo(f"refresh after one new run against the runs stored (reference: a plain ingest of the run, "
-             f"{ref:.2f} s; target new_run_refresh_s <= 2 x ingest):")
+             f"{ref:.2f} s; target new_run_refresh_s <= 2 x ingest; scratch_compute_s: the same runs "
+             "recomputed from scratch, nothing written):")
     print_table(pa.table(table))
     return {"reference_ingest_s": ref, "rows": rows}
