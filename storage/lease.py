@@ -10,8 +10,9 @@ another host's, where the caller falls back to a lease that expires (storage/cat
 **Refresh leases** (``BoreStore.refresh_lease``): the folder store holds an ``flock`` on
 ``STORE/.leases/<launcher>.lock`` (released by the kernel when its process dies); the S3 store a
 conditional object ``_leases/launcher_id=<launcher>.json`` with an expiry (:class:`ObjectLease`):
-taken by a create-if-absent PUT, or by a PUT conditional on the ETag of an expired or released one,
-renewed by the same compare-and-swap every third of its time to live, released by writing it expired.
+taken by a create-if-absent PUT, or by a PUT conditional on the ETag of an expired or released one
+(or of one whose holder is a process of this host that is gone), renewed by the same compare-and-swap
+every third of its time to live, released by writing it expired.
 A holder that could not renew in time has lost it (:meth:`Lease.check` raises :class:`LeaseLost`).
 """
 from __future__ import annotations
@@ -181,7 +182,8 @@ class ObjectLease:
                     expires, holder = float(doc["expires_at"]), str(doc.get("owner"))
                 except (ValueError, KeyError, TypeError):
                     expires, holder = 0.0, "?"  # unreadable: taken over like an expired one
-                if expires <= time.time():
+                # expired, released, or held by a process of this host that is gone (kill -9): take it
+                if expires <= time.time() or owner_alive(holder) is False:
                     self.etag = self.objects.put(self.key, self._body(owner, time.time() + self.ttl_s), if_match=etag)
                     break
             except Conflict:
