@@ -3,7 +3,7 @@
 
 Rewriting a DuckDB file costs 0.2-0.6 s on this machine, too much for every commit, so its views do
 not name the current files: each reads a glob over the version folders (``runs/*/*/*/v=*/<dataset>
-.parquet``, ``fleet/<dataset>/*.parquet``; ``hive_partitioning = false``: the ids come from the data)
+.parquet``, ``fleet/*/v=*/<dataset>.parquet``; ``hive_partitioning = false``: the ids come from the data)
 and keeps the rows of the files listed in ``STORE/_current.parquet`` (one column ``file``: the current
 version's files of every run and fleet dataset), which every commit rewrites atomically (a few ms).
 Run folders and fleet files of the old layout that are still current are listed by name. The
@@ -62,8 +62,9 @@ ROOT_SQL = (f"(CASE WHEN ends_with(current_setting('temp_directory'), {sql_strin
             f"ELSE error({sql_string(_WRONG_OPEN)}) END)")
 #: The same, glob characters escaped as storage.sandbox.duckdb_path does (``*`` -> ``[*]``).
 _GLOB_SQL = f"regexp_replace({ROOT_SQL}, '([*?\\[])', '[\\1]', 'g')"
-#: A current file's key: its path from ``run_id=`` (runs) or ``fleet/`` (fleet datasets) on.
-_KEYS = {"run": r"run_id=[^/]*/(v=[^/]*/)?[^/]*$", "fleet": r"fleet/([^/]*/)?[^/]*$"}
+#: A current file's key: its path from ``run_id=`` (runs) or ``fleet/`` (fleet datasets: ``fleet/<launcher>/v=<version>/``,
+#: or an older layout's ``fleet/<dataset>/`` or ``fleet/``) on.
+_KEYS = {"run": r"run_id=[^/]*/(v=[^/]*/)?[^/]*$", "fleet": r"fleet/([^/]*/){0,2}[^/]*$"}
 
 
 def file_key(rel: str) -> str:
@@ -83,7 +84,8 @@ def _at_root(rel: str) -> str:
 
 def _current_files(man) -> list[str]:
     files = [f"{r['path']}/{name}" for r in man.runs.values() for name in r["files"] if name.endswith(".parquet")]
-    return sorted(file_key(f) for f in files + list(man.fleet.values()))
+    fleet = [p for e in man.fleet.values() for p in e["files"].values() if p.endswith(".parquet")]
+    return sorted(file_key(f) for f in files + fleet)
 
 
 def _sources(store, man) -> dict[str, str]:
@@ -95,9 +97,9 @@ def _sources(store, man) -> dict[str, str]:
         paths[name] = globs + sorted(_at_root(duckdb_path(f"{r['path']}/{name}.parquet"))
                                      for r in runs if "/v=" not in r["path"])
     for name in FLEET_SCHEMAS:
-        p = man.fleet.get(name)
-        paths[name] = [] if p is None else [_at_root(f"fleet/{name}/*.parquet")] if p.startswith(f"fleet/{name}/") \
-            else [_at_root(duckdb_path(p))]
+        ps = [e["files"][name] for e in man.fleet.values() if name in e["files"]]
+        paths[name] = ([_at_root(f"fleet/*/v=*/{name}.parquet")] if any("/v=" in p for p in ps) else []) + \
+            sorted(_at_root(duckdb_path(p)) for p in ps if "/v=" not in p)
     out = {}
     for name, ps in paths.items():
         if not ps:
