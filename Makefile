@@ -42,7 +42,9 @@ $(STAMP): pyproject.toml | system-deps
 # (the loopback Celery deployment of tests/test_distributed.py and the PostgreSQL tests start them);
 # nginx and openssl (tests/test_deploy_security.py runs the proxy's config in nginx, with a certificate
 # made by openssl; Debian starts no nginx service where policy-rc.d forbids it, as in containers:
-# elsewhere stop it, `systemctl disable --now nginx`, the tests start their own). Without them those
+# elsewhere stop it, `systemctl disable --now nginx`, the tests start their own); chromium,
+# cloudcompare and nodejs/npm (tests/test_export_viewers.py opens the exports in three.js and
+# CloudCompare; npm installs three.js and the glTF validator into .cache/). Without them those
 # tests skip and say why, so a failed install does not stop the build.
 system-deps:
 	@SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); PKGS=""; \
@@ -51,12 +53,17 @@ system-deps:
 	ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || PKGS="$$PKGS postgresql"; \
 	command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || PKGS="$$PKGS nginx"; \
 	command -v openssl >/dev/null || PKGS="$$PKGS openssl"; \
+	test -x /usr/bin/chromium || PKGS="$$PKGS chromium"; \
+	command -v CloudCompare >/dev/null || PKGS="$$PKGS cloudcompare"; \
+	command -v npm >/dev/null || PKGS="$$PKGS nodejs npm"; \
 	if [ -n "$$PKGS" ] && command -v apt-get >/dev/null; then \
 		echo "installing Debian packages:$$PKGS"; \
-		{ $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$PKGS >/dev/null; } \
-			|| echo "note: could not install$$PKGS; the tests that need them will say so and skip"; \
+		$$SUDO apt-get update -qq || true; \
+		DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$PKGS >/dev/null 2>&1 || \
+		for p in $$PKGS; do DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$p >/dev/null \
+			|| echo "note: could not install $$p; the tests that need it will say so and skip"; done; \
 	fi; \
 	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || { echo "libusb-1.0-0 is needed by open3d"; exit 1; }
 
 clean:
-	rm -rf $(VENV) $(DEMO_DIR) bore-store .pytest_cache dagster-local
+	rm -rf $(VENV) $(DEMO_DIR) bore-store .pytest_cache dagster-local .cache
