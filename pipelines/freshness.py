@@ -38,16 +38,19 @@ import re
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 
-import pyarrow as pa
+from typing import TYPE_CHECKING
 
 from analytics.errors import BoreError, StoreError
-from analytics.limits import MaintenanceLimits
-from storage.fleet import FLEET_SCHEMAS, RUNS_FINGERPRINT_SQL
 from storage.lease import LeaseLost, LeaseTimeout, owner_alive, this_owner
 from storage.manifest import FleetConflict
+from storage.views import FLEET_DATASETS, RUNS_FINGERPRINT_SQL
 
-from .fleet import FleetConfig, compute_launcher
-from .fleet_carry import Carry, config_hash
+if TYPE_CHECKING:  # the refresh's own libraries (pipelines.fleet: SciPy, pyarrow) are loaded by a refresh,
+    import pyarrow as pa  # not by the staleness check of `bore query`
+
+    from analytics.limits import MaintenanceLimits
+
+    from .fleet import FleetConfig
 
 __all__ = ["FleetRefresh", "FleetRefreshError", "covered_runs", "fleet_status", "needs_refresh", "refresh_launchers",
            "refresh_one", "stale_launchers", "stale_note"]
@@ -59,7 +62,7 @@ RETRIES = 3
 #: How long a refresh waits for another refresh of the same launcher (s).
 LEASE_WAIT_S = 900.0
 #: The fleet datasets' views; a query naming one is told when some launcher is stale.
-FLEET_VIEWS = tuple(FLEET_SCHEMAS)
+FLEET_VIEWS = FLEET_DATASETS
 
 
 class FleetRefreshError(BoreError):
@@ -86,12 +89,16 @@ def _now() -> datetime:
 
 def covered_runs(store, launcher_id: str) -> dict:
     """The launcher's stored runs now: {'n_runs', 'runs_fingerprint', 'last_run_id'}."""
-    rows = store.query(f"SELECT * FROM ({RUNS_FINGERPRINT_SQL}) WHERE launcher_id = ?", [launcher_id]).to_pylist()
+    rows = store.rows(f"SELECT * FROM ({RUNS_FINGERPRINT_SQL}) WHERE launcher_id = ?", [launcher_id]).to_pylist()
     return rows[0] if rows else {"n_runs": 0, "runs_fingerprint": "", "last_run_id": None}
 
 
 def _state(launcher_id: str, state: str, started_at: datetime, cover: dict | None = None, counts: dict | None = None,
-           limits_source: str | None = None, reason: str | None = None) -> pa.Table:
+           limits_source: str | None = None, reason: str | None = None) -> "pa.Table":
+    import pyarrow as pa
+
+    from storage.fleet import FLEET_SCHEMAS
+
     cover, counts = cover or {}, counts or {}
     row = {"launcher_id": launcher_id, "state": state, "started_at": started_at,
            "finished_at": None if state == "refreshing" else _now(), "owner": this_owner(),
@@ -106,9 +113,11 @@ def _reason(exc: BaseException) -> str:
     return text if isinstance(exc, BoreError) else f"unexpected {type(exc).__name__}: {text}"
 
 
-def _done_meanwhile(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig) -> dict | None:
+def _done_meanwhile(store, launcher_id: str, limits: "MaintenanceLimits", config: "FleetConfig") -> dict | None:
     """The counts of a refresh another process finished while this one waited for the lease, when it
     covers exactly the launcher's runs stored now against the same limits (else None)."""
+    from .fleet_carry import Carry, config_hash
+
     state = store.state()
     try:
         row = store.read_fleet(launcher_id, "fleet_state", state)
@@ -133,10 +142,22 @@ def _carried(store, launcher_id: str) -> bytes | None:
         return None
 
 
-def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: FleetConfig = FleetConfig(),
+def compute_launcher(store, launcher_id: str, limits: "MaintenanceLimits", config: "FleetConfig", **kw):
+    """``pipelines.fleet.compute_launcher``, imported when a refresh runs (it loads the refresh's
+    libraries, which the staleness check of a query never needs)."""
+    from .fleet import compute_launcher as compute
+
+    return compute(store, launcher_id, limits, config, **kw)
+
+
+def refresh_one(store, launcher_id: str, limits: "MaintenanceLimits", config: "FleetConfig | None" = None,
                 wait_s: float = LEASE_WAIT_S) -> dict:
     """Recompute and store one launcher's fleet datasets with its refresh state (module docstring).
-    Returns the counts of ``pipelines.fleet.compute_launcher``; raises :class:`FleetRefreshError`."""
+    Returns the counts of ``pipelines.fleet.compute_launcher`` (``config``: default ``FleetConfig()``);
+    raises :class:`FleetRefreshError`."""
+    from .fleet import FleetConfig
+
+    config = config or FleetConfig()
     started = _now()
     cover: dict | None = None
     try:
@@ -177,7 +198,7 @@ def refresh_one(store, launcher_id: str, limits: MaintenanceLimits, config: Flee
         raise FleetRefreshError(launcher_id, str(exc)) from None
 
 
-def refresh_launchers(store, launchers, limits: MaintenanceLimits, config: FleetConfig = FleetConfig()) -> FleetRefresh:
+def refresh_launchers(store, launchers, limits: "MaintenanceLimits", config: "FleetConfig | None" = None) -> FleetRefresh:
     """:func:`refresh_one` of each launcher; a failure is collected, never stops the others."""
     done, failed = {}, {}
     for lid in dict.fromkeys(launchers):
@@ -190,7 +211,7 @@ def refresh_launchers(store, launchers, limits: MaintenanceLimits, config: Fleet
 
 def fleet_status(store, launchers=None) -> list[dict]:
     """The rows of view ``fleet_status`` (of ``launchers``, default all), by launcher."""
-    rows = store.query("SELECT * FROM fleet_status ORDER BY launcher_id").to_pylist()
+    rows = store.rows("SELECT * FROM fleet_status ORDER BY launcher_id").to_pylist()
     wanted = None if launchers is None else set(launchers)
     return [r for r in rows if wanted is None or r["launcher_id"] in wanted]
 

@@ -29,19 +29,25 @@ import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, ContextManager, Iterable, Iterator, Mapping, Union
-
-import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
+from typing import TYPE_CHECKING, Any, BinaryIO, ContextManager, Iterable, Iterator, Mapping, Union
 
 from analytics.errors import StoreError
 
-from .fleet import FLEET_SCHEMAS, conform
 from .layout import check_move, fleet_file, is_private, run_key
 from .manifest import LEGACY_FLEET, AddRun, Changes, DropRun, Manifest, PutFleet, ReplaceLegacyFleet, new_version
-from .querying import VIEW_SCHEMAS, VIEW_SQL, Querying, sql_string
-from .tables import DATASETS
+from .querying import VIEW_SQL, Querying, sql_string
+from .views import DATASETS, FLEET_DATASETS
+
+if TYPE_CHECKING:  # pyarrow is loaded by what writes or returns Arrow, never to read a query's rows
+    import pyarrow as pa
+
+
+def __getattr__(name: str):
+    if name == "VIEW_SCHEMAS":  # every view's Arrow schema, built when asked for (storage.querying)
+        from . import querying
+
+        return querying.VIEW_SCHEMAS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["BoreStore", "FleetEntry", "RunEntry", "check_move", "check_tables", "StoreState", "VIEW_SCHEMAS",
            "VIEW_SQL", "Location", "parquet_bytes", "run_key", "sql_string"]
@@ -86,6 +92,9 @@ def parquet_bytes(table: pa.Table) -> bytes:
     """``table`` as a zstd-compressed Parquet file. Only the string columns (ids, regions, status) are
     dictionary-encoded: Parquet's default tries a dictionary for every column and falls back for the
     measurements, which costs time and space (a run's deviation: 0.037 -> 0.020 s, 1.23 -> 0.89 MB)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     buf = pa.BufferOutputStream()
     strings = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
     pq.write_table(table, buf, compression="zstd", use_dictionary=strings)
@@ -95,6 +104,8 @@ def parquet_bytes(table: pa.Table) -> bytes:
 def check_tables(run_id: str, launcher_id: str, shot_count: int, tables: Mapping[str, pa.Table]) -> None:
     """Refuse a run's tables unless every dataset is there and its key columns hold exactly the run's
     ids (the views read the ids from the data: they must be the ones the run is stored under)."""
+    import pyarrow.compute as pc
+
     missing = set(DATASETS) - set(tables)
     if missing:
         raise StoreError(f"tables missing for run {run_id}: {sorted(missing)}")
@@ -155,7 +166,7 @@ class BoreStore(Querying, abc.ABC):
 
     @abc.abstractmethod
     def _view_sources(self, con, state: StoreState) -> dict[str, str]:
-        """For every view of :data:`VIEW_SCHEMAS`, the SQL it selects from on DuckDB connection
+        """For every view of ``storage.views.VIEW_COLUMNS``, the SQL it selects from on DuckDB connection
         ``con`` for ``state`` (a ``read_parquet(...)`` call, or a relation registered on ``con``)."""
 
     @abc.abstractmethod
@@ -271,6 +282,8 @@ class BoreStore(Querying, abc.ABC):
 
     def read_run_table(self, run_id: str, name: str, columns: list[str] | None = None) -> pa.Table:
         """One dataset (``deviation``, ``straightness``, ...) of a stored run."""
+        import pyarrow.parquet as pq
+
         with self._open(self._run_file(run_id, f"{name}.parquet")) as fh:
             return pq.ParquetFile(fh).read(columns=columns)
 
@@ -287,6 +300,10 @@ class BoreStore(Querying, abc.ABC):
     def read_fleet(self, launcher_id: str, name: str, state: StoreState | None = None):
         """Fleet dataset ``name`` of one launcher (a table with the dataset's columns), or its private
         file ``name`` (``_...``: bytes), as ``state`` has it; None if never written."""
+        import pyarrow.parquet as pq
+
+        from .fleet import conform
+
         entry = self.fleet_entry(launcher_id, state)
         location = entry.files.get(name) if entry else None
         if location is None:
@@ -299,6 +316,8 @@ class BoreStore(Querying, abc.ABC):
         """Fleet dataset ``name`` of every launcher but ``exclude``, in one table (the files read in
         parallel, without building the views)."""
         import pyarrow.dataset as ds
+
+        from .fleet import FLEET_SCHEMAS
 
         state = state or self._read_state()
         skip = set(exclude)
@@ -316,6 +335,11 @@ class BoreStore(Querying, abc.ABC):
         computed from (``""``: none yet); another write of the launcher in between makes the commit a
         ``storage.manifest.FleetConflict`` (None: no such condition). Returns the new version.
         ``launcher_id`` None: each launcher of the tables' ``launcher_id`` column, one commit each."""
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        from .fleet import conform
+
         if launcher_id is None:
             launchers = sorted({lid for t in tables.values() if isinstance(t, pa.Table)
                                 for lid in pc.unique(t["launcher_id"]).to_pylist() if lid is not None})
@@ -323,9 +347,9 @@ class BoreStore(Querying, abc.ABC):
                 self.write_fleet({n: t.filter(pc.equal(t["launcher_id"], lid)) for n, t in tables.items()
                                   if isinstance(t, pa.Table)}, lid)
             return None
-        unknown = [n for n in tables if not is_private(n) and n not in FLEET_SCHEMAS]
+        unknown = [n for n in tables if not is_private(n) and n not in FLEET_DATASETS]
         if unknown:
-            raise StoreError(f"unknown fleet dataset(s) {unknown}; expected {sorted(FLEET_SCHEMAS)}")
+            raise StoreError(f"unknown fleet dataset(s) {unknown}; expected {sorted(FLEET_DATASETS)}")
         version = new_version()
         with self._transaction() as txn:
             files = {}
@@ -342,11 +366,16 @@ class BoreStore(Querying, abc.ABC):
         legacy = base.fleet.get(LEGACY_FLEET)
         if legacy is None or any(isinstance(op, ReplaceLegacyFleet) and op.legacy == legacy for op in txn.ops):
             return
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+
+        from .fleet import conform
+
         version = new_version()
         entries: dict[str, dict[str, str]] = {}
         for name, rel in sorted(legacy["files"].items()):
             location = self._location(rel)
-            if name not in FLEET_SCHEMAS or not self._exists(location):
+            if name not in FLEET_DATASETS or not self._exists(location):
                 continue
             with self._open(location) as fh:
                 table = conform(name, pq.ParquetFile(fh).read())
@@ -363,6 +392,6 @@ class BoreStore(Querying, abc.ABC):
         """Every view's files in ``state``: each current run's file of the dataset, each launcher's."""
         out = {name: sorted(f"{e.location}/{name}.parquet" for e in state.runs.values() if e.has(f"{name}.parquet"))
                for name in DATASETS}
-        for name in FLEET_SCHEMAS:
+        for name in FLEET_DATASETS:
             out[name] = sorted(str(e.files[name]) for e in state.fleet.values() if name in e.files)
         return out

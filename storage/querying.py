@@ -7,25 +7,27 @@ file path in the views' DDL, through :func:`sql_string` (and ``storage.sandbox.d
 from __future__ import annotations
 
 import threading
-from typing import Any, Mapping, Sequence, Union
+from typing import TYPE_CHECKING, Any, Mapping, Sequence, Union
 
 import duckdb
-import pyarrow as pa
 
 from analytics.errors import StoreError
 
-from .fleet import FLEET_SCHEMAS, FLEET_VIEW_SQL
-from .sandbox import read_only_statement, sandboxed_connection
-from .tables import SCHEMAS
+from .sandbox import Rows, fetch_rows, read_only_statement, sandboxed_connection
+from .views import VIEW_SQL, view_statements
 
-__all__ = ["Params", "Querying", "VIEW_SCHEMAS", "VIEW_SQL", "sql_string"]
+if TYPE_CHECKING:  # pyarrow is loaded by what returns Arrow, never to read a query's rows (``rows``)
+    import pyarrow as pa
 
-#: Views computed in SQL over the datasets, created after them (name -> SELECT). ``wear_trends`` and
-#: ``alerts`` are fleet datasets (storage/fleet.py), filled by pipelines/fleet.py after each ingest.
-VIEW_SQL: dict[str, str] = dict(FLEET_VIEW_SQL)  # fleet_status (storage/fleet.py)
+__all__ = ["Params", "Querying", "Rows", "VIEW_SCHEMAS", "VIEW_SQL", "sql_string"]
 
-#: One view per stored dataset, with exactly these columns: the per-run datasets, then the fleet ones.
-VIEW_SCHEMAS: dict[str, pa.Schema] = {**SCHEMAS, **FLEET_SCHEMAS}
+
+def __getattr__(name: str):
+    if name == "VIEW_SCHEMAS":  # every view's Arrow schema (storage.views.VIEW_COLUMNS), built when asked for
+        from .views import VIEW_COLUMNS, arrow_schema
+
+        return {view: arrow_schema(cols) for view, cols in VIEW_COLUMNS.items()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 #: Query parameters: a list for ``?`` / ``$1`` placeholders, a dict for ``$name``.
 Params = Union[Sequence[Any], Mapping[str, Any], None]
@@ -49,13 +51,7 @@ class Querying:
     def _view_statements(self, con, state, sources: dict[str, str] | None = None) -> list[str]:
         """The CREATE VIEW statements of every view over ``sources`` (default: :meth:`_view_sources` of
         ``state``; ``con`` is where sources get registered, if any)."""
-        sources = sources if sources is not None else self._view_sources(con, state)
-        out = []
-        for name, schema in VIEW_SCHEMAS.items():
-            cols = ", ".join(f'"{f.name}"' for f in schema)
-            out.append(f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM {sources[name]}")
-        out.extend(f"CREATE OR REPLACE VIEW {name} AS {sql}" for name, sql in VIEW_SQL.items())
-        return out
+        return view_statements(sources if sources is not None else self._view_sources(con, state))
 
     def _sandbox(self, state):
         """A new sandboxed connection (``storage.sandbox``) with the views of ``state``."""
@@ -93,12 +89,21 @@ class Querying:
                     cache.pop(next(iter(cache)))
         return con.cursor()
 
-    def query(self, sql: str, params: Params = None) -> pa.Table:
+    def query(self, sql: str, params: Params = None) -> "pa.Table":
         """Run ONE read-only DuckDB statement (``storage.sandbox.READ_ONLY_KINDS``) over the views of
         the last committed state (of the snapshot inside ``snapshot()``); returns an Arrow table.
         Anything else is refused with a one-line ``StoreError``. ``params`` are bound to the
         placeholders (``?`` or ``$1`` from a list, ``$name`` from a dict), never pasted into ``sql``:
         ``store.query("SELECT * FROM runs WHERE launcher_id = ?", [launcher_id])``."""
+        return self._run(sql, params, arrow=True)
+
+    def rows(self, sql: str, params: Params = None) -> Rows:
+        """``query``'s answer as :class:`storage.sandbox.Rows` (``column_names``, ``to_pylist()``: the
+        same values as the Arrow table's), read without loading pyarrow when every column is of a
+        plain type (``bore query``, the staleness check)."""
+        return self._run(sql, params, arrow=False)
+
+    def _run(self, sql: str, params: Params, arrow: bool):
         read_only_statement(sql)
         if params is not None and not isinstance(params, Mapping):
             params = list(params)
@@ -106,7 +111,11 @@ class Querying:
         try:
             rel = con.sql(sql, params=params)
             if rel is None:  # a statement without a result
-                return pa.table({})
+                import pyarrow as pa
+
+                return pa.table({}) if arrow else Rows([], [])
+            if not arrow:
+                return fetch_rows(rel)
             fetch = getattr(rel, "to_arrow_table", None) or rel.arrow  # duckdb 2.x / 1.x
             return fetch()
         except duckdb.Error as exc:

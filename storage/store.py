@@ -10,7 +10,8 @@ write-once folder; ids encoded by ``storage.ids.encode_id``)::
           config.json   (the effective configuration, its hash and the software versions)
           run.json profile.json   (copies of the run's own metadata and design profile)
       fleet/launcher_id=L01/v=<version>/<dataset>.parquet, _refresh.bin   (storage/fleet.py)
-      _schema/<dataset>.parquet   (empty files giving each dataset's columns)
+      _schema/<dataset>.parquet   (empty files giving each dataset's columns; _schema/DIGEST says of
+                                   which columns, storage.views.SCHEMA_DIGEST)
       bore.duckdb, _current.parquet   (the views for opening with DuckDB directly, storage/userdb.py)
       .lock                       (one writer at a time; readers never take it)
       .leases/<launcher>.lock     (one refresh of a launcher at a time, storage/lease.py)
@@ -53,19 +54,16 @@ from pathlib import Path
 from typing import Iterator
 
 import duckdb
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from analytics.errors import StoreError
 
-from . import userdb
-from .base import VIEW_SCHEMAS, VIEW_SQL, BoreStore, FleetEntry, RunEntry, StoreState, parquet_bytes, sql_string
+from .base import VIEW_SQL, BoreStore, FleetEntry, RunEntry, StoreState, parquet_bytes, sql_string
 from .files import atomic_write_bytes, fsync_dir, make_dirs, write_new_file
-from .fleet import FLEET_SCHEMAS
 from .ids import encode_id
 from .lease import file_lease
 from .manifest import MANIFEST, Changes, Manifest, legacy_manifest, legacy_origin, new_version
 from .sandbox import duckdb_path
+from .views import FLEET_DATASETS, SCHEMA_DIGEST, VIEW_COLUMNS
 
 __all__ = ["Store", "VIEW_SQL"]
 
@@ -89,15 +87,36 @@ class Store(BoreStore):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"cannot create the store: {exc.strerror}", file=str(self.root)) from None
-        for name, schema in VIEW_SCHEMAS.items():
-            path = self._schema_file(name)
+        self._write_schema_files()
+        self._last: tuple[bytes, StoreState] | None = None
+
+    def _write_schema_files(self) -> None:
+        """Write ``_schema/`` (the empty files of every view's columns) when it is not of this
+        version's columns: ``_schema/DIGEST`` names them (``storage.views.SCHEMA_DIGEST``), so
+        opening a store whose files are current reads one small file and loads no pyarrow."""
+        stamp = self.root / "_schema" / "DIGEST"
+        try:
+            current = stamp.read_text().strip() == SCHEMA_DIGEST
+        except OSError:
+            current = False
+        if current and all(self._schema_file(name).exists() for name in VIEW_COLUMNS):
+            return
+        import pyarrow.parquet as pq
+
+        from .views import arrow_schema
+
+        for name, columns in VIEW_COLUMNS.items():
+            path, schema = self._schema_file(name), arrow_schema(columns)
             if not path.exists() or pq.read_schema(path) != schema:
                 atomic_write_bytes(path, parquet_bytes(schema.empty_table()))
-        self._last: tuple[bytes, StoreState] | None = None
+        try:
+            atomic_write_bytes(stamp, (SCHEMA_DIGEST + "\n").encode())
+        except OSError:  # a store this process may not write (reader credentials): checked again next time
+            pass
 
     def _schema_file(self, name: str) -> Path:
         """The empty Parquet file giving dataset ``name``'s columns (fleet datasets: ``fleet_<name>``)."""
-        return self.root / "_schema" / f"{'fleet_' if name in FLEET_SCHEMAS else ''}{name}.parquet"
+        return self.root / "_schema" / f"{'fleet_' if name in FLEET_DATASETS else ''}{name}.parquet"
 
     # ------------------------------------------------------------------ objects
     def _location(self, key: str) -> Path:
@@ -107,6 +126,8 @@ class Store(BoreStore):
         return Path(location).exists()
 
     def _open(self, location):
+        import pyarrow as pa
+
         return pa.OSFile(str(location), "rb")
 
     def _filesystem(self):
@@ -198,6 +219,8 @@ class Store(BoreStore):
                 fsync_dir(d)
         atomic_write_bytes(self.root / MANIFEST, new.dumps())
         fsync_dir(self.root)
+        from . import userdb
+
         try:
             userdb.refresh(self, new)
         except (OSError, duckdb.Error):
@@ -256,6 +279,8 @@ class Store(BoreStore):
             n += 1
         if counts is not None:
             counts.append(n)
+        from . import userdb
+
         if not userdb.up_to_date(self.root, man):
             userdb.refresh(self, man)
         return man
@@ -296,6 +321,8 @@ class Store(BoreStore):
             if expired:
                 atomic_write_bytes(self.root / MANIFEST, new.dumps())
                 fsync_dir(self.root)
+                from . import userdb
+
                 userdb.refresh(self, new)
                 for rel in expired:
                     self._remove(rel)
@@ -315,4 +342,4 @@ class Store(BoreStore):
 
     def _view_files(self, state: StoreState) -> list[str]:
         files = [f for fs in self._dataset_files(state).values() for f in fs]
-        return files + [str(self._schema_file(name)) for name in VIEW_SCHEMAS]
+        return files + [str(self._schema_file(name)) for name in VIEW_COLUMNS]

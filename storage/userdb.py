@@ -40,9 +40,8 @@ import pyarrow as pa
 
 from .base import parquet_bytes, sql_string
 from .files import atomic_write_bytes
-from .fleet import FLEET_SCHEMAS
 from .sandbox import duckdb_path
-from .tables import DATASETS
+from .views import DATASETS, FLEET_DATASETS
 
 __all__ = ["CURRENT", "STAMP", "ROOT_SQL", "file_key", "refresh", "up_to_date"]
 
@@ -96,7 +95,7 @@ def _sources(store, man) -> dict[str, str]:
         globs = [_at_root(f"runs/*/*/*/v=*/{name}.parquet")] if any("/v=" in r["path"] for r in runs) else []
         paths[name] = globs + sorted(_at_root(duckdb_path(f"{r['path']}/{name}.parquet"))
                                      for r in runs if "/v=" not in r["path"])
-    for name in FLEET_SCHEMAS:
+    for name in FLEET_DATASETS:
         ps = [e["files"][name] for e in man.fleet.values() if name in e["files"]]
         paths[name] = ([_at_root(f"fleet/*/v=*/{name}.parquet")] if any("/v=" in p for p in ps) else []) + \
             sorted(_at_root(duckdb_path(p)) for p in ps if "/v=" not in p)
