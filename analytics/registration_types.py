@@ -20,7 +20,7 @@ STATUS_NOT_CONVERGED = "not_converged"
 
 METHODS = ("p2l", "tricp", "icp")
 #: refinement stages after the fine stage (:mod:`analytics.refine`)
-REFINES = ("wear", "robust", "none")
+REFINES = ("grid", "wear", "robust", "none")
 #: coarse method names and the kernels' mode codes (the method's Table 2)
 COARSE_METHODS = COARSE_MODES
 
@@ -45,7 +45,15 @@ class RegistrationConfig:
 
     ``refine`` (after the fine stage; :mod:`analytics.refine` documents the method and its figures):
 
-    * ``"wear"`` (default): a robust point-to-line fit (Tukey biweight of scale ``refine_scale_um``,
+    * ``"grid"`` (default): after coarse and fine, the whole run is refined on its deviation grid
+      (:mod:`analytics.gridrefine`): per frame the pose together with a wear model that is the same
+      on both rails at their edges (what a profile cannot tell from an offset), then the pose alone
+      with the wear held at its running median over ``grid_smooth_frames`` frames; each pose gets its
+      95 % uncertainty, including the bound of what the data cannot separate. ``grid_wear_terms``
+      (K, shape terms per rail), ``grid_insulator_terms``, ``grid_tukey_k`` (biweight constant over
+      the frame's robust scale, at least ``grid_min_scale_um``), ``grid_hold_drop_cells``. Chosen on
+      the tuning split of :mod:`sensors.family` (docs/accuracy.md).
+    * ``"wear"``: a robust point-to-line fit (Tukey biweight of scale ``refine_scale_um``,
       default 40 um, four times the point noise) of the pose together with each rail's wear,
       ``(1 - u^2)`` times a polynomial of ``wear_terms`` (default 3) terms across the rail, so that the
       offset rests on the rail edges and not on the worn middle; a frame whose wear terms are not
@@ -73,12 +81,19 @@ class RegistrationConfig:
     engine: str = "numba"
     ransac_iterations: int = 100
     ransac_threshold_mm: float = 0.05
-    refine: str = "wear"
+    refine: str = "grid"
     refine_scale_um: float = 40.0
     refine_iterations: int = 1
     refine_step_tol_um: float = 1.0
     wear_terms: int = 3
     wear_chi2: float = 50.0
+    grid_wear_terms: int = 5
+    grid_insulator_terms: int = 4
+    grid_smooth_frames: int = 11
+    grid_tukey_k: float = 4.685
+    grid_min_scale_um: float = 2.0
+    grid_hold_drop_cells: int = 16
+    grid_rail_tilt: str = "common"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -90,6 +105,19 @@ class RegistrationConfig:
             raise ConfigError(f"expected one of {', '.join(REFINES)}, got {self.refine!r}", field="registration.refine")
         if not 1 <= self.wear_terms <= 6:
             raise ConfigError(f"expected 1 <= wear_terms <= 6, got {self.wear_terms}", field="registration.wear_terms")
+        if not 1 <= self.grid_wear_terms <= 8 or not 1 <= self.grid_insulator_terms <= 8:
+            raise ConfigError(f"expected 1 <= grid_wear_terms, grid_insulator_terms <= 8, got "
+                              f"{self.grid_wear_terms}, {self.grid_insulator_terms}", field="registration.grid_wear_terms")
+        if self.grid_smooth_frames < 1 or self.grid_hold_drop_cells < 0:
+            raise ConfigError(f"expected grid_smooth_frames >= 1 and grid_hold_drop_cells >= 0, got "
+                              f"{self.grid_smooth_frames}, {self.grid_hold_drop_cells}",
+                              field="registration.grid_smooth_frames")
+        if not (self.grid_tukey_k > 0 and self.grid_min_scale_um > 0):
+            raise ConfigError(f"expected positive grid_tukey_k and grid_min_scale_um, got {self.grid_tukey_k}, "
+                              f"{self.grid_min_scale_um}", field="registration.grid_tukey_k")
+        if self.grid_rail_tilt not in ("common", "per_rail"):
+            raise ConfigError(f"expected 'common' or 'per_rail', got {self.grid_rail_tilt!r}",
+                              field="registration.grid_rail_tilt")
         if self.refine_iterations < 1:
             raise ConfigError(f"expected refine_iterations >= 1, got {self.refine_iterations}",
                               field="registration.refine_iterations")
@@ -120,8 +148,15 @@ class RegistrationConfig:
 
     @property
     def refined(self) -> bool:
-        """Whether the refinement stage runs (``refine`` not ``"none"``, ``method`` not ``"icp"``)."""
-        return self.refine != "none" and self.method != "icp"
+        """Whether the per-frame refinement stage runs (``refine`` ``"wear"`` or ``"robust"``, ``method``
+        not ``"icp"``)."""
+        return self.refine in ("wear", "robust") and self.method != "icp"
+
+    @property
+    def grid_refined(self) -> bool:
+        """Whether the whole-run grid refinement runs (``refine = "grid"``, ``method`` not ``"icp"``):
+        :func:`analytics.bore_registration.register_bore`."""
+        return self.refine == "grid" and self.method != "icp"
 
     @property
     def effective_wear_terms(self) -> int:
@@ -155,7 +190,10 @@ class RegistrationResult:
     within ``max_iterations``; ``coarse_*``: the coarse pose the fine stage started from;
     ``coarse_ok``: the coarse fits were well-conditioned (else the fine stage started from the
     identity pose); ``status``: ``"ok"``, ``"not_converged"`` or the reason the frame could not be registered
-    (its pose is then NaN).
+    (its pose is then NaN). ``roll_u95_rad``, ``tx_u95_um``, ``ty_u95_um``: the pose's 95 %
+    uncertainty and ``ty_split_bound_um`` its systematic part that the data cannot separate from uneven
+    rail wear (:mod:`analytics.gridrefine`, eq. G3; NaN where the registration does not state it:
+    every ``refine`` but ``"grid"``).
     """
 
     roll_rad: np.ndarray
@@ -169,6 +207,15 @@ class RegistrationResult:
     coarse_ty_mm: np.ndarray
     coarse_ok: np.ndarray
     status: np.ndarray
+    roll_u95_rad: np.ndarray = None
+    tx_u95_um: np.ndarray = None
+    ty_u95_um: np.ndarray = None
+    ty_split_bound_um: np.ndarray = None
+
+    def __post_init__(self):
+        for name in ("roll_u95_rad", "tx_u95_um", "ty_u95_um", "ty_split_bound_um"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full(self.roll_rad.size, np.nan))
 
     @property
     def n_frames(self) -> int:

@@ -13,7 +13,8 @@ from analytics.deviation import DeviationGrid, RegionSummary, deviation_grid, re
 from analytics.errors import DegenerateFitError
 from analytics.events import flag_events
 from analytics.quality import RegistrationQuality, registration_quality
-from analytics.registration import RegistrationResult, register_frames
+from analytics.bore_registration import register_bore
+from analytics.registration import RegistrationResult
 from analytics.straightness import Straightness, axial_z_mm, straightness
 from sensors.runformat import Run
 
@@ -42,7 +43,7 @@ def frame_z_mm(run: Run) -> np.ndarray:
 
 
 def register_run(run: Run, config: PipelineConfig) -> RegistrationResult:
-    return register_frames(run.points, run.profile, config.registration)
+    return register_bore(run.points, run.profile, config.registration, config.deviation, frame_z_mm(run))
 
 
 def grid_run(run: Run, reg: RegistrationResult, config: PipelineConfig) -> DeviationGrid:

@@ -58,6 +58,10 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
         "coverage": np.concatenate([coverage, nan_sk]),
         "status": list(reg.status.astype(str)) + [f"skipped: {s.reason}" for s in skipped],
         "noise_um": np.concatenate([q.noise_um, nan_sk]), "pose_jump_um": np.concatenate([q.pose_jump_um, nan_sk]),
+        # the pose's 95 % uncertainty and its systematic part (analytics.gridrefine, eq. G3; NaN: not stated)
+        "roll_u95_rad": np.concatenate([reg.roll_u95_rad, nan_sk]), "tx_u95_um": np.concatenate([reg.tx_u95_um, nan_sk]),
+        "ty_u95_um": np.concatenate([reg.ty_u95_um, nan_sk]),
+        "ty_split_bound_um": np.concatenate([reg.ty_split_bound_um, nan_sk]),
         "n_glints": np.concatenate([grid.n_glints, np.zeros(len(skipped), np.int64)]).astype(np.int32),
     })
     regions = np.asarray(grid.bins.regions, dtype=object)

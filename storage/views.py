@@ -43,6 +43,8 @@ DATASET_COLUMNS: dict[str, Columns] = {
         ("coarse_roll_rad", "float64"), ("coarse_tx_mm", "float64"), ("coarse_ty_mm", "float64"),
         ("coarse_ok", "bool"), ("n_points", "int32"), ("coverage", "float64"), ("status", "string"),
         ("noise_um", "float64"), ("pose_jump_um", "float64"), ("n_glints", "int32"),
+        ("roll_u95_rad", "float64"), ("tx_u95_um", "float64"), ("ty_u95_um", "float64"),
+        ("ty_split_bound_um", "float64"),
     ],
     "deviation": KEYS + [
         ("frame", "int32"), ("z_mm", "float64"), ("bin", "int32"), ("s_mm", "float64"),

@@ -1,0 +1,303 @@
+"""Whole-run refinement of the poses on the deviation grid (``registration.refine = "grid"``).
+
+Why. The per-frame refinements (:mod:`analytics.refine`) fit each frame alone and assume that the
+rail edges next to the insulators are unworn. On a bore whose rails are worn across their whole
+width (current crowding, an old bore), whose rails wear unequally (armature lean) or whose insulators
+are eroded at the junctions (aluminium splash, the method's Fig. 9), a trimmed fit of one frame
+drops one rail's worn points or the other's and its vertical offset flips between the two (84-250 um
+frame to frame, issue 18). This stage uses what the data *can* tell:
+
+* **What a profile determines.** A rigid motion of the laser plane moves the two rails (and the two
+  insulators) in *opposite* directions along their outward normals; wear moves each surface
+  outward. So any wear that is the same on both rails (or on both insulators) is separable from the
+  pose; only the *difference* between the rails' edge levels is not (an offset ``ty`` against the
+  split of wear between the rails), and neither, on the insulators, is the difference of their mean
+  levels against ``tx``.
+* **What the data cannot separate, stated.** The fit's gauge is "the rail edges of the two rails are
+  worn equally" (one common edge level ``c``); on a bore whose edges are clean this is exact, on one
+  worn to the edges the true offset lies within ``|c|`` of the estimate (wear is outward: with edge
+  levels ``e_u, e_l >= 0`` the error ``(e_u - e_l) / 2`` is at most ``(e_u + e_l) / 2 = c``). That bound
+  is returned as ``ty_split_bound_um`` and is part of ``ty_u95_um``; it is never hidden.
+* **What changes slowly.** Wear changes slowly along z; the trolley jitters from frame to frame. So
+  the wear is estimated per frame (pass 1), smoothed along the run by a running median over
+  ``grid_smooth_frames`` frames, and each frame's pose is refitted with its wear held (pass 2): the
+  frame-to-frame part of the pose then rests on all the frame's cells, not on a few edge cells, and
+  a frame cannot jump to a mode its neighbours rule out.
+
+Model (per frame f, per cell j of a rail or insulator, deviation ``d_fj`` um at the fine pose,
+design point ``(x_j, y_j)`` mm, outward normal ``(nx_j, ny_j)``)::
+
+    d_fj = - (r_j dθ_f + nx_j dtx_f + ny_j dty_f)                         pose (mrad, um)
+           + [rail]  c_f + b_f ξ_j + (1 - u_j^2) Σ_k a_{f,rail,k} P_k(u_j)   wear, k < K
+           + [insul] Σ_l e_{f,l} P_l(η_j)                                  both insulators, l < L
+           + noise                                                         (eq. G1)
+
+``r_j = x_j ny_j - y_j nx_j`` (mm: 1 mrad moves the point r_j um along its normal), ``u`` in [-1, 1]
+across the rail arc, ``ξ = x / half chord`` (a common lean of both rails), ``η = y / half height``
+along both insulators (one shape for both), ``P_k`` Legendre polynomials. Solved per frame by
+iteratively re-weighted least squares, Tukey's biweight of ``grid_tukey_k`` times the frame's robust
+residual scale (1.4826 x MAD, at least ``grid_min_scale_um``), so that deposits, gouges and foreign
+bodies get no weight while wear is explained, not rejected; the first solve is least squares over
+the cells within ``GRID_GATE_UM``. Pass 2 (eq. G2): ``d_fj - wear_j(median_{f' in window} params)``
+against the pose alone, same weights rule. A frame whose pass 2 drops more than
+``grid_hold_drop_cells`` cells beyond pass 1 (its wear changed within the window: a band's edge, a
+gouge) keeps its pass-1 pose.
+
+Uncertainty (eq. G3, per frame, 95 %): ``u95(q) = 1.96 sqrt(var_2(q) + var_1(q) / n_w) + b(q)``
+for q in (roll, tx, ty): ``var_1`` and ``var_2`` the pose variances of passes 1 and 2 (``s^2 (A' W
+A)^-1``, s the weighted residual RMS), ``n_w`` the window; ``b`` the systematic bound: for ty
+``|c| + |ty_K - ty_{K+2}|`` (the split bound, plus the model-order term: the change of the estimate
+when the wear model gets two more terms), for tx and roll the model-order term alone. The systematic
+terms are smoothed like the wear (running median) and added linearly, not in quadrature, because
+they are correlated along the run.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .deviation import DeviationGrid
+from .profile import RAIL_REGIONS, BoreProfile
+
+__all__ = ["GRID_GATE_UM", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "running_median"]
+
+#: cells farther than this from the design take no part in a frame's first (least-squares) solve
+GRID_GATE_UM = 500.0
+#: Tukey iterations of each pass after the first solve
+GRID_IRLS = 5
+#: 1.96: the 95 % coverage factor of a normal error
+K95 = 1.959963984540054
+#: how the rails' lean (a wear term linear across the rail, not zero at its edges) is modelled
+RAIL_TILTS = ("common", "per_rail")
+
+
+@dataclass(frozen=True)
+class GridDesign:
+    """The model of eq. G1 over the grid's contour bins: ``cells`` (C,) bin indices used, ``pose``
+    (C, 3) columns (mrad, um, um), ``wear`` (C, W) columns, ``n_rail_terms`` K, ``is_rail`` (C,)."""
+
+    cells: np.ndarray
+    pose: np.ndarray
+    wear: np.ndarray
+    n_rail_terms: int
+    is_rail: np.ndarray
+    rail_pairs: tuple = ()
+
+
+@dataclass(frozen=True)
+class GridRefinement:
+    """Pose corrections and their uncertainty for F frames (all (F,)).
+
+    ``d_roll_rad``, ``d_tx_mm``, ``d_ty_mm``: the rigid motion to apply to the registered points
+    (``p' = R(d_roll) p + d_t``); ``roll_u95_rad``, ``tx_u95_um``, ``ty_u95_um``: 95 % uncertainty of
+    the refined pose (eq. G3); ``ty_split_bound_um``: the systematic part of ``ty_u95_um`` (what the
+    data cannot separate from uneven rail wear); ``edge_wear_um``: the common rail-edge level ``c``
+    (smoothed); ``held``: the frame kept its pass-1 pose; ``scale_um``: the robust residual scale;
+    ``n_cells``: cells with weight in the final fit; ``fitted``: the frame had enough cells."""
+
+    d_roll_rad: np.ndarray
+    d_tx_mm: np.ndarray
+    d_ty_mm: np.ndarray
+    roll_u95_rad: np.ndarray
+    tx_u95_um: np.ndarray
+    ty_u95_um: np.ndarray
+    ty_split_bound_um: np.ndarray
+    edge_wear_um: np.ndarray
+    held: np.ndarray
+    scale_um: np.ndarray
+    n_cells: np.ndarray
+    fitted: np.ndarray
+
+
+def _legendre(x: np.ndarray, n: int) -> np.ndarray:
+    """P_0..P_{n-1} at x (N,) -> (N, n)."""
+    out = np.ones((x.size, max(n, 1)))
+    if n > 1:
+        out[:, 1] = x
+    for k in range(2, n):
+        out[:, k] = ((2 * k - 1) * x * out[:, k - 1] - (k - 1) * out[:, k - 2]) / k
+    return out[:, :n]
+
+
+def grid_design(grid_bins, profile: BoreProfile, rail_terms: int, insulator_terms: int,
+                rail_tilt: str = "common") -> GridDesign:
+    """The columns of eq. G1 for the bins of the rails' arcs and of the insulators."""
+    bins = grid_bins
+    names = np.asarray(bins.regions, dtype=object)[bins.region]
+    rail_seg = {r: profile.rails[r].segment for r in RAIL_REGIONS}
+    on_rail = np.zeros(bins.n_bins, dtype=bool)
+    for r in RAIL_REGIONS:
+        on_rail |= bins.segment == rail_seg[r]
+    on_ins = np.array(["insulator" in str(n) for n in names]) & ~on_rail
+    cells = np.flatnonzero(on_rail | on_ins)
+    p, n = bins.point_mm[cells], bins.normal[cells]
+    pose = np.stack([p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n[:, 0], n[:, 1]], axis=1)
+    is_rail = on_rail[cells]
+    half_chord = max(profile.rails[r].half_chord_mm for r in RAIL_REGIONS)
+    ins_y = p[~is_rail, 1]
+    half_h = max(float(np.max(np.abs(ins_y))) if ins_y.size else 1.0, 1e-6)
+    cols = [is_rail.astype(float)]
+    pairs = {r: [] for r in RAIL_REGIONS}
+    for r in RAIL_REGIONS:
+        i = rail_seg[r]
+        sg = profile.segments[i]
+        on = bins.segment[cells] == i
+        if rail_tilt == "per_rail":
+            pairs[r].append(len(cols))
+            cols.append(np.where(on, p[:, 0] / half_chord, 0.0))
+        elif r == RAIL_REGIONS[0]:
+            cols.append(np.where(is_rail, p[:, 0] / half_chord, 0.0))
+        u = np.clip(2.0 * (bins.centres_mm[cells] - sg.s0_mm) / sg.length_mm - 1.0, -1.0, 1.0)
+        leg = _legendre(u, rail_terms) * (1.0 - u * u)[:, None]
+        pairs[r].extend(range(len(cols), len(cols) + rail_terms))
+        cols.extend(np.where(on, leg[:, k], 0.0) for k in range(rail_terms))
+    eta = np.clip(p[:, 1] / half_h, -1.0, 1.0)
+    leg = _legendre(eta, insulator_terms)
+    cols.extend(np.where(~is_rail, leg[:, k], 0.0) for k in range(insulator_terms))
+    rail_pairs = tuple(np.asarray(pairs[r], dtype=np.int64) for r in RAIL_REGIONS)
+    return GridDesign(cells, pose, np.stack(cols, axis=1), rail_terms, is_rail, rail_pairs)
+
+
+def running_median(values: np.ndarray, window: int, order: np.ndarray | None = None,
+                   valid: np.ndarray | None = None) -> np.ndarray:
+    """Running median of ``values`` (F,) or (F, P) over ``window`` frames in ``order`` (default
+    frame order), NaN-aware (frames not ``valid`` take no part but get a value); shrinks at the ends."""
+    v = np.asarray(values, dtype=float)
+    squeeze = v.ndim == 1
+    v = v.reshape(v.shape[0], -1)
+    f = v.shape[0]
+    order = np.arange(f) if order is None else np.asarray(order)
+    vs = v[order].copy()
+    if valid is not None:
+        vs[~np.asarray(valid)[order]] = np.nan
+    half = max(int(window) // 2, 0)
+    pad = np.full((half, vs.shape[1]), np.nan)
+    padded = np.concatenate([pad, vs, pad])
+    win = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1, axis=0)  # (F, P, w)
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(win, axis=-1)
+    out = np.empty_like(med)
+    out[order] = med
+    return out[:, 0] if squeeze else out
+
+
+def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale_um: float,
+          w0: np.ndarray | None = None, scale0: np.ndarray | None = None):
+    """Robust fit ``d ~ a x`` per frame: d (F, C) um (0 where not m), m (F, C) bool, a (C, P).
+
+    Returns x (F, P), weights (F, C), scale (F,), pose-block-ready inverse normal matrices (F, P, P),
+    residual variance s^2 (F,), ok (F,)."""
+    f, c = d.shape
+    p = a.shape[1]
+    if w0 is None:
+        w = (m & (np.abs(d) < GRID_GATE_UM)).astype(float)
+        scale = None
+    else:
+        w = w0.copy()
+        scale = scale0
+    ridge = 1e-6 * np.eye(p)
+    x = np.zeros((f, p))
+    ok = np.ones(f, dtype=bool)
+    hinv = np.tile(np.eye(p), (f, 1, 1))
+    for it in range(GRID_IRLS + 1):
+        aw = a.T[None, :, :] * w[:, None, :]            # (F, P, C)
+        h = aw @ a + ridge                               # (F, P, P)
+        g = np.einsum("fpc,fc->fp", aw, d)
+        ok = (w > 0).sum(1) > p + 2
+        h[~ok] = np.eye(p)
+        try:
+            hinv = np.linalg.inv(h)
+        except np.linalg.LinAlgError:                    # pragma: no cover - ridge keeps it regular
+            hinv = np.linalg.pinv(h)
+        x = np.einsum("fpq,fq->fp", hinv, g)
+        x[~ok] = 0.0
+        res = d - x @ a.T
+        if it == GRID_IRLS:
+            break
+        if scale is None or it > 0:
+            ar = np.where(m & (w > 0), np.abs(res), np.nan)
+            with np.errstate(all="ignore"):
+                import warnings
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mad = np.nanmedian(ar, axis=1)
+            scale = np.maximum(np.nan_to_num(1.482602218505602 * mad, nan=min_scale_um), min_scale_um)
+        z = res / (k_tukey * scale[:, None])
+        w = np.where(m & (np.abs(z) < 1.0), (1.0 - z * z) ** 2, 0.0)
+    n_eff = (w > 0).sum(1)
+    s2 = (w * res * res).sum(1) / np.maximum(w.sum(1) * (n_eff - p) / np.maximum(n_eff, 1), 1e-300)
+    return x, w, scale, hinv, s2, ok
+
+
+def _split_shapes(des: GridDesign, wear_x: np.ndarray):
+    """Columns shared by both rails and the insulators ``sym`` (C, S), the columns of the rails' shape
+    *difference* ``anti`` (C, K) and its coefficients (F, K) from pass 1's wear ``wear_x`` (F, W):
+    with ``a_up = s + t``, ``a_low = s - t`` per pair of rail columns."""
+    up, low = des.rail_pairs
+    shared = np.setdiff1d(np.arange(des.wear.shape[1]), np.concatenate([up, low]))
+    wu, wl = des.wear[:, up], des.wear[:, low]
+    sym = np.concatenate([des.wear[:, shared], wu + wl], axis=1)
+    anti = wu - wl
+    return sym, anti, 0.5 * (wear_x[:, up] - wear_x[:, low])
+
+
+def grid_refine(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 5, insulator_terms: int = 4,
+                smooth_frames: int = 11, tukey_k: float = 4.685, min_scale_um: float = 2.0,
+                hold_drop_cells: int = 16, rail_tilt: str = "common",
+                order: np.ndarray | None = None) -> GridRefinement:
+    """Refine the poses of a run from its deviation grid at the fine poses (eq. G1-G3).
+
+    ``grid`` is the run's grid (F frames) before events are flagged; only its ``trusted`` cells of the
+    rails' arcs and the insulators are used. ``order`` (F,) puts the frames in axial order (default:
+    frame order). Returns the corrections and uncertainties of :class:`GridRefinement`."""
+    f = grid.n_frames
+    if rail_tilt not in RAIL_TILTS:
+        raise ValueError(f"rail_tilt must be one of {RAIL_TILTS}, got {rail_tilt!r}")
+    des = grid_design(grid.bins, profile, rail_terms, insulator_terms, rail_tilt)
+    col = np.full(grid.bins.n_bins, -1)
+    col[des.cells] = np.arange(des.cells.size)
+    keep = grid.trusted & (col[grid.bin] >= 0) & np.isfinite(grid.deviation_um)
+    d = np.zeros((f, des.cells.size))
+    m = np.zeros((f, des.cells.size), dtype=bool)
+    d[grid.frame_pos[keep], col[grid.bin[keep]]] = grid.deviation_um[keep]
+    m[grid.frame_pos[keep], col[grid.bin[keep]]] = True
+
+    a1 = np.concatenate([-des.pose, des.wear], axis=1)
+    x1, w1, sc1, hi1, s21, ok1 = _irls(d, m, a1, tukey_k, min_scale_um)
+    # the model-order term: the same pass 1 with two more wear terms per rail and on the insulators
+    des2 = grid_design(grid.bins, profile, rail_terms + 2, insulator_terms + 2, rail_tilt)
+    a2 = np.concatenate([-des2.pose, des2.wear], axis=1)
+    x2, *_ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1)
+    var1 = s21[:, None] * np.einsum("fii->fi", hi1)[:, :3]
+
+    # pass 2: the difference between the rails' shapes held at its running median; the pose with
+    # everything the two rails (and insulators) share free per frame
+    sym, anti, a_anti = _split_shapes(des, x1[:, 3:])
+    held_s = running_median(a_anti, smooth_frames, order, ok1)
+    held_s = np.where(np.isfinite(held_s), held_s, a_anti)
+    d2 = np.where(m, d - held_s @ anti.T, 0.0)
+    x3, w3, sc3, hi3, s23, ok3 = _irls(d2, m, np.concatenate([-des.pose, sym], axis=1), tukey_k, min_scale_um,
+                                       w0=w1, scale0=sc1)
+    x3 = x3[:, :3]
+    var2 = s23[:, None] * np.einsum("fii->fi", hi3)[:, :3]
+    n1, n3 = (w1 > 0).sum(1), (w3 > 0).sum(1)
+    held = ok1 & (~ok3 | (n1 - n3 > hold_drop_cells))
+    pose = np.where(held[:, None], x1[:, :3], x3)
+    pose[~ok1 & ~ok3] = 0.0
+    var = np.where(held[:, None], var1, var2 + var1 / max(smooth_frames, 1))
+
+    order_term = running_median(np.abs(x2[:, :3] - x1[:, :3]), smooth_frames, order, ok1)
+    order_term = np.nan_to_num(order_term, nan=0.0)
+    edge = np.nan_to_num(running_median(x1[:, 3], smooth_frames, order, ok1), nan=0.0)
+    split = np.abs(edge) + order_term[:, 2]
+    u95 = K95 * np.sqrt(np.maximum(var, 0.0))
+    fitted = ok1 | ok3
+    return GridRefinement(
+        d_roll_rad=pose[:, 0] * 1e-3, d_tx_mm=pose[:, 1] * 1e-3, d_ty_mm=pose[:, 2] * 1e-3,
+        roll_u95_rad=(u95[:, 0] + order_term[:, 0]) * 1e-3, tx_u95_um=u95[:, 1] + order_term[:, 1],
+        ty_u95_um=u95[:, 2] + split, ty_split_bound_um=split, edge_wear_um=edge, held=held,
+        scale_um=np.where(held, sc1, sc3), n_cells=np.where(held, n1, n3), fitted=fitted)
