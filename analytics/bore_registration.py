@@ -16,7 +16,23 @@ from .profile import BoreProfile
 from .registration import register_frames
 from .registration_types import RegistrationConfig, RegistrationResult
 
-__all__ = ["register_bore", "apply_correction"]
+__all__ = ["register_bore", "apply_correction", "correct_grid"]
+
+
+def correct_grid(grid, corr: GridRefinement):
+    """The deviation grid at the fine poses moved to the refined poses: each cell's deviation plus the
+    normal component of the rigid correction at the bin's design point (eq. G1's pose columns),
+    ``d' = d + r dθ + nx dtx + ny dty``. Exact to first order in the correction (a few um and tens of
+    urad: the points' tangential slide and the change of the normal across a bin are below 0.1 um),
+    so the grid is computed once per run."""
+    from dataclasses import replace as _replace
+
+    p, n = grid.bins.point_mm[grid.bin], grid.bins.normal[grid.bin]
+    f = grid.frame_pos
+    th_mrad = 1e3 * np.nan_to_num(corr.d_roll_rad)[f]
+    dx_um, dy_um = 1e3 * np.nan_to_num(corr.d_tx_mm)[f], 1e3 * np.nan_to_num(corr.d_ty_mm)[f]
+    shift = (p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0]) * th_mrad + n[:, 0] * dx_um + n[:, 1] * dy_um
+    return _replace(grid, deviation_um=grid.deviation_um + shift)
 
 
 def apply_correction(reg: RegistrationResult, corr: GridRefinement) -> RegistrationResult:
@@ -43,7 +59,9 @@ def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
     """Register every frame of a run; with ``config.refine = "grid"`` refine the poses over the run.
 
     ``z_mm`` (F,) orders the frames along the bore for the running medians (default: frame order);
-    ``deviation`` is the grid the refinement works on (the run's own deviation settings)."""
+    ``deviation`` is the grid the refinement works on (the run's own deviation settings); the grid,
+    moved to the refined poses (:func:`correct_grid`), is returned with the result (``grid``) so that
+    the deviation stage does not compute it again."""
     reg = register_frames(frames, profile, config, rng)
     if not config.grid_refined or reg.n_frames == 0:
         return reg
@@ -54,4 +72,4 @@ def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
                        min_scale_um=config.grid_min_scale_um, hold_drop_cells=config.grid_hold_drop_cells,
                        rail_tilt=config.grid_rail_tilt,
                        order=order)
-    return apply_correction(reg, corr)
+    return replace(apply_correction(reg, corr), grid=correct_grid(grid, corr), grid_config=deviation)

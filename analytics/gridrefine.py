@@ -60,12 +60,13 @@ import numpy as np
 from .deviation import DeviationGrid
 from .profile import RAIL_REGIONS, BoreProfile
 
-__all__ = ["GRID_GATE_UM", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "running_median"]
+__all__ = ["GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
+           "running_median"]
 
 #: cells farther than this from the design take no part in a frame's first (least-squares) solve
 GRID_GATE_UM = 500.0
-#: Tukey iterations of each pass after the first solve
-GRID_IRLS = 5
+#: Tukey re-weightings of pass 1 after its first (least-squares) solve, and of pass 2
+GRID_IRLS = 3
 #: 1.96: the 95 % coverage factor of a normal error
 K95 = 1.959963984540054
 #: how the rails' lean (a wear term linear across the rail, not zero at its edges) is modelled
@@ -159,40 +160,59 @@ def grid_design(grid_bins, profile: BoreProfile, rail_terms: int, insulator_term
     return GridDesign(cells, pose, np.stack(cols, axis=1), rail_terms, is_rail, rail_pairs)
 
 
+def masked_median(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Median over the last axis of ``values`` where ``valid`` (NaN where none is): one sort."""
+    n = valid.sum(-1)
+    srt = np.sort(np.where(valid, values, np.inf), axis=-1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None], -1)[..., 0]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+
+
 def running_median(values: np.ndarray, window: int, order: np.ndarray | None = None,
                    valid: np.ndarray | None = None) -> np.ndarray:
-    """Running median of ``values`` (F,) or (F, P) over ``window`` frames in ``order`` (default
-    frame order), NaN-aware (frames not ``valid`` take no part but get a value); shrinks at the ends."""
+    """Running median of ``values`` (F,) or (F, P) over ``window`` frames (centred) in ``order``
+    (default frame order); frames not ``valid`` (or NaN) take no part but get a value; the window
+    shrinks at the run's ends; NaN where a window holds no valid frame."""
     v = np.asarray(values, dtype=float)
     squeeze = v.ndim == 1
     v = v.reshape(v.shape[0], -1)
     f = v.shape[0]
     order = np.arange(f) if order is None else np.asarray(order)
-    vs = v[order].copy()
+    vs = v[order]
+    ok = np.isfinite(vs)
     if valid is not None:
-        vs[~np.asarray(valid)[order]] = np.nan
+        ok &= np.asarray(valid)[order][:, None]
     half = max(int(window) // 2, 0)
-    pad = np.full((half, vs.shape[1]), np.nan)
-    padded = np.concatenate([pad, vs, pad])
-    win = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1, axis=0)  # (F, P, w)
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(win, axis=-1)
+    pad = np.zeros((half, vs.shape[1]))
+    vp = np.concatenate([pad, np.where(ok, vs, 0.0), pad])
+    okp = np.concatenate([pad.astype(bool), ok, pad.astype(bool)])
+    win = np.lib.stride_tricks.sliding_window_view(vp, 2 * half + 1, axis=0)      # (F, P, w)
+    wok = np.lib.stride_tricks.sliding_window_view(okp, 2 * half + 1, axis=0)
+    med = masked_median(win, wok)
     out = np.empty_like(med)
     out[order] = med
     return out[:, 0] if squeeze else out
 
 
 def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale_um: float,
-          w0: np.ndarray | None = None, scale0: np.ndarray | None = None):
+          w0: np.ndarray | None = None, scale0: np.ndarray | None = None, n_iter: int = GRID_IRLS):
     """Robust fit ``d ~ a x`` per frame: d (F, C) um (0 where not m), m (F, C) bool, a (C, P).
 
-    Returns x (F, P), weights (F, C), scale (F,), pose-block-ready inverse normal matrices (F, P, P),
-    residual variance s^2 (F,), ok (F,)."""
+    The normal matrices of all frames are one product, ``w @ (a_c a_c')`` (F, C) x (C, P*P). Returns
+    x (F, P), weights (F, C), scale (F,), the inverse normal matrices (F, P, P), the weighted residual
+    variance s^2 (F,) and ok (F,) (enough cells to fit)."""
     f, c = d.shape
     p = a.shape[1]
+    # cells grouped by which columns they touch (a rail cell: the pose and its rail's terms; an
+    # insulator cell: the pose and the insulator terms): each group's normal matrix is small
+    pattern = a != 0
+    groups = []
+    for key in np.unique(pattern, axis=0):
+        rows = np.flatnonzero((pattern == key).all(1))
+        cols = np.flatnonzero(key)
+        sub = a[np.ix_(rows, cols)]
+        groups.append((rows, cols, (sub[:, :, None] * sub[:, None, :]).reshape(rows.size, cols.size ** 2)))
     if w0 is None:
         w = (m & (np.abs(d) < GRID_GATE_UM)).astype(float)
         scale = None
@@ -200,34 +220,25 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
         w = w0.copy()
         scale = scale0
     ridge = 1e-6 * np.eye(p)
-    x = np.zeros((f, p))
-    ok = np.ones(f, dtype=bool)
-    hinv = np.tile(np.eye(p), (f, 1, 1))
-    for it in range(GRID_IRLS + 1):
-        aw = a.T[None, :, :] * w[:, None, :]            # (F, P, C)
-        h = aw @ a + ridge                               # (F, P, P)
-        g = np.einsum("fpc,fc->fp", aw, d)
+    for it in range(n_iter + 1):
+        h = np.zeros((f, p, p))
+        for rows, cols, outer in groups:
+            h[:, cols[:, None], cols[None, :]] += (w[:, rows] @ outer).reshape(f, cols.size, cols.size)
+        h += ridge
+        g = (w * d) @ a
         ok = (w > 0).sum(1) > p + 2
         h[~ok] = np.eye(p)
-        try:
-            hinv = np.linalg.inv(h)
-        except np.linalg.LinAlgError:                    # pragma: no cover - ridge keeps it regular
-            hinv = np.linalg.pinv(h)
-        x = np.einsum("fpq,fq->fp", hinv, g)
+        x = np.linalg.solve(h, g[..., None])[..., 0]
         x[~ok] = 0.0
         res = d - x @ a.T
-        if it == GRID_IRLS:
+        if it == n_iter:
             break
         if scale is None or it > 0:
-            ar = np.where(m & (w > 0), np.abs(res), np.nan)
-            with np.errstate(all="ignore"):
-                import warnings
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    mad = np.nanmedian(ar, axis=1)
+            mad = masked_median(np.abs(res), m & (w > 0))
             scale = np.maximum(np.nan_to_num(1.482602218505602 * mad, nan=min_scale_um), min_scale_um)
         z = res / (k_tukey * scale[:, None])
         w = np.where(m & (np.abs(z) < 1.0), (1.0 - z * z) ** 2, 0.0)
+    hinv = np.linalg.inv(h)
     n_eff = (w > 0).sum(1)
     s2 = (w * res * res).sum(1) / np.maximum(w.sum(1) * (n_eff - p) / np.maximum(n_eff, 1), 1e-300)
     return x, w, scale, hinv, s2, ok
@@ -245,7 +256,18 @@ def _split_shapes(des: GridDesign, wear_x: np.ndarray):
     return sym, anti, 0.5 * (wear_x[:, up] - wear_x[:, low])
 
 
-def grid_refine(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 5, insulator_terms: int = 4,
+def grid_refine(grid: DeviationGrid, profile: BoreProfile, **kw) -> GridRefinement:
+    """Refine the poses of a run from its deviation grid at the fine poses (eq. G1-G3); see
+    :func:`grid_refine_unlimited` for the arguments. The matrix products run on one BLAS thread
+    (``threadpoolctl``): they are small (a few hundred cells by 20 terms per frame), so threads only
+    cost, and a product's bits must not depend on how many threads the machine has."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return grid_refine_unlimited(grid, profile, **kw)
+
+
+def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 5, insulator_terms: int = 4,
                 smooth_frames: int = 11, tukey_k: float = 4.685, min_scale_um: float = 2.0,
                 hold_drop_cells: int = 16, rail_tilt: str = "common",
                 order: np.ndarray | None = None) -> GridRefinement:
@@ -271,7 +293,7 @@ def grid_refine(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 
     # the model-order term: the same pass 1 with two more wear terms per rail and on the insulators
     des2 = grid_design(grid.bins, profile, rail_terms + 2, insulator_terms + 2, rail_tilt)
     a2 = np.concatenate([-des2.pose, des2.wear], axis=1)
-    x2, *_ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1)
+    x2, *_ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1, n_iter=0)
     var1 = s21[:, None] * np.einsum("fii->fi", hi1)[:, :3]
 
     # pass 2: the difference between the rails' shapes held at its running median; the pose with
@@ -281,7 +303,7 @@ def grid_refine(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 
     held_s = np.where(np.isfinite(held_s), held_s, a_anti)
     d2 = np.where(m, d - held_s @ anti.T, 0.0)
     x3, w3, sc3, hi3, s23, ok3 = _irls(d2, m, np.concatenate([-des.pose, sym], axis=1), tukey_k, min_scale_um,
-                                       w0=w1, scale0=sc1)
+                                       w0=w1, scale0=sc1, n_iter=GRID_IRLS - 1)
     x3 = x3[:, :3]
     var2 = s23[:, None] * np.einsum("fii->fi", hi3)[:, :3]
     n1, n3 = (w1 > 0).sum(1), (w3 > 0).sum(1)

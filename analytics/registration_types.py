@@ -211,6 +211,10 @@ class RegistrationResult:
     tx_u95_um: np.ndarray = None
     ty_u95_um: np.ndarray = None
     ty_split_bound_um: np.ndarray = None
+    #: the deviation grid at these poses when the registration computed it (``refine = "grid"``:
+    #: :func:`analytics.bore_registration.register_bore`), with the settings it was computed with
+    grid: object = None
+    grid_config: object = None
 
     def __post_init__(self):
         for name in ("roll_u95_rad", "tx_u95_um", "ty_u95_um", "ty_split_bound_um"):

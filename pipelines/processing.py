@@ -48,7 +48,10 @@ def register_run(run: Run, config: PipelineConfig) -> RegistrationResult:
 
 def grid_run(run: Run, reg: RegistrationResult, config: PipelineConfig) -> DeviationGrid:
     """The deviation grid, glints dropped, with its event cells flagged (``analytics.events``)."""
-    return flag_events(deviation_grid(run.points, reg, run.profile, config.deviation), config.events)
+    grid = reg.grid if reg.grid is not None and reg.grid_config == config.deviation else None
+    if grid is None:
+        grid = deviation_grid(run.points, reg, run.profile, config.deviation)
+    return flag_events(grid, config.events)
 
 
 def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, tuple[str, ...]]:

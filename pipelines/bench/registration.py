@@ -140,6 +140,61 @@ def registration_table(br: BenchRun, repeats: int = 3, with_open3d: bool = True,
     return rows
 
 
+def default_stages(br: BenchRun, repeats: int = 3) -> list[dict]:
+    """The default registration as configured (``RegistrationConfig()``), stage by stage, each stage
+    timed from the previous stage's output (best of ``repeats``), beside the plain point-to-line fit
+    (LS coarse + p2l, no refinement) timed in the same call; the last row is the default's total over
+    the plain fit's (``default_over_plain_x``)."""
+    from analytics.deviation import DeviationConfig, deviation_grid
+    from analytics.bore_registration import correct_grid
+    from analytics.gridrefine import grid_refine
+    from analytics.refine import refine_register
+
+    frames, profile = br.frames, br.profile
+    cfg = RegistrationConfig()
+    warm = frames.subset(np.arange(min(16, frames.n_frames)))
+    co = coarse_register(warm, profile, cfg)                       # compile / load the kernels first
+    r, t, *_ = fine_register(warm, profile, co.roll_rad, np.c_[co.tx_mm, co.ty_mm], cfg)
+    rows = []
+    tc, co = timed(lambda: coarse_register(frames, profile, cfg), repeats)
+    r0, t0 = co.roll_rad, np.c_[co.tx_mm, co.ty_mm]
+    tf, (roll, t, rms, it, conv) = timed(lambda: fine_register(frames, profile, r0, t0, cfg), repeats)
+    rows.append({"stage": "coarse (LS circles + parabolas)", "seconds": tc})
+    rows.append({"stage": "fine (trimmed point-to-line)", "seconds": tf})
+    plain = tc + tf
+    total = plain
+    if cfg.refined:
+        ts, (roll, t, rms, _) = timed(lambda: refine_register(frames, profile, roll, t, cfg), repeats)
+        rows.append({"stage": f"refine ({cfg.refine}, per frame)", "seconds": ts})
+        total += ts
+    if cfg.grid_refined:
+        from analytics.registration_types import RegistrationResult
+        f = frames.n_frames
+        reg = RegistrationResult(roll, t[:, 0], t[:, 1], rms, it, conv, r0, t0[:, 0], t0[:, 1],
+                                 np.ones(f, bool), np.full(f, "ok", dtype=object))
+        dcfg = DeviationConfig()
+        deviation_grid(warm, RegistrationResult(*(getattr(reg, k)[:warm.n_frames] for k in (
+            "roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations", "converged", "coarse_roll_rad", "coarse_tx_mm",
+            "coarse_ty_mm", "coarse_ok", "status"))), profile, dcfg)
+        tg, grid = timed(lambda: deviation_grid(frames, reg, profile, dcfg), repeats)
+        tr, corr = timed(lambda: grid_refine(grid, profile, rail_terms=cfg.grid_wear_terms,
+                                             insulator_terms=cfg.grid_insulator_terms,
+                                             smooth_frames=cfg.grid_smooth_frames, tukey_k=cfg.grid_tukey_k,
+                                             min_scale_um=cfg.grid_min_scale_um,
+                                             hold_drop_cells=cfg.grid_hold_drop_cells,
+                                             rail_tilt=cfg.grid_rail_tilt), repeats)
+        tk, _ = timed(lambda: correct_grid(grid, corr), repeats)
+        rows.append({"stage": "(the deviation grid at the fine poses: the deviation stage's own work, done once "
+                              "here instead of after; not counted)", "seconds": tg})
+        rows.append({"stage": "grid refine: the fit (eq. G1-G3)", "seconds": tr})
+        rows.append({"stage": "grid refine: the grid moved to the refined poses", "seconds": tk})
+        total += tr + tk
+    rows.append({"stage": f"default total (refine = {cfg.refine!r})", "seconds": total})
+    rows.append({"stage": "plain point-to-line fit (coarse + fine), same run", "seconds": plain})
+    rows.append({"stage": "default_over_plain_x", "seconds": total / plain})
+    return rows
+
+
 def live_table(br: BenchRun, chunks=(1, 8, 32)):
     """Throughput of live registration (frames pushed one by one, registered ``chunk`` at a time)."""
     frames = [(f, br.frames.xy[f, :br.frames.counts[f]]) for f in range(br.frames.n_frames)]
@@ -153,15 +208,19 @@ def live_table(br: BenchRun, chunks=(1, 8, 32)):
     return rows
 
 
-def summary_rows(rows: list[dict], live: list[dict]) -> list[dict]:
+def summary_rows(rows: list[dict], live: list[dict], stages: list[dict] | None = None) -> list[dict]:
     """The figures against their targets: the default's time and pose error, the speed-up over the
     Open3D peer, live throughput."""
     default = next(r for r in rows if r["fine"] == "p2l")
     t = BENCH_TARGETS
-    out = [_row(t["registration_s"], "default registration total_s (LS coarse + p2l)", default["total_s"]),
+    out = [_row(t["registration_s"], "plain point-to-line total_s (LS coarse + p2l, no refinement)",
+                default["total_s"]),
            {"figure": "default pose_p99_um", "value": default["pose_p99_um"],
             "target": f"<= {ACCEPTANCE.pose_p99_um:g} um", "met": bool(default["pose_p99_um"] <= ACCEPTANCE.pose_p99_um)},
            _row(t["live_frames_per_s"], "live frames_per_s (chunk 1)", live[0]["frames_per_s"])]
+    if stages:
+        ratio = next(r["seconds"] for r in stages if r["stage"] == "default_over_plain_x")
+        out.insert(1, _row(t["default_over_plain_x"], "default registration as configured / plain fit (x)", ratio))
     peers = [r for r in rows if r["fine"].startswith("open3d")]
     if peers:
         alone, fine_only = peers

@@ -44,6 +44,8 @@ BENCH_TARGETS = _targets(
     Target("registration_s", "<=", 0.25, "s"),                  # 833 frames x 2,000 points, LS coarse + p2l
     Target("speedup_over_open3d_x", ">=", 50.0, "x"),           # Open3D alone, its total / ours
     Target("live_frames_per_s", ">=", 600.0, "frames/s"),       # register_stream, chunk of 1
+    # issue 18: the default as configured (grid refinement included) over the plain p2l fit, same run
+    Target("default_over_plain_x", "<=", 1.5, "x"),
     # bore bench ingest (issue 4): whole `bore ingest` processes, start-up and refresh included
     Target("ingest_833_wall_s", "<=", 2.0, "s"),                # one 833-frame x 2,000-point run
     Target("batch_s_per_run_after_first", "<=", 0.6, "s"),      # a batch of 6 such runs, (total - single) / 5

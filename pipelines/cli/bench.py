@@ -53,16 +53,19 @@ def registration(
     Each coarse method followed by TrICP, then plain ICP,
     the point-to-line variant (the default) and Open3D's ICP on the same frames; pose errors against
     the simulated truth. Then live registration throughput, and the figures against their targets."""
-    from pipelines.bench.registration import bench_run, live_table, registration_table, summary_rows
+    from pipelines.bench.registration import bench_run, default_stages, live_table, registration_table, summary_rows
 
     br = bench_run(run_dir, frames, points, shots, seed)
     typer.echo(f"run: {br.label}; {br.frames.n_frames} frames, {int(br.frames.counts.sum())} points")
     rows = registration_table(br, repeats=repeats, with_open3d=open3d)
     print_table(rows_table(rows))
+    typer.echo("The default registration as configured, stage by stage (best of the repeats, seconds):")
+    stages = default_stages(br, repeats=repeats)
+    print_table(rows_table(stages))
     live = live_table(br)
-    typer.echo("Live registration (frames pushed one at a time, registered per chunk):")
+    typer.echo("Live registration (frames pushed one at a time, registered per chunk; coarse + fine only):")
     print_table(rows_table(live))
-    print_table(rows_table(summary_rows(rows, live)))
+    print_table(rows_table(summary_rows(rows, live, stages)))
 
 
 @bench_app.command("ingest", cls=BoreCommand)
