@@ -19,10 +19,12 @@ frame to frame, issue 18). This stage uses what the data *can* tell:
   levels ``e_u, e_l >= 0`` the error ``(e_u - e_l) / 2`` is at most ``(e_u + e_l) / 2 = c``). That bound
   is returned as ``ty_split_bound_um`` and is part of ``ty_u95_um``; it is never hidden.
 * **What changes slowly.** Wear changes slowly along z; the trolley jitters from frame to frame. So
-  the wear is estimated per frame (pass 1), smoothed along the run by a running median over
-  ``grid_smooth_frames`` frames, and each frame's pose is refitted with its wear held (pass 2): the
-  frame-to-frame part of the pose then rests on all the frame's cells, not on a few edge cells, and
-  a frame cannot jump to a mode its neighbours rule out.
+  the wear is estimated per frame (pass 1); the part of it that a frame determines worst, the
+  *difference* between the two rails' shapes, is smoothed along the run by a running median over
+  ``grid_smooth_frames`` frames and held, and each frame's pose is refitted with everything the two
+  rails and the insulators share left free per frame (pass 2): the frame-to-frame part of the pose
+  then rests on all the frame's cells, not on a few edge cells, and a frame cannot jump to a mode
+  its neighbours rule out.
 
 Model (per frame f, per cell j of a rail or insulator, deviation ``d_fj`` um at the fine pose,
 design point ``(x_j, y_j)`` mm, outward normal ``(nx_j, ny_j)``)::
@@ -33,23 +35,28 @@ design point ``(x_j, y_j)`` mm, outward normal ``(nx_j, ny_j)``)::
            + noise                                                         (eq. G1)
 
 ``r_j = x_j ny_j - y_j nx_j`` (mm: 1 mrad moves the point r_j um along its normal), ``u`` in [-1, 1]
-across the rail arc, ``ξ = x / half chord`` (a common lean of both rails), ``η = y / half height``
-along both insulators (one shape for both), ``P_k`` Legendre polynomials. Solved per frame by
-iteratively re-weighted least squares, Tukey's biweight of ``grid_tukey_k`` times the frame's robust
-residual scale (1.4826 x MAD, at least ``grid_min_scale_um``), so that deposits, gouges and foreign
-bodies get no weight while wear is explained, not rejected; the first solve is least squares over
-the cells within ``GRID_GATE_UM``. Pass 2 (eq. G2): ``d_fj - wear_j(median_{f' in window} params)``
-against the pose alone, same weights rule. A frame whose pass 2 drops more than
-``grid_hold_drop_cells`` cells beyond pass 1 (its wear changed within the window: a band's edge, a
-gouge) keeps its pass-1 pose.
+across the rail arc, ``ξ = x / half chord`` (a lean of the rails: one term for both, or one per rail
+with ``rail_tilt = "per_rail"``, which leaves the roll to the insulators), ``η = y / half height``
+along both insulators (one shape for both), ``P_k`` Legendre polynomials. Solved for all frames at
+once (normal matrices from one product per group of cells) by iteratively re-weighted least squares:
+least squares over the cells within ``GRID_GATE_UM``, then ``GRID_IRLS`` re-weightings by Tukey's
+biweight of ``grid_tukey_k`` times the frame's robust residual scale (1.4826 x MAD, at least
+``grid_min_scale_um``), so that deposits, gouges and foreign bodies get no weight while wear is
+explained, not rejected. Pass 2 (eq. G2): ``d_fj - Σ_k t̃_{f,k} (U_k - L_k)_j`` against the pose and
+the shared terms, ``t = (a_up - a_low) / 2`` the rails' shape difference, ``t̃`` its running median. A
+frame whose pass 2 drops more than ``grid_hold_drop_cells`` cells beyond pass 1 (its wear changed
+within the window: a band's edge, a gouge) keeps its pass-1 pose. A frame with fewer than
+``rail_terms + MIN_RAIL_CELLS_EXTRA`` cells on either rail is not refined (no gauge): it keeps its
+fine pose and states no uncertainty.
 
 Uncertainty (eq. G3, per frame, 95 %): ``u95(q) = 1.96 sqrt(var_2(q) + var_1(q) / n_w) + b(q)``
 for q in (roll, tx, ty): ``var_1`` and ``var_2`` the pose variances of passes 1 and 2 (``s^2 (A' W
-A)^-1``, s the weighted residual RMS), ``n_w`` the window; ``b`` the systematic bound: for ty
-``|c| + |ty_K - ty_{K+2}|`` (the split bound, plus the model-order term: the change of the estimate
-when the wear model gets two more terms), for tx and roll the model-order term alone. The systematic
-terms are smoothed like the wear (running median) and added linearly, not in quadrature, because
-they are correlated along the run.
+A)^-1``, s the weighted residual RMS), ``n_w`` the window (for a frame that kept its pass-1 pose,
+``var_1`` alone); ``b`` the systematic bound: for ty ``|c| / min ny + |ty_K - ty_{K+2}|`` (the split
+bound: an edge level c can hide an offset up to c over the smallest rail normal's y component; plus
+the model-order term, the change of the estimate when the wear model gets two more terms), for tx
+and roll the model-order term alone. The systematic terms are smoothed like the wear (running
+median) and added linearly, not in quadrature, because they are correlated along the run.
 """
 from __future__ import annotations
 
@@ -69,6 +76,8 @@ GRID_GATE_UM = 500.0
 GRID_IRLS = 3
 #: 1.96: the 95 % coverage factor of a normal error
 K95 = 1.959963984540054
+#: a frame is refined when each rail keeps at least ``rail_terms`` + this many cells in pass 1
+MIN_RAIL_CELLS_EXTRA = 6
 #: how the rails' lean (a wear term linear across the rail, not zero at its edges) is modelled
 RAIL_TILTS = ("common", "per_rail")
 
@@ -290,6 +299,13 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
 
     a1 = np.concatenate([-des.pose, des.wear], axis=1)
     x1, w1, sc1, hi1, s21, ok1 = _irls(d, m, a1, tukey_k, min_scale_um)
+    # the gauge needs both rails: a frame with too few cells on either (cut off, occluded) is not
+    # refined (it keeps its fine pose, its uncertainty is not stated)
+    both = np.ones(f, dtype=bool)
+    for seg in (profile.rails[r].segment for r in RAIL_REGIONS):
+        on = grid.bins.segment[des.cells] == seg
+        both &= ((w1 > 0) & on[None, :]).sum(1) >= rail_terms + MIN_RAIL_CELLS_EXTRA
+    ok1 &= both
     # the model-order term: the same pass 1 with two more wear terms per rail and on the insulators
     des2 = grid_design(grid.bins, profile, rail_terms + 2, insulator_terms + 2, rail_tilt)
     a2 = np.concatenate([-des2.pose, des2.wear], axis=1)
@@ -309,15 +325,19 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     n1, n3 = (w1 > 0).sum(1), (w3 > 0).sum(1)
     held = ok1 & (~ok3 | (n1 - n3 > hold_drop_cells))
     pose = np.where(held[:, None], x1[:, :3], x3)
-    pose[~ok1 & ~ok3] = 0.0
     var = np.where(held[:, None], var1, var2 + var1 / max(smooth_frames, 1))
 
     order_term = running_median(np.abs(x2[:, :3] - x1[:, :3]), smooth_frames, order, ok1)
     order_term = np.nan_to_num(order_term, nan=0.0)
     edge = np.nan_to_num(running_median(x1[:, 3], smooth_frames, order, ok1), nan=0.0)
-    split = np.abs(edge) + order_term[:, 2]
+    # a shift dty moves a rail cell by ny dty along its normal, ny >= cos of the arc's half angle:
+    # the edge level c explains an offset of up to |c| / min ny
+    ny_min = max(float(np.min(np.abs(des.pose[des.is_rail, 2]))), 0.5) if des.is_rail.any() else 1.0
+    split = np.abs(edge) / ny_min + order_term[:, 2]
     u95 = K95 * np.sqrt(np.maximum(var, 0.0))
-    fitted = ok1 | ok3
+    ok3 &= both
+    fitted = both & (ok1 | ok3)
+    pose[~fitted] = 0.0
     return GridRefinement(
         d_roll_rad=pose[:, 0] * 1e-3, d_tx_mm=pose[:, 1] * 1e-3, d_ty_mm=pose[:, 2] * 1e-3,
         roll_u95_rad=(u95[:, 0] + order_term[:, 0]) * 1e-3, tx_u95_um=u95[:, 1] + order_term[:, 1],

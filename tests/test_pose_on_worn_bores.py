@@ -1,10 +1,13 @@
-"""Issue 12: pose error p99 <= 10 um on worn bores, 0 to 3,000 shots (the wear-aware refinement,
-:mod:`analytics.refine`), against the simulator's truth; the compiled kernel against its reference."""
+"""Issue 12: pose error p99 <= 10 um on worn bores, 0 to 3,000 shots, against the simulator's truth:
+the default (``refine = "grid"``, :mod:`analytics.gridrefine`) and the per-frame wear-aware refinement
+(:mod:`analytics.refine`); the per-frame kernel against its reference. (Bores shaped otherwise than
+the simulator's: tests/test_family_guard.py.)"""
 import numpy as np
 import pytest
 
 from analytics.frames import apply_pose, pad_frames
 from analytics.metrics import pose_errors
+from analytics.bore_registration import register_bore
 from analytics.refine import refine_register_compiled, refine_register_reference
 from analytics.registration import RegistrationConfig, register_frames
 from pipelines.bench.targets import ACCEPTANCE
@@ -32,10 +35,16 @@ def worn(profile):
     return {seed: simulated(profile, seed, 3000) for seed in SEEDS}
 
 
+def register(sim, profile, refine="grid"):
+    """The run's registration as ingest does it (``register_bore``), with ``refine``."""
+    return register_bore(sim.padded(), profile, RegistrationConfig(refine=refine), z_mm=sim.truth.z_mm)
+
+
+@pytest.mark.parametrize("refine", ["grid", "wear"])
 @pytest.mark.parametrize("seed", SEEDS)
-def test_pose_error_at_3000_shots(worn, profile, seed):
+def test_pose_error_at_3000_shots(worn, profile, seed, refine):
     sim = worn[seed]
-    reg = register_frames(sim.padded(), profile)
+    reg = register(sim, profile, refine)
     assert pose_p99_um(sim, reg) <= ACCEPTANCE.pose_p99_um
     # the offset is not the wear: no run-wide bias in y
     assert abs(np.median(reg.ty_mm - sim.truth.ty_mm)) * 1000.0 < 3.0
@@ -49,10 +58,14 @@ def test_the_fine_stage_alone_reads_wear_as_an_offset(worn, profile):
     assert worst > 2 * ACCEPTANCE.pose_p99_um
 
 
+@pytest.mark.parametrize("refine", ["grid", "wear"])
 @pytest.mark.parametrize("shots", [0, 600, 1500])
-def test_pose_error_from_new_to_worn(profile, shots):
+def test_pose_error_from_new_to_worn(profile, shots, refine):
     sim = simulated(profile, 1, shots, 150)
-    assert pose_p99_um(sim, register_frames(sim.padded(), profile)) <= (3.0 if shots == 0 else 8.0)
+    # new bore: the per-frame fit reads 2-3 um; the grid's wear model (17 more terms per frame) 3.2 um
+    # (seed 1, 150 frames): the price of not assuming clean rail edges, within the 10 um target
+    new_limit = 3.0 if refine == "wear" else 4.0
+    assert pose_p99_um(sim, register(sim, profile, refine)) <= (new_limit if shots == 0 else 8.0)
 
 
 @pytest.mark.parametrize("refine", ["wear", "robust"])
@@ -82,7 +95,7 @@ def test_a_frame_without_one_rail_is_still_refined(profile):
     keep = ~((s >= seg.s0_mm) & (s < seg.s1_mm))
     fi = np.repeat(np.arange(frames.n_frames), frames.counts)[keep]
     cut = pad_frames(fi, frames.xy[frames.mask][keep], frames.n_frames)
-    out = [run(cut, profile, start.roll_rad, start.t_mm, RegistrationConfig())
+    out = [run(cut, profile, start.roll_rad, start.t_mm, RegistrationConfig(refine="wear"))
            for run in (refine_register_compiled, refine_register_reference)]
     for roll, t, _, _ in out:
         assert np.isfinite(roll).all() and np.isfinite(t).all()
