@@ -62,6 +62,17 @@ class ForeignBody:
                 & (np.abs(z - self.z_mm) <= 0.5 * self.length_z_mm + margin_z_mm))
 
 
+def bow_centre_line_mm(z_mm, shots: float, bore_length_mm: float, bow_side_mm: float, bow_arch_mm: float,
+                       bow_growth_per_kshot: float) -> tuple[np.ndarray, np.ndarray]:
+    """A centre line bent into a side and an arch bow (mm) that grow with shots."""
+    z = np.asarray(z_mm, float)
+    g = 1.0 + bow_growth_per_kshot * shots / 1000.0
+    x = z / bore_length_mm
+    side = g * bow_side_mm * (np.sin(np.pi * x) + 0.15 * np.sin(3 * np.pi * x))
+    arch = g * bow_arch_mm * (np.sin(np.pi * x) - 0.1 * np.sin(2 * np.pi * x))
+    return side, arch
+
+
 @dataclass(frozen=True)
 class LauncherModel:
     """A launcher's bore as a function of contour coordinate s, axial z and shot count.
@@ -172,12 +183,8 @@ class LauncherModel:
 
     def centre_line_mm(self, z_mm, shots: float) -> tuple[np.ndarray, np.ndarray]:
         """Bore centre line (side u, arch v) in mm at axial z, relative to a straight line."""
-        z = np.asarray(z_mm, float)
-        g = 1.0 + self.bow_growth_per_kshot * shots / 1000.0
-        x = z / self.bore_length_mm
-        side = g * self.bow_side_mm * (np.sin(np.pi * x) + 0.15 * np.sin(3 * np.pi * x))
-        arch = g * self.bow_arch_mm * (np.sin(np.pi * x) - 0.1 * np.sin(2 * np.pi * x))
-        return side, arch
+        return bow_centre_line_mm(z_mm, shots, self.bore_length_mm, self.bow_side_mm, self.bow_arch_mm,
+                                  self.bow_growth_per_kshot)
 
     def describe(self) -> dict:
         d = asdict(self)
@@ -197,6 +204,9 @@ class ScanConfig:
     point_noise_um: float = 10.0
     outlier_fraction: float = 0.008
     occlusion_deg: float = 7.0
+    #: centre of the occluded sector, degrees about the profile centroid (90: upper rail, -90: lower
+    #: rail, 0/180: an insulator); None draws it per run from the rng, as before
+    occlusion_centre_deg: float | None = None
     max_roll_deg: float = 4.0
     max_offset_mm: float = 2.0
     range_noise_mm: float = 0.02
@@ -304,7 +314,9 @@ def simulate_run(launcher: LauncherModel, shots: int, rng: np.random.Generator,
     sign = np.where(rng.uniform(size=out.sum()) < 0.7, 1.0, -1.0)
     p[out] += ray[out] * (sign * rng.uniform(0.3, 4.0, out.sum()))[:, None]
     ang = np.rad2deg(np.arctan2(ray[:, 1], ray[:, 0]))
-    occ_centre = rng.uniform(-180, 180)
+    occ_centre = rng.uniform(-180, 180)  # drawn even when fixed: the rest of the stream is unchanged
+    if scan.occlusion_centre_deg is not None:
+        occ_centre = float(scan.occlusion_centre_deg)
     occluded = np.abs(np.mod(ang - occ_centre + 180, 360) - 180) <= 0.5 * scan.occlusion_deg
     keep = ~occluded
     fi, p = fi[keep], p[keep]
