@@ -30,7 +30,8 @@ from .runformat import default_profile_path, load_profile
 from .simulator import LauncherModel, ScanConfig, SimulatedRun, default_foreign_body, simulate_run
 
 __all__ = ["DESIGNS", "Member", "TUNING", "HELD_OUT", "TUNING_SEEDS", "HELD_OUT_SEEDS", "MEMBERS", "SPLITS",
-           "design_profile", "member_bore", "member_scan", "simulate_member", "has_unworn_reference", "split_of"]
+           "design_profile", "member_bore", "member_scan", "simulate_member", "has_unworn_reference", "split_of",
+           "true_bore_size_mm"]
 
 #: design name -> keyword arguments of ``sensors.profiles.rail_insulator_profile`` (None: the default file)
 DESIGNS: dict[str, dict | None] = {
@@ -199,3 +200,35 @@ def has_unworn_reference(member: Member, shots: int = 3000, seeds: tuple[int, ..
                 if np.median(dev_um) > tol_um:
                     return False
     return True
+
+
+def _surface_by(bore, regions, axis: int):
+    """For each of ``regions``: (coordinate along ``axis`` (0 x, 1 y), s_mm, point, normal), densely
+    sampled and sorted by that coordinate."""
+    prof = bore.profile
+    out = []
+    for region in regions:
+        segs = [sg for sg in prof.segments if sg.region == region]
+        s = np.concatenate([np.linspace(sg.s0_mm, sg.s1_mm, 2000, endpoint=False) for sg in segs])
+        q, n = prof.point_at(s)
+        order = np.argsort(q[:, axis])
+        out.append((q[order, axis], s[order], q[order], n[order]))
+    return out
+
+
+def true_bore_size_mm(bore, shots: float, kind: str, position_mm, z_mm) -> np.ndarray:
+    """The true bore size after ``shots`` at axial ``z_mm``: ``kind`` "height" (upper rail to lower
+    rail at x = ``position_mm``) or "width" (left insulator to right insulator at y = ``position_mm``),
+    the design's plus the two surfaces' deviations projected on that axis (first order in the
+    deviation). ``position_mm`` and ``z_mm`` broadcast together."""
+    if kind not in ("height", "width"):
+        raise ValueError(f"expected 'height' or 'width', got {kind!r}")
+    axis, other, regions = (0, 1, RAIL_REGIONS) if kind == "height" else (1, 0, ("right_insulator", "left_insulator"))
+    pos, z = np.broadcast_arrays(np.asarray(position_mm, float), np.asarray(z_mm, float))
+    ends = []
+    for coord, s, _q, _n in _surface_by(bore, regions, axis):
+        si = np.interp(pos, coord, s)
+        qi, ni = bore.profile.point_at(si.ravel())
+        dev = bore.deviation_mm(si.ravel(), z.ravel(), shots)
+        ends.append(qi[:, other] + dev / ni[:, other])  # a surface moved by dev along n moves dev / n_other
+    return np.abs(ends[0] - ends[1]).reshape(pos.shape)

@@ -88,3 +88,31 @@ class Acceptance:
 
 
 ACCEPTANCE = Acceptance()
+
+
+@dataclass(frozen=True)
+class FamilyAcceptance:
+    """Issue 18 item 4: the targets on every member of the damage family (``sensors.family``), both
+    splits, 0-3,000 shots, against the truth (``bore bench accuracy --family`` lists the exceeded ones
+    in its ``fails`` column)."""
+
+    # on every member
+    tx_p99_um: float = 10.0              # horizontal offset error
+    roll_p99_mrad: float = 0.25
+    ty_hf_p99_um: float = 10.0           # frame-to-frame part of the vertical offset error (minus its
+    ty_hf_window_frames: int = 11        # ... running median over this many frames)
+    side_rms_um: float = 10.0            # side straightness against the truth
+    insulator_p99_um: float = 20.0       # deviation of the trusted insulator cells
+    size_p99_um: float = 20.0            # bore height (rail to rail) and width (insulator to insulator)
+    # on members with surface left unworn to fix the vertical offset (sensors.family.has_unworn_reference)
+    pose_p99_um: float = 10.0            # offset + 40 mm x roll
+    grid_p99_um: float = 20.0            # every trusted cell, off foreign-body edges
+    arch_rms_um: float = 10.0
+    # elsewhere: the true error within the stated 95 % uncertainty in at least this fraction
+    min_coverage: float = 0.90
+    # the 5 mm foreign body
+    foreign_body_um: float = -5000.0
+    foreign_body_tol_um: float = 25.0
+
+
+FAMILY_ACCEPTANCE = FamilyAcceptance()

@@ -17,25 +17,80 @@ bench_app = typer.Typer(cls=BoreGroup, no_args_is_help=True, help="Benchmarks th
 
 @bench_app.command("accuracy", cls=BoreCommand)
 def accuracy(
-    seeds: int = typer.Option(3, min=1, help="Simulated launchers (seeds 0..N-1)."),
-    shots: str = typer.Option("0,600", help="Shot counts, comma-separated."),
-    frames: int = typer.Option(800, min=20, help="Frames per run."),
+    seeds: int = typer.Option(3, min=1, help="Simulated launchers (seeds 0..N-1); not with --family (the split fixes them)."),
+    shots: Optional[str] = typer.Option(None, help="Shot counts, comma-separated (default 0,600; with --family "
+                                                   "0,600,1500,3000)."),
+    frames: Optional[int] = typer.Option(None, min=20, help="Frames per run (default 800; with --family 200)."),
+    family: bool = typer.Option(False, "--family", help="The damage family of issue 18 (sensors.family) through the "
+                                                       "ingest path, against its targets."),
+    split: str = typer.Option("tuning", help="With --family: tuning, held-out or both. The held-out split is for "
+                                             "the final figures only: never tune on it."),
+    members: Optional[str] = typer.Option(None, help="With --family: these members only, comma-separated."),
+    config: Optional[Path] = typer.Option(None, "--config", exists=True, dir_okay=False,
+                                          help="With --family: stage settings (JSON), as bore ingest --config."),
+    as_json: bool = typer.Option(False, "--json", help="With --family: print the runs, the table and the worst rows "
+                                                       "as JSON."),
 ):
     """Registration, deviation and straightness accuracy against the simulator's truth.
 
     Under the foundation issue's conditions (2,000 points, 10 um noise, 0.8 % outliers, 7 deg occlusion,
-    4 deg roll, 2 mm offset, a 5 mm foreign body), the worst of each against its acceptance limit."""
+    4 deg roll, 2 mm offset, a 5 mm foreign body), the worst of each against its acceptance limit.
+    With --family: every member of a split of the damage family x shots x the split's seeds, through
+    the same path as bore ingest, one row per member and shot count (worst over seeds) with the
+    targets of issue 18 item 4 it exceeds ("fails"; "missing": not judged, the figure is absent),
+    then the worst row of each split."""
     from dataclasses import asdict
 
+    if family:
+        _family(shots, frames or 200, split, members, config, as_json)
+        return
     from pipelines.bench.accuracy import accuracy_row, worst_rows
 
     rows = []
     for seed in range(seeds):
-        for sh in ints(shots, "--shots"):
-            rows.append(accuracy_row(seed, sh, frames))
+        for sh in ints(shots or "0,600", "--shots"):
+            rows.append(accuracy_row(seed, sh, frames or 800))
             typer.echo(f"  seed {seed}, {sh} shots: done", err=True)
     print_table(rows_table([asdict(r) for r in rows]))
     print_table(rows_table(worst_rows(rows)))
+
+
+def _family(shots, frames, split, members, config, as_json):
+    import json
+
+    from pipelines.bench.family import DEFAULT_SHOTS, family_rows, json_summary, member_table, select_members, worst_of_split
+    from pipelines.config import load_pipeline_config
+
+    from ._output import fail
+
+    try:
+        selection = select_members(split, [m.strip() for m in members.split(",") if m.strip()] if members else None)
+    except ValueError as exc:
+        fail(str(exc))
+    cfg = load_pipeline_config(config)
+    rows = family_rows(selection, ints(shots, "--shots") if shots else DEFAULT_SHOTS, frames, cfg,
+                       progress=lambda line: typer.echo(line, err=True))
+    if as_json:
+        typer.echo(json.dumps(json_summary(rows), indent=1))
+        return
+    table = member_table(rows)
+    cols = ("split", "member", "shots", "unworn", "pose_p99_um", "tx_p99_um", "roll_p99_mrad", "ty_hf_p99_um",
+            "grid_p99_um", "insulator_p99_um", "side_rms_um", "arch_rms_um", "ty_coverage", "cell_coverage",
+            "size_p99_um", "blocking_ok", "fails", "missing")
+    print_table(rows_table([{k: _cell(r[k], k) for k in cols} for r in table]))
+    for sp in dict.fromkeys(r["split"] for r in table):
+        typer.echo(f"Worst of the {sp} split:")
+        print_table(rows_table([{k: _cell(v, w["figure"] if k == "worst" else k) for k, v in w.items()}
+                                for w in worst_of_split(table, sp)]))
+
+
+def _cell(v, name: str):
+    """A family table cell: a figure as text (NaN, i.e. not measured: "-"), anything else as is."""
+    if not isinstance(v, float):
+        return v
+    if v != v:
+        return "-"
+    return f"{v:.3f}" if name.endswith("_mrad") or name.endswith("coverage") else f"{v:.1f}"
 
 
 @bench_app.command("registration", cls=BoreCommand)
