@@ -29,12 +29,13 @@ def _cols(table, *names) -> dict[str, np.ndarray]:
 
 
 def running_median(x: np.ndarray, window: int) -> np.ndarray:
-    """Centred running median of ``x`` over ``window`` values (reflected at the ends, NaN ignored)."""
+    """Centred running median of ``x`` over ``window`` values (NaN ignored)."""
     x = np.asarray(x, float)
     if x.size == 0:
         return x
     h = window // 2
-    pad = np.pad(x, h, mode="reflect") if x.size > h else np.pad(x, h, mode="edge")
+    # odd reflection at the ends (2 x0 - x_k): a linear trend stays a trend, not frame-to-frame error
+    pad = np.pad(x, h, mode="reflect", reflect_type="odd") if x.size > h else np.pad(x, h, mode="edge")
     win = np.lib.stride_tricks.sliding_window_view(pad, 2 * h + 1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN window gives NaN
