@@ -194,7 +194,7 @@ def test_a_member_run_round_trips(tmp_path):
 
 
 def test_the_bench_on_a_small_member():
-    row = family_run(MEMBERS["sim-model-fb"], 600, 0, 40, points_per_frame=1000)
+    row = family_run(MEMBERS["sim-model-fb"], 600, 0, 30, points_per_frame=1000)
     assert row["blocking_ok"] and row["unworn"]
     assert 0 < row["pose_p99_um"] < 30 and 0 < row["tx_p99_um"] < 20 and row["roll_p99_mrad"] < 0.5
     assert np.isfinite([row[k] for k in ("ty_hf_p99_um", "grid_p99_um", "insulator_p99_um", "side_rms_um",
@@ -227,3 +227,37 @@ def test_frame_to_frame_part_of_the_offset():
     assert np.abs(slow - running_median(slow, 11)).max() < 1.0
     hf = (slow + jitter) - running_median(slow + jitter, 11)
     assert np.percentile(np.abs(hf), 99) > 50.0
+
+
+def test_the_scorer_takes_optional_columns_when_they_appear(tmp_path):
+    """poses.ty_u95_um, deviation.u95_um, straightness.arch_u95_um and a bore_size dataset (added by
+    later work) are scored as soon as they exist."""
+    import pyarrow as pa
+
+    from pipelines.bench.family import ingest_in_process
+    from pipelines.bench.family_score import score_run
+
+    member = MEMBERS["junction-R60"]
+    sim = simulate_member(member, 1500, 0, 25, 800)
+    d = save_run(sim, tmp_path / "run")
+    _, results, tables, checks = ingest_in_process(d)
+    base = score_run(sim, results, tables, checks, unworn=True)
+    assert np.isnan(base["ty_coverage"]) and np.isnan(base["cell_coverage"]) and np.isnan(base["size_p99_um"])
+
+    def with_col(t, name, values):
+        return t.append_column(name, pa.array(np.asarray(values, float)))
+    n_p, n_d, n_s = (tables[k].num_rows for k in ("poses", "deviation", "straightness"))
+    frames = tables["straightness"].column("frame").to_numpy()
+    x = np.linspace(-10, 10, 5)
+    fr = np.repeat(frames, x.size)
+    true_h = true_bore_size_mm(sim.launcher, sim.shots, "height", np.tile(x, frames.size), sim.truth.z_mm[fr])
+    for wide, u95 in ((1e6, 1.0), (0.0, 0.0)):
+        t = dict(tables, poses=with_col(tables["poses"], "ty_u95_um", np.full(n_p, wide)),
+                 deviation=with_col(tables["deviation"], "u95_um", np.full(n_d, wide)),
+                 straightness=with_col(tables["straightness"], "arch_u95_um", np.full(n_s, wide)),
+                 bore_size=pa.table({"frame": fr, "x_mm": np.tile(x, frames.size), "height_mm": true_h + 0.004}))
+        row = score_run(sim, results, t, checks, unworn=False)
+        for key in ("ty_coverage", "arch_coverage", "cell_coverage"):  # (the chord's end frames read 0 error)
+            assert row[key] == 1.0 if u95 else row[key] < 0.1
+        assert abs(row["size_p99_um"] - 4.0) < 1e-6
+        assert ("ty-cov" in row["fails"]) == (u95 == 0.0) and "size" not in row["missing"]
