@@ -200,6 +200,7 @@ def test_the_bench_on_a_small_member():
     assert np.isfinite([row[k] for k in ("ty_hf_p99_um", "grid_p99_um", "insulator_p99_um", "side_rms_um",
                                          "arch_rms_um", "fb_min_um")]).all()
     assert -5100 < row["fb_min_um"] <= row["fb_max_um"] < -4900
+    assert row["insulator_p99_um"] != row["grid_p99_um"]  # the insulator cells, not every cell
     # optional columns absent today: not judged, listed as missing
     assert np.isnan(row["ty_coverage"]) and np.isnan(row["size_p99_um"]) and "size" in row["missing"]
     table = member_table([row])

@@ -129,7 +129,7 @@ def score_run(sim, results, tables, checks, unworn: bool) -> dict:
         use &= ~edge
         if inside.any():
             fb_min, fb_max = float(d["deviation_um"][inside].min()), float(d["deviation_um"][inside].max())
-    ins = use & np.char.find(d["region"].astype(str), "insulator") >= 0
+    ins = use & (np.char.find(d["region"].astype(str), "insulator") >= 0)
     out.update({"grid_p99_um": _p99(np.abs(err[use])), "insulator_p99_um": _p99(np.abs(err[ins])),
                 "fb_min_um": fb_min, "fb_max_um": fb_max,
                 "cell_coverage": _coverage(err[use], d["u95_um"][use]) if "u95_um" in d else float("nan")})
