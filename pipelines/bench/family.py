@@ -32,7 +32,7 @@ __all__ = ["DEFAULT_SHOTS", "ingest_in_process", "family_run", "family_rows", "m
 DEFAULT_SHOTS = (0, 600, 1500, 3000)
 
 #: figure -> (worse is "max" or "min"), in the order they are printed
-FIGURES = {"pose_p99_um": "max", "tx_p99_um": "max", "roll_p99_mrad": "max", "ty_hf_p99_um": "max",
+FIGURES = {"pose_p99_um": "max", "pose_max_um": "max", "tx_p99_um": "max", "roll_p99_mrad": "max", "ty_hf_p99_um": "max",
            "ty_p99_um": "max", "grid_p99_um": "max", "insulator_p99_um": "max", "side_rms_um": "max",
            "arch_rms_um": "max", "size_p99_um": "max", "ty_coverage": "min", "cell_coverage": "min",
            "arch_coverage": "min"}

@@ -107,7 +107,7 @@ def score_run(sim, results, tables, checks, unworn: bool) -> dict:
     tx_err = 1000.0 * (tx - tr.tx_mm[pos])
     ty_err = 1000.0 * (ty - tr.ty_mm[pos])
     ty_hf = ty_err - running_median(ty_err, a.ty_hf_window_frames)
-    out = {"pose_p99_um": _p99(pose), "tx_p99_um": _p99(np.abs(tx_err)), "roll_p99_mrad": _p99(roll_err),
+    out = {"pose_p99_um": _p99(pose), "pose_max_um": float(np.max(pose)) if pose.size else float("nan"), "tx_p99_um": _p99(np.abs(tx_err)), "roll_p99_mrad": _p99(roll_err),
            "ty_hf_p99_um": _p99(np.abs(ty_hf)), "ty_bias_um": float(np.median(ty_err)) if ty_err.size else float("nan"),
            "ty_p99_um": _p99(np.abs(ty_err))}
     out["ty_coverage"] = _coverage(ty_err, p["ty_u95_um"][ok][order]) if "ty_u95_um" in p else float("nan")
