@@ -70,8 +70,9 @@ from .profile import RAIL_REGIONS, BoreProfile
 __all__ = ["GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
            "running_median"]
 
-#: cells farther than this from the design take no part in a frame's first (least-squares) solve
-GRID_GATE_UM = 500.0
+#: cells farther than this from their surface's median level in the frame (a rail arc, an insulator
+#: segment) take no part in its first (least-squares) solve: foreign bodies, deep gouges
+GRID_GATE_UM = 300.0
 #: Tukey re-weightings of pass 1 after its first (least-squares) solve, and of pass 2
 GRID_IRLS = 3
 #: 1.96: the 95 % coverage factor of a normal error
@@ -205,7 +206,8 @@ def running_median(values: np.ndarray, window: int, order: np.ndarray | None = N
 
 
 def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale_um: float,
-          w0: np.ndarray | None = None, scale0: np.ndarray | None = None, n_iter: int = GRID_IRLS):
+          w0: np.ndarray | None = None, scale0: np.ndarray | None = None, n_iter: int = GRID_IRLS,
+          surface: np.ndarray | None = None):
     """Robust fit ``d ~ a x`` per frame: d (F, C) um (0 where not m), m (F, C) bool, a (C, P).
 
     The normal matrices of all frames are one product, ``w @ (a_c a_c')`` (F, C) x (C, P*P). Returns
@@ -223,7 +225,15 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
         sub = a[np.ix_(rows, cols)]
         groups.append((rows, cols, (sub[:, :, None] * sub[:, None, :]).reshape(rows.size, cols.size ** 2)))
     if w0 is None:
-        w = (m & (np.abs(d) < GRID_GATE_UM)).astype(float)
+        # the first solve's gate is about each surface's own level in the frame, not about the
+        # design: a fine pose that took one rail's wear for an offset leaves that rail's cells
+        # hundreds of um off, all together (they are kept); a body or a glint is off its neighbours
+        near = np.zeros_like(m)
+        for g in np.unique(surface):
+            on = surface == g
+            level = masked_median(d[:, on], m[:, on])
+            near[:, on] = np.abs(d[:, on] - np.nan_to_num(level)[:, None]) < GRID_GATE_UM
+        w = (m & near).astype(float)
         scale = None
     else:
         w = w0.copy()
@@ -298,7 +308,7 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     m[grid.frame_pos[keep], col[grid.bin[keep]]] = True
 
     a1 = np.concatenate([-des.pose, des.wear], axis=1)
-    x1, w1, sc1, hi1, s21, ok1 = _irls(d, m, a1, tukey_k, min_scale_um)
+    x1, w1, sc1, hi1, s21, ok1 = _irls(d, m, a1, tukey_k, min_scale_um, surface=grid.bins.segment[des.cells])
     # the gauge needs both rails: a frame with too few cells on either (cut off, occluded) is not
     # refined (it keeps its fine pose, its uncertainty is not stated)
     both = np.ones(f, dtype=bool)
