@@ -16,7 +16,44 @@ from .profile import BoreProfile
 from .registration import register_frames
 from .registration_types import RegistrationConfig, RegistrationResult
 
-__all__ = ["register_bore", "apply_correction", "correct_grid"]
+__all__ = ["register_bore", "apply_correction", "correct_grid", "repair_mode_jumps", "JUMP_ROLL_RAD", "JUMP_OFFSET_MM"]
+
+#: a frame whose fine pose is this far from the running median of its neighbours' (11 frames) is
+#: registered again from that median: the trolley's roll jitters by ~0.2 mrad and its offset by
+#: ~10 um from frame to frame, a fit caught in another mode (a rail's wear taken for an offset, a
+#: profile turned upside down) is off by 0.3 mm to pi
+JUMP_ROLL_RAD = 0.01
+JUMP_OFFSET_MM = 0.25
+JUMP_WINDOW = 11
+
+
+def repair_mode_jumps(frames, profile: BoreProfile, reg: RegistrationResult, config: RegistrationConfig,
+                      order: np.ndarray | None = None) -> tuple[RegistrationResult, np.ndarray]:
+    """Frames whose pose jumps away from their neighbours' (``JUMP_*``) are registered again by the
+    fine stage from the running median of the neighbours' poses; the new pose is kept when its
+    trimmed RMS is no worse. Returns the result and the frames re-registered (bool (F,))."""
+    from .fine import fine_register
+    from .gridrefine import running_median
+
+    ok = reg.registered
+    if ok.sum() < 3:
+        return reg, np.zeros(reg.n_frames, dtype=bool)
+    roll_u = np.unwrap(np.where(ok, reg.roll_rad, 0.0))
+    med = running_median(np.c_[roll_u, reg.tx_mm, reg.ty_mm], JUMP_WINDOW, order, ok)
+    jump = ok & np.isfinite(med).all(1) & (
+        (np.abs(np.angle(np.exp(1j * (reg.roll_rad - med[:, 0])))) > JUMP_ROLL_RAD)
+        | (np.hypot(reg.tx_mm - med[:, 1], reg.ty_mm - med[:, 2]) > JUMP_OFFSET_MM))
+    idx = np.flatnonzero(jump)
+    if idx.size == 0:
+        return reg, jump
+    sub = frames.subset(idx) if hasattr(frames, "subset") else frames.padded().subset(idx)
+    roll, t, rms, it, conv = fine_register(sub, profile, med[idx, 0], med[idx, 1:3], config)
+    better = np.isfinite(rms) & (rms <= reg.rms_um[idx] + 1e-9)
+    pick = idx[better]
+    new = {k: getattr(reg, k).copy() for k in ("roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations", "converged")}
+    new["roll_rad"][pick], new["tx_mm"][pick], new["ty_mm"][pick] = roll[better], t[better, 0], t[better, 1]
+    new["rms_um"][pick], new["iterations"][pick], new["converged"][pick] = rms[better], it[better], conv[better]
+    return replace(reg, **new), jump
 
 
 def correct_grid(grid, corr: GridRefinement):
@@ -52,6 +89,19 @@ def apply_correction(reg: RegistrationResult, corr: GridRefinement) -> Registrat
                    ty_split_bound_um=np.where(ok, corr.ty_split_bound_um, nan))
 
 
+def grid_settings(config: RegistrationConfig) -> dict:
+    """The keyword arguments of :func:`analytics.gridrefine.grid_refine` from ``config``."""
+    kw = dict(rail_model=config.grid_rail_model, smooth_frames=config.grid_smooth_frames,
+              insulator_terms=config.grid_insulator_terms, tukey_k=config.grid_tukey_k,
+              min_scale_um=config.grid_min_scale_um, hold_drop_cells=config.grid_hold_drop_cells,
+              rail_tilt=config.grid_rail_tilt)
+    if config.grid_rail_model == "edges":
+        kw["edge_mm"] = config.grid_edge_mm
+    else:
+        kw["rail_terms"] = config.grid_wear_terms
+    return kw
+
+
 def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
                   config: RegistrationConfig = RegistrationConfig(),
                   deviation: DeviationConfig = DeviationConfig(), z_mm: np.ndarray | None = None,
@@ -65,11 +115,8 @@ def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
     reg = register_frames(frames, profile, config, rng)
     if not config.grid_refined or reg.n_frames == 0:
         return reg
-    grid = deviation_grid(frames, reg, profile, deviation)
     order = None if z_mm is None else np.argsort(np.asarray(z_mm, float), kind="stable")
-    corr = grid_refine(grid, profile, rail_terms=config.grid_wear_terms, insulator_terms=config.grid_insulator_terms,
-                       smooth_frames=config.grid_smooth_frames, tukey_k=config.grid_tukey_k,
-                       min_scale_um=config.grid_min_scale_um, hold_drop_cells=config.grid_hold_drop_cells,
-                       rail_tilt=config.grid_rail_tilt,
-                       order=order)
+    reg, _ = repair_mode_jumps(frames, profile, reg, config, order)
+    grid = deviation_grid(frames, reg, profile, deviation)
+    corr = grid_refine(grid, profile, **grid_settings(config), order=order)
     return replace(apply_correction(reg, corr), grid=correct_grid(grid, corr), grid_config=deviation)

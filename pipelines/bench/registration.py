@@ -146,7 +146,7 @@ def default_stages(br: BenchRun, repeats: int = 3) -> list[dict]:
     (LS coarse + p2l, no refinement) timed in the same call; the last row is the default's total over
     the plain fit's (``default_over_plain_x``)."""
     from analytics.deviation import DeviationConfig, deviation_grid
-    from analytics.bore_registration import correct_grid
+    from analytics.bore_registration import correct_grid, grid_settings
     from analytics.gridrefine import grid_refine
     from analytics.refine import refine_register
 
@@ -177,12 +177,7 @@ def default_stages(br: BenchRun, repeats: int = 3) -> list[dict]:
             "roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations", "converged", "coarse_roll_rad", "coarse_tx_mm",
             "coarse_ty_mm", "coarse_ok", "status"))), profile, dcfg)
         tg, grid = timed(lambda: deviation_grid(frames, reg, profile, dcfg), repeats)
-        tr, corr = timed(lambda: grid_refine(grid, profile, rail_terms=cfg.grid_wear_terms,
-                                             insulator_terms=cfg.grid_insulator_terms,
-                                             smooth_frames=cfg.grid_smooth_frames, tukey_k=cfg.grid_tukey_k,
-                                             min_scale_um=cfg.grid_min_scale_um,
-                                             hold_drop_cells=cfg.grid_hold_drop_cells,
-                                             rail_tilt=cfg.grid_rail_tilt), repeats)
+        tr, corr = timed(lambda: grid_refine(grid, profile, **grid_settings(cfg)), repeats)
         tk, _ = timed(lambda: correct_grid(grid, corr), repeats)
         rows.append({"stage": "(the deviation grid at the fine poses: the deviation stage's own work, done once "
                               "here instead of after; not counted)", "seconds": tg})
