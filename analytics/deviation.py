@@ -85,7 +85,9 @@ class DeviationGrid:
     ``trusted`` (K,) spread within ``max_spread_um``, ``event`` (K,) part of an event (a local
     feature far beyond its region's level, :mod:`analytics.events`; all False until flagged);
     ``n_glints`` (F,) glints dropped per frame; ``bins`` describes the contour bins and ``n_frames``
-    the run's frame count."""
+    the run's frame count; ``uncertainty`` the cells' :class:`analytics.uncertainty.CellUncertainty`
+    (None until :func:`analytics.uncertainty.with_uncertainty` adds it), whose ``u95_um`` (K,) is each
+    cell's 95 % uncertainty (NaN when the registration states no pose uncertainty)."""
 
     frame_pos: np.ndarray
     bin: np.ndarray
@@ -97,6 +99,7 @@ class DeviationGrid:
     trusted: np.ndarray = None
     event: np.ndarray = None
     n_glints: np.ndarray = None
+    uncertainty: object = None
 
     def __post_init__(self):
         k = self.frame_pos.size
@@ -109,6 +112,11 @@ class DeviationGrid:
     @property
     def s_mm(self) -> np.ndarray:
         return self.bins.centres_mm[self.bin]
+
+    @property
+    def u95_um(self) -> np.ndarray:
+        """Each cell's 95 % uncertainty (K,), NaN where not known."""
+        return np.full(self.frame_pos.size, np.nan) if self.uncertainty is None else self.uncertainty.u95_um
 
     @property
     def segment(self) -> np.ndarray:
@@ -262,7 +270,10 @@ def deviation_grid_reference(frames: PaddedFrames | RaggedFrames, registration: 
 
 @dataclass(frozen=True)
 class RegionSummary:
-    """Summary of the grid cells of each region over a run: arrays (R,) aligned with ``region``."""
+    """Summary of the grid cells of each region over a run: arrays (R,) aligned with ``region``;
+    ``mean_u95_um`` the 95 % uncertainty of ``mean_um`` and ``systematic_u95_um`` the part of it the
+    split bound gives, which shifts every cell of the region together and so every figure of it
+    (:mod:`analytics.uncertainty`; NaN when no pose uncertainty is stated)."""
 
     region: tuple[str, ...]
     mean_um: np.ndarray
@@ -271,14 +282,25 @@ class RegionSummary:
     min_um: np.ndarray
     max_um: np.ndarray
     n_cells: np.ndarray
+    mean_u95_um: np.ndarray = None
+    systematic_u95_um: np.ndarray = None
+
+    def __post_init__(self):
+        for name in ("mean_u95_um", "systematic_u95_um"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full(len(self.region), np.nan))
 
 
 def region_summary(grid: DeviationGrid) -> RegionSummary:
     """Mean, 1st and 99th percentile, minimum and maximum of the deviation cells per region, over
     the cells the wear statistics use (:attr:`DeviationGrid.usable`: trusted, not part of an event),
     so that a foreign body or a glint-made cell does not become the region's ``min_um``/``max_um``
-    and drive its trend. Regions without any such cell are left out."""
-    names, stats = [], []
+    and drive its trend. Regions without any such cell are left out. ``mean_u95_um`` and
+    ``systematic_u95_um`` come from the grid's ``uncertainty`` (NaN without one)."""
+    from .uncertainty import region_mean_u95
+
+    uncertainty = grid.uncertainty
+    names, stats, unc = [], [], []
     use = grid.usable
     reg = grid.region[use]
     dev = grid.deviation_um[use]
@@ -289,5 +311,8 @@ def region_summary(grid: DeviationGrid) -> RegionSummary:
         p01, p99 = np.percentile(v, [1, 99])
         names.append(name)
         stats.append((v.mean(), p01, p99, v.min(), v.max(), v.size))
+        unc.append((np.nan, np.nan) if uncertainty is None else region_mean_u95(uncertainty, use & (grid.region == i)))
     a = np.array(stats, dtype=float).reshape(-1, 6)
-    return RegionSummary(tuple(names), a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5].astype(np.int64))
+    u = np.array(unc, dtype=float).reshape(-1, 2)
+    return RegionSummary(tuple(names), a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5].astype(np.int64),
+                         u[:, 0], u[:, 1])

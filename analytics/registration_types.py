@@ -156,6 +156,12 @@ class RegistrationResult:
     ``coarse_ok``: the coarse fits were well-conditioned (else the fine stage started from the
     identity pose); ``status``: ``"ok"``, ``"not_converged"`` or the reason the frame could not be registered
     (its pose is then NaN).
+
+    The pose's 95 % uncertainty (optional; ``None`` when the registration does not state it, and then
+    nothing downstream states an uncertainty, :mod:`analytics.uncertainty`): ``tx_u95_um``,
+    ``ty_u95_um``, ``roll_u95_rad`` (F,), and ``ty_split_bound_um`` (F,), the part of ``ty_u95_um``
+    that the data cannot separate from uneven rail wear (systematic: fully correlated along z); the
+    rest of ``ty_u95_um`` is random from frame to frame.
     """
 
     roll_rad: np.ndarray
@@ -169,10 +175,20 @@ class RegistrationResult:
     coarse_ty_mm: np.ndarray
     coarse_ok: np.ndarray
     status: np.ndarray
+    tx_u95_um: np.ndarray | None = None
+    ty_u95_um: np.ndarray | None = None
+    roll_u95_rad: np.ndarray | None = None
+    ty_split_bound_um: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
         return int(self.roll_rad.size)
+
+    @property
+    def uncertainty_stated(self) -> bool:
+        """Whether the registration states the pose's uncertainty (``tx_u95_um``, ``ty_u95_um`` and
+        ``roll_u95_rad`` all given; ``ty_split_bound_um`` is then taken as 0 when absent)."""
+        return all(getattr(self, n) is not None for n in ("tx_u95_um", "ty_u95_um", "roll_u95_rad"))
 
     @property
     def t_mm(self) -> np.ndarray:

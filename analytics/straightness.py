@@ -22,13 +22,22 @@ from .errors import DegenerateFitError
 @dataclass(frozen=True)
 class Straightness:
     """Per-frame straightness (all (F,)): ``z_mm``, registered spot ``x_rp_mm``, ``y_rp_mm``,
-    ``side_um`` (u_n), ``arch_um`` (v_n); NaN where the spot or the pose is missing."""
+    ``side_um`` (u_n), ``arch_um`` (v_n); NaN where the spot or the pose is missing; ``side_u95_um``,
+    ``arch_u95_um`` their 95 % uncertainty from the poses' (:func:`analytics.uncertainty.straightness_u95`;
+    NaN when the registration states none)."""
 
     z_mm: np.ndarray
     x_rp_mm: np.ndarray
     y_rp_mm: np.ndarray
     side_um: np.ndarray
     arch_um: np.ndarray
+    side_u95_um: np.ndarray = None
+    arch_u95_um: np.ndarray = None
+
+    def __post_init__(self):
+        for name in ("side_u95_um", "arch_u95_um"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full(np.shape(self.z_mm)[0], np.nan))
 
 
 def axial_z_mm(range_mm, range_offset_mm: float, reflector_to_laser_plane_mm: float) -> np.ndarray:
@@ -61,9 +70,10 @@ def chord_deviation_um(z_mm: np.ndarray, centre_mm: np.ndarray) -> np.ndarray:
     return eq8_um(z_mm, -np.asarray(centre_mm, dtype=float))
 
 
-def straightness(z_mm, spot_xy_mm, roll_rad, t_mm) -> Straightness:
+def straightness(z_mm, spot_xy_mm, roll_rad, t_mm, pose_uncertainty=None) -> Straightness:
     """Straightness of a run (eq. 8) from z (F,), spots (F, 2) mm in the laser-plane frame, and the
-    frames' poses roll (F,), t (F, 2)."""
+    frames' poses roll (F,), t (F, 2); ``pose_uncertainty`` (an
+    :class:`analytics.uncertainty.PoseUncertainty`, optional) gives ``side_u95_um``/``arch_u95_um``."""
     z = np.asarray(z_mm, dtype=float)
     spot = np.asarray(spot_xy_mm, dtype=float)
     roll = np.asarray(roll_rad, dtype=float)
@@ -75,4 +85,7 @@ def straightness(z_mm, spot_xy_mm, roll_rad, t_mm) -> Straightness:
     c, s = np.cos(roll), np.sin(roll)
     x_rp = c * spot[:, 0] - s * spot[:, 1] + t[:, 0]
     y_rp = s * spot[:, 0] + c * spot[:, 1] + t[:, 1]
-    return Straightness(z, x_rp, y_rp, eq8_um(z, x_rp), eq8_um(z, y_rp))
+    from .uncertainty import straightness_u95
+
+    su, au = straightness_u95(z, spot, roll, t, pose_uncertainty)
+    return Straightness(z, x_rp, y_rp, eq8_um(z, x_rp), eq8_um(z, y_rp), su, au)

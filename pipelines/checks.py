@@ -23,6 +23,12 @@ that matter most (it is still stored in ``poses``, for information). Instead, at
 * ``registration_noise`` (warning): the median per-frame spread of the points about their own
   cell's level (7.5 um new, 8.3 um at 3,000 shots).
 
+``pose_determined`` (warning, at the poses): the registration's stated 95 % uncertainty of the
+vertical offset and the roll (``analytics.registration_types``: ``ty_u95_um``, which includes the
+part not separable from uneven rail wear, and ``roll_u95_rad``) has a p95 over the frames within
+``max_ty_u95_p95_um`` and ``max_roll_u95_p95_rad`` (the issue 18 targets: 20 um, 0.25 mrad). A run
+whose registration states no uncertainty passes, and says so.
+
 ``contour_distance`` is blocking: after registration, the median distance of each frame's points to
 the design contour is at most ``InputBounds.max_frame_median_distance_mm`` (3 mm, six times the example
 wear limit). Flipped bits, another launcher's profile or points of no bore read tens of mm to 1e20 mm;
@@ -57,6 +63,8 @@ class CheckThresholds:
     max_inconsistent_fraction: float = 0.20  # ... beyond which the run is refused
     max_noise_median_um: float = 20.0      # registration quality: median spread about the cells' levels (warning)
     min_converged_fraction: float = 0.95   # registration: frames that converged
+    max_ty_u95_p95_um: float = 20.0        # registration: p95 over frames of ty's stated 95 % uncertainty (warning)
+    max_roll_u95_p95_rad: float = 0.25e-3  # ... and of roll's
     min_coverage_median: float = 0.30      # deviation grid: median fraction of contour bins filled per frame
     #                                        (600 points a frame fill ~0.49, 2000 fill more; a half-blind laser less)
     min_spot_fraction: float = 0.90        # straightness: frames with a visible spot (warning)
@@ -113,6 +121,9 @@ CHECKS: tuple[CheckSpec, ...] = (
               lambda t: f"at most {t.max_skipped_fraction:.0%} of frames skipped"),
     CheckSpec("registration_converged", "registered_poses", True,
               lambda t: f"at least {t.min_converged_fraction:.0%} of frames converged"),
+    CheckSpec("pose_determined", "registered_poses", False,
+              lambda t: f"p95 over the frames of the pose's stated 95 % uncertainty <= {t.max_ty_u95_p95_um:g} um "
+                        f"(vertical offset) and <= {t.max_roll_u95_p95_rad * 1e3:g} mrad (roll)"),
     CheckSpec("contour_distance", "registered_poses", True,
               lambda t: f"every registered frame's points lie within a median "
                         f"{t.bounds.max_frame_median_distance_mm:g} mm of the design contour"),
@@ -161,11 +172,35 @@ def check_validated_run(run, t: CheckThresholds) -> list[CheckResult]:
     ]
 
 
+def _p95(v) -> float:
+    v = np.asarray(v, float)
+    return _f(np.nanpercentile(v, 95)) if np.isfinite(v).any() else float("nan")
+
+
+def check_pose_determined(reg, t: CheckThresholds) -> CheckResult:
+    """Warns when the vertical offset or the roll is poorly determined (module docstring)."""
+    if not getattr(reg, "uncertainty_stated", False):
+        return _result("pose_determined", True, "the registration states no pose uncertainty",
+                       {"stated": False, "ty_u95_p95_um": float("nan"), "roll_u95_p95_rad": float("nan")})
+    ty, roll = _p95(reg.ty_u95_um), _p95(reg.roll_u95_rad)
+    split = _p95(reg.ty_split_bound_um) if reg.ty_split_bound_um is not None else 0.0
+    bad = [f"vertical offset {ty:.1f} um (limit {t.max_ty_u95_p95_um:g})"] if not ty <= t.max_ty_u95_p95_um else []
+    if not roll <= t.max_roll_u95_p95_rad:
+        bad.append(f"roll {roll * 1e3:.3f} mrad (limit {t.max_roll_u95_p95_rad * 1e3:g})")
+    text = (f"poorly determined, p95 of the stated 95 % uncertainty: {'; '.join(bad)}" if bad else
+            f"p95 of the stated 95 % uncertainty: vertical offset {ty:.1f} um, roll {roll * 1e3:.3f} mrad")
+    if split > 0:
+        text += f" (of the offset, up to {split:.1f} um not separable from uneven rail wear)"
+    return _result("pose_determined", not bad, text,
+                   {"stated": True, "ty_u95_p95_um": ty, "roll_u95_p95_rad": roll, "ty_split_bound_p95_um": split})
+
+
 def check_registered_poses(reg, t: CheckThresholds) -> list[CheckResult]:
     conv = float(reg.converged.mean()) if reg.n_frames else 0.0
     return [
         _result("registration_converged", conv >= t.min_converged_fraction,
                 f"{conv:.1%} of frames converged (limit {t.min_converged_fraction:.0%})", {"converged_fraction": conv}),
+        check_pose_determined(reg, t),
     ]
 
 

@@ -15,6 +15,7 @@ from analytics.events import flag_events
 from analytics.quality import RegistrationQuality, registration_quality
 from analytics.registration import RegistrationResult, register_frames
 from analytics.straightness import Straightness, axial_z_mm, straightness
+from analytics.uncertainty import PoseUncertainty, with_uncertainty
 from sensors.runformat import Run
 
 from .config import PipelineConfig
@@ -46,8 +47,10 @@ def register_run(run: Run, config: PipelineConfig) -> RegistrationResult:
 
 
 def grid_run(run: Run, reg: RegistrationResult, config: PipelineConfig) -> DeviationGrid:
-    """The deviation grid, glints dropped, with its event cells flagged (``analytics.events``)."""
-    return flag_events(deviation_grid(run.points, reg, run.profile, config.deviation), config.events)
+    """The deviation grid, glints dropped, with its event cells flagged (``analytics.events``) and each
+    cell's 95 % uncertainty (``analytics.uncertainty``: NaN while the registration states none)."""
+    return with_uncertainty(flag_events(deviation_grid(run.points, reg, run.profile, config.deviation), config.events),
+                            reg)
 
 
 def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, tuple[str, ...]]:
@@ -55,7 +58,7 @@ def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, t
     values are NaN and the reason is returned as a warning."""
     z = frame_z_mm(run)
     try:
-        return straightness(z, run.spot_xy_mm, reg.roll_rad, reg.t_mm), ()
+        return straightness(z, run.spot_xy_mm, reg.roll_rad, reg.t_mm, PoseUncertainty.from_registration(reg)), ()
     except DegenerateFitError as exc:
         nan = np.full(run.n_frames, np.nan)
         return Straightness(z, nan, nan, nan, nan), (f"straightness not computed: {exc}",)

@@ -28,6 +28,13 @@ def _finite_or_none(v) -> float | None:
     return v if np.isfinite(v) else None
 
 
+def _u95(reg, name: str, n_sk: int) -> np.ndarray:
+    """A pose uncertainty column of the registered frames (NaN when not stated), then the skipped."""
+    v = getattr(reg, name, None)
+    v = np.full(reg.n_frames, np.nan) if v is None else np.asarray(v, float)
+    return np.concatenate([v, np.full(n_sk, np.nan)])
+
+
 def results_to_tables(results, source_path: str, ingested_at: datetime | None = None) -> dict[str, pa.Table]:
     """The store's tables for one run (``pipelines.processing.RunResults``)."""
     run, reg, grid, st, summ = results.run, results.registration, results.grid, results.straightness, results.summary
@@ -59,6 +66,7 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
         "status": list(reg.status.astype(str)) + [f"skipped: {s.reason}" for s in skipped],
         "noise_um": np.concatenate([q.noise_um, nan_sk]), "pose_jump_um": np.concatenate([q.pose_jump_um, nan_sk]),
         "n_glints": np.concatenate([grid.n_glints, np.zeros(len(skipped), np.int64)]).astype(np.int32),
+        **{c: _u95(reg, c, len(skipped)) for c in ("tx_u95_um", "ty_u95_um", "roll_u95_rad", "ty_split_bound_um")},
     })
     regions = np.asarray(grid.bins.regions, dtype=object)
     k = grid.frame_pos.size
@@ -67,15 +75,17 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
                 "bin": grid.bin.astype(np.int32), "s_mm": grid.s_mm, "region": regions[grid.region],
                 "deviation_um": grid.deviation_um.astype(np.float32), "n_points": grid.n_points.astype(np.int32),
                 "segment": grid.segment.astype(np.int32), "spread_um": grid.spread_um.astype(np.float32),
-                "trusted": grid.trusted, "event": grid.event})
+                "trusted": grid.trusted, "event": grid.event, "u95_um": grid.u95_um.astype(np.float32)})
     stt = _keys(f, *key)
     stt.update({"frame": run.frame.astype(np.int32), "z_mm": st.z_mm, "spot_x_mm": run.spot_xy_mm[:, 0],
                 "spot_y_mm": run.spot_xy_mm[:, 1], "x_rp_mm": st.x_rp_mm, "y_rp_mm": st.y_rp_mm,
-                "side_um": st.side_um, "arch_um": st.arch_um})
+                "side_um": st.side_um, "arch_um": st.arch_um, "side_u95_um": st.side_u95_um,
+                "arch_u95_um": st.arch_u95_um})
     r = len(summ.region)
     rs = _keys(r, *key)
     rs.update({"region": list(summ.region), "mean_um": summ.mean_um, "p01_um": summ.p01_um,
-               "p99_um": summ.p99_um, "min_um": summ.min_um, "max_um": summ.max_um, "n_cells": summ.n_cells})
+               "p99_um": summ.p99_um, "min_um": summ.min_um, "max_um": summ.max_um, "n_cells": summ.n_cells,
+               "mean_u95_um": summ.mean_u95_um, "systematic_u95_um": summ.systematic_u95_um})
     now = ingested_at or datetime.now(timezone.utc)
     runs = _keys(1, *key)
     runs.update({

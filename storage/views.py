@@ -43,6 +43,10 @@ DATASET_COLUMNS: dict[str, Columns] = {
         ("coarse_roll_rad", "float64"), ("coarse_tx_mm", "float64"), ("coarse_ty_mm", "float64"),
         ("coarse_ok", "bool"), ("n_points", "int32"), ("coverage", "float64"), ("status", "string"),
         ("noise_um", "float64"), ("pose_jump_um", "float64"), ("n_glints", "int32"),
+        # the pose's 95 % uncertainty (analytics.registration_types; NULL when not stated): ty's
+        # split bound is its systematic part (not separable from uneven rail wear)
+        ("tx_u95_um", "float64"), ("ty_u95_um", "float64"), ("roll_u95_rad", "float64"),
+        ("ty_split_bound_um", "float64"),
     ],
     "deviation": KEYS + [
         ("frame", "int32"), ("z_mm", "float64"), ("bin", "int32"), ("s_mm", "float64"),
@@ -50,14 +54,19 @@ DATASET_COLUMNS: dict[str, Columns] = {
         # support (analytics.deviation, analytics.events): the bin's segment, the points' spread,
         # whether the cell is trusted (one surface) and whether it is part of an event
         ("segment", "int32"), ("spread_um", "float32"), ("trusted", "bool"), ("event", "bool"),
+        # the cell's 95 % uncertainty (analytics.uncertainty; NULL when no pose uncertainty is stated)
+        ("u95_um", "float32"),
     ],
     "straightness": KEYS + [
         ("frame", "int32"), ("z_mm", "float64"), ("spot_x_mm", "float64"), ("spot_y_mm", "float64"),
         ("x_rp_mm", "float64"), ("y_rp_mm", "float64"), ("side_um", "float64"), ("arch_um", "float64"),
+        ("side_u95_um", "float64"), ("arch_u95_um", "float64"),
     ],
     "region_summary": KEYS + [
         ("region", "string"), ("mean_um", "float64"), ("p01_um", "float64"), ("p99_um", "float64"),
         ("min_um", "float64"), ("max_um", "float64"), ("n_cells", "int64"),
+        # mean_um's 95 % uncertainty, and the systematic part (the split bound) that shifts every figure
+        ("mean_u95_um", "float64"), ("systematic_u95_um", "float64"),
     ],
 }
 DATASETS = tuple(DATASET_COLUMNS)

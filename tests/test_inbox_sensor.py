@@ -140,7 +140,8 @@ def test_checks_are_shown_per_run_and_those_that_did_not_run_say_so(env, launche
     res = materialize_run(bore, instance, path.name)
     assert not res.success
     evals = {e.check_name: e for e in res.get_asset_check_evaluations()}
-    assert set(evals) == {"z_strictly_increasing", "frames_skipped", "registration_converged", "contour_distance"}
+    assert set(evals) == {"z_strictly_increasing", "frames_skipped", "registration_converged", "pose_determined",
+                          "contour_distance"}
     for e in evals.values():
         assert e.partition == path.name and e.metadata["run_id"].value == path.name
     frac = evals["registration_converged"].metadata["converged_fraction"].value
