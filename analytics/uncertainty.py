@@ -35,7 +35,8 @@ import numpy as np
 from .findings import MEDIAN_SE
 
 __all__ = ["K95", "PoseUncertainty", "CellUncertainty", "pose_sensitivity", "cell_uncertainty",
-           "frame_point_sigma_um", "frame_noise_um", "with_uncertainty", "region_mean_u95", "straightness_u95"]
+           "frame_point_sigma_um", "frame_noise_um", "with_uncertainty", "region_mean_u95", "straightness_u95",
+           "change_u95_um", "within_u95", "mad_bias_factor", "MAD_MEDIAN_BIAS"]
 
 #: coverage factor of a 95 % interval of a normal distribution
 K95 = 1.959963984540054
@@ -131,14 +132,32 @@ def cell_uncertainty(frame_pos, sensitivity, n_points, pose: PoseUncertainty | N
     return CellUncertainty(fpos, noise, contrib, sys, u95)
 
 
+#: 1 / median of ``1.4826 MAD`` of n normal points about their median, in sigmas, for n = 2..15
+#: (measured: 400,000 samples of each n, NumPy, seed 0); n > 15: ``n / (n - 1.2)``. A cell's spread of
+#: 6 points reads 0.79 sigma at the median, so the frame's median spread is scaled back by these.
+MAD_MEDIAN_BIAS = {2: 1.410, 3: 1.868, 4: 1.491, 5: 1.340, 6: 1.266, 7: 1.211, 8: 1.179, 9: 1.151, 10: 1.134,
+                   11: 1.118, 12: 1.108, 13: 1.096, 14: 1.089, 15: 1.081}
+
+
+def mad_bias_factor(n_points) -> np.ndarray:
+    """:data:`MAD_MEDIAN_BIAS` of each count (N,) (NaN below 2 points: no spread)."""
+    n = np.asarray(n_points, float)
+    table = np.array([np.nan, np.nan] + [MAD_MEDIAN_BIAS[k] for k in range(2, 16)])
+    big = n / np.maximum(n - 1.2, 1e-9)
+    return np.where(n > 15, big, table[np.clip(n, 0, 15).astype(np.int64)])
+
+
 def frame_noise_um(grid) -> np.ndarray:
-    """Each frame's point noise (F,): the median spread of its usable cells, as
-    :func:`analytics.quality.registration_quality` gives ``noise_um`` (NaN without cells)."""
-    use = grid.usable
+    """Each frame's point sigma (F,): the median over its usable cells of their spread, each scaled
+    by :func:`mad_bias_factor` of its point count (the spread of a few points reads low); NaN
+    without cells. (:func:`analytics.quality.registration_quality`'s ``noise_um`` is the same median
+    unscaled.)"""
+    use = grid.usable & (np.asarray(grid.n_points) >= 2)
     out = np.full(grid.n_frames, np.nan)
     if not use.any():
         return out
-    fpos, spread = grid.frame_pos[use], np.asarray(grid.spread_um, float)[use]
+    fpos = grid.frame_pos[use]
+    spread = np.asarray(grid.spread_um, float)[use] * mad_bias_factor(np.asarray(grid.n_points)[use])
     order = np.lexsort((spread, fpos))
     f, v = fpos[order], spread[order]
     uniq, start, count = np.unique(f, return_index=True, return_counts=True)
@@ -209,3 +228,15 @@ def straightness_u95(z_mm, spot_xy_mm, roll_rad, t_mm, pose: PoseUncertainty | N
             res = np.where(valid, np.sqrt(K95 ** 2 * var + sys ** 2), np.nan)
         out.append(res)
     return out[0], out[1]
+
+
+def change_u95_um(u95_a_um: float, u95_b_um: float) -> float:
+    """95 % uncertainty of a change B - A between two runs' cells: ``sqrt(u95_A^2 + u95_B^2)`` (their
+    errors independent; the systematic parts are kept whole, not assumed to cancel). NaN if either is."""
+    return float(np.hypot(u95_a_um, u95_b_um))
+
+
+def within_u95(value: float, reference: float, u95: float | None) -> bool:
+    """Whether ``value`` is within its 95 % uncertainty of ``reference`` (a level, zero): a figure that
+    cannot be told from it. False when no uncertainty is known."""
+    return u95 is not None and bool(np.isfinite(u95)) and abs(float(value) - float(reference)) <= float(u95)

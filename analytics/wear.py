@@ -20,6 +20,16 @@ For one launcher, region and metric (``p99_um`` of the upper rail, say) the valu
 Too little data (fewer than ``min_runs`` runs, one shot count only) or a non-significant slope
 gives no forecast, and ``status`` says why.
 
+**Systematic uncertainty** (optional, ``systematic_um`` (N,) of :func:`fit_trend`: each run's 95 %
+bound of the part of its value that does not average down, the pose's split bound,
+:mod:`analytics.uncertainty`). A run's value may be off by up to ``b_i``, fully correlated within the
+run, arbitrarily between runs (or the same fraction of ``b_i`` in every run). The rate moves by at
+most ``sum |w_i| b_i`` (``w_i = (x_i - xbar) / Sxx``, the least-squares weights), added to both ends of
+Sen's interval (``rate_systematic_um_per_shot``). A forecast's interval is widened to where the
+prediction band reaches ``L - b`` and ``L + b``, ``b`` the latest run's bound: the true value
+reaches ``L`` while the measured one is within ``b`` of it. The central forecast is unchanged. Zeros
+or none: as without.
+
 The statistics are written here in NumPy over ``scipy.special`` (normal quantile ``ndtri``, Student
 t ``stdtr``/``stdtrit``), the same functions ``scipy.stats`` calls, and tested against
 ``scipy.stats.theilslopes``, ``linregress`` and ``t.ppf`` to 1e-10 (``scipy.stats`` itself takes
@@ -34,7 +44,7 @@ import numpy as np
 from .errors import ConfigError
 
 __all__ = ["TrendConfig", "Forecast", "Trend", "fit_trend", "TheilSen", "theil_sen", "LeastSquaresSlope",
-           "least_squares_slope", "t_quantile"]
+           "least_squares_slope", "t_quantile", "systematic_rate_bound"]
 
 
 @dataclass(frozen=True)
@@ -189,6 +199,8 @@ class Trend:
     status: str
     _x: tuple = ()
     _y: tuple = ()
+    systematic_um: float = 0.0
+    rate_systematic_um_per_shot: float = 0.0
 
     def predict_um(self, shots) -> np.ndarray:
         return self.intercept_um + self.rate_um_per_shot * np.asarray(shots, float)
@@ -208,10 +220,28 @@ class Trend:
         return y - half, y + half
 
     def forecast(self, threshold: float, below: bool | None = None) -> Forecast:
-        """Shot count at which the trend reaches ``threshold`` (um), with its prediction interval.
-        ``below``: the threshold is reached by going down to it (True: a deposit level) or up to it
-        (False: wear); a line moving the other way is then 'not approaching' even where it crosses
-        (None: either way)."""
+        """Shot count at which the trend reaches ``threshold`` (um), with its prediction interval,
+        widened by the latest run's ``systematic_um`` (module docstring). ``below``: the threshold is
+        reached by going down to it (True: a deposit level) or up to it (False: wear); a line moving
+        the other way is then 'not approaching' even where it crosses (None: either way)."""
+        base = self._forecast(threshold, below)
+        b = float(self.systematic_um) if np.isfinite(self.systematic_um) else 0.0
+        if not b > 0 or base.status != "ok":
+            return base
+        lows, highs = [base.shots_low], [base.shots_high]
+        for f in (self._forecast(threshold - b, below), self._forecast(threshold + b, below)):
+            if f.status == "ok":
+                lows.append(f.shots_low)
+                highs.append(f.shots_high)
+            elif f.status == "already reached":
+                lows.append(self.last_shot_count)
+            else:
+                highs.append(float("inf"))
+        lo = [v for v in lows if not np.isnan(v)]
+        return Forecast(threshold, base.shots, min(lo) if lo else float("nan"), max(highs), "ok")
+
+    def _forecast(self, threshold: float, below: bool | None = None) -> Forecast:
+        """:meth:`forecast` without the systematic widening."""
         nan = float("nan")
         if not self.significant:
             return Forecast(threshold, nan, nan, nan, f"no forecast: {self.status}")
@@ -251,15 +281,48 @@ class Trend:
         return Forecast(threshold, float(x_star), float(lo), float(hi), "ok")
 
 
-def fit_trend(shots, values, config: TrendConfig = TrendConfig()) -> Trend:
+def systematic_rate_bound(x, b) -> float:
+    """The most a per-run error of up to ``b`` (N,) um moves the least-squares slope against ``x``
+    (N,): ``sum |x_i - xbar| b_i / Sxx`` (0 with fewer than two distinct x)."""
+    x = np.asarray(x, float)
+    b = np.abs(np.nan_to_num(np.asarray(b, float)))
+    sxx = float(((x - x.mean()) ** 2).sum()) if x.size else 0.0
+    return float((np.abs(x - x.mean()) * b).sum() / sxx) if sxx > 0 else 0.0
+
+
+def _widen(tr: Trend, b: np.ndarray) -> Trend:
+    """``tr`` with the systematic bounds ``b`` (its runs') applied (module docstring)."""
+    if b is None or not np.any(np.nan_to_num(b) > 0):
+        return tr
+    from dataclasses import replace
+
+    x = np.asarray(tr._x, float)
+    extra = systematic_rate_bound(x, b) if np.unique(x).size >= 2 else 0.0
+    return replace(tr, rate_low_um_per_shot=tr.rate_low_um_per_shot - extra,
+                   rate_high_um_per_shot=tr.rate_high_um_per_shot + extra,
+                   systematic_um=float(np.nan_to_num(b[-1])) if b.size else 0.0, rate_systematic_um_per_shot=extra)
+
+
+def fit_trend(shots, values, config: TrendConfig = TrendConfig(), systematic_um=None) -> Trend:
     """Trend of ``values`` (N,) um against ``shots`` (N,) (one entry per run; repeats at one shot
-    count are separate entries). Non-finite values are ignored."""
+    count are separate entries). Non-finite values are ignored. ``systematic_um`` (N,), optional:
+    each run's systematic 95 % bound (module docstring; NaN taken as 0)."""
     x = np.asarray(shots, dtype=float)
     y = np.asarray(values, dtype=float)
     if x.shape != y.shape or x.ndim != 1:
         raise ValueError(f"shots and values must both have shape (N,), got {x.shape} and {y.shape}")
     ok = np.isfinite(x) & np.isfinite(y)
-    x, y = x[ok], y[ok]
+    b = None
+    if systematic_um is not None:
+        b = np.asarray(systematic_um, float)
+        if b.shape != x.shape:
+            raise ValueError(f"systematic_um must have shape {x.shape}, got {b.shape}")
+        b = b[ok]
+    return _widen(_fit_trend(x[ok], y[ok], config), b)
+
+
+def _fit_trend(x, y, config: TrendConfig) -> Trend:
+    """:func:`fit_trend` of finite x, y, without systematic bounds."""
     n = int(x.size)
     nan = float("nan")
     first = float(x.min()) if n else nan

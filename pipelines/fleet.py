@@ -40,7 +40,7 @@ from .epochs import comparable_epochs, epoch_rows, group_epochs
 from .fleet_carry import SUMMARY_METRICS, Carry, config_hash, cover, order_key, summarise_run  # noqa: F401 (SUMMARY_METRICS: re-exported)
 from .fleet_fold import fold_epoch, repeat, rows_table
 from .locate import locate_alerts_with, nearest_frame
-from .plan import plan_rows
+from .plan import plan_rows, systematic_of, value_u95
 from .settings import get_settings
 
 EXAMPLE_LIMITS = Path(__file__).with_name("limits.example.toml")
@@ -84,10 +84,10 @@ def maintenance_index(shots: np.ndarray, obs: dict, drop_um: float) -> int:
     return start
 
 
-def _trend_rows(launcher_id, shots, obs, start, limits: MaintenanceLimits, cfg: TrendConfig):
+def _trend_rows(launcher_id, shots, obs, start, limits: MaintenanceLimits, cfg: TrendConfig, unc: dict | None = None):
     rows = []
     for (region, metric), v in sorted(obs.items()):
-        tr = fit_trend(shots[start:], v[start:], cfg)
+        tr = fit_trend(shots[start:], v[start:], cfg, systematic_of(unc, (region, metric), start))
         lv = limits.levels_for(region, metric)
         fc = tr.forecast(lv.limit, lv.below) if lv is not None else None
         latest = v[np.isfinite(v)][-1] if np.isfinite(v).any() else np.nan
@@ -105,8 +105,29 @@ def _trend_rows(launcher_id, shots, obs, start, limits: MaintenanceLimits, cfg: 
             "forecast_shot_count": fc.shots if fc else None, "forecast_low_shot_count": fc.shots_low if fc else None,
             "forecast_high_shot_count": fc.shots_high if fc else None, "status": status,
             "since_maintenance_shot_count": int(shots[start]) if shots.size else None,
+            "value_u95_um": value_u95(unc, (region, metric), int(np.flatnonzero(np.isfinite(v))[-1])
+                                      if np.isfinite(v).any() else -1),
+            "systematic_u95_um": tr.systematic_um if (region, metric) in (unc or {}) else None,
+            "rate_systematic_um_per_shot": tr.rate_systematic_um_per_shot if (region, metric) in (unc or {}) else None,
         })
     return rows
+
+
+def _alert_u95(rows: list[dict], ids: list[str], unc: dict) -> list[dict]:
+    """Level alerts with their value's 95 % uncertainty (``value_u95_um``) and, when it is known, the
+    message says it; a value within it of the level is said to be so (the level may not be reached)."""
+    from analytics.uncertainty import within_u95
+
+    index = {rid: i for i, rid in enumerate(ids)}
+    out = []
+    for a in rows:
+        u = value_u95(unc, (a["region"], a["metric"]), index.get(a["run_id"], -1)) if a["kind"] == "level" else None
+        if u is not None:
+            note = (f"{a['value']:.0f} +- {u:.0f} um: within its uncertainty of the level"
+                    if within_u95(a["value"], a["threshold"], u) else f"+- {u:.0f} um, 95 %")
+            a = dict(a, message=f"{a['message']} ({note})")
+        out.append(dict(a, value_u95_um=u))
+    return out
 
 
 def _alerts(launcher_id, runs, shots, obs, limits: MaintenanceLimits, fleet_rates: dict) -> list[Alert]:
@@ -200,9 +221,13 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
     runs = [s.as_run() for s in summaries]
     shots = np.array([s.shot_count for s in summaries], float)
     obs = {}
+    unc: dict = {}  # (region, metric) -> (N, 2): each run's 95 % uncertainty and its systematic part
     for i, s in enumerate(summaries):
         for key, v in s.obs.items():
             obs.setdefault(tuple(key.split("|", 1)), np.full(len(runs), np.nan))[i] = v
+        for key, (total, sys) in (s.u95 or {}).items():
+            unc.setdefault(tuple(key.split("|", 1)), np.full((len(runs), 2), np.nan))[i] = [
+                np.nan if total is None else total, np.nan if sys is None else sys]
     epochs = group_epochs([s.epoch_key for s in summaries], [s.profile_name for s in summaries])
     fleet_rates = _fleet_rates(store, launcher_id, state)
     alerts = [a for a in _alerts(launcher_id, runs, shots, obs, limits, fleet_rates) if a.kind == "level"]
@@ -222,9 +247,10 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
     event_rows, event_alerts, epoch_carry, reads, carried_runs = [], [], [], 0, 0
     for ep in epochs:
         e_runs, e_shots, e_obs = ep.take(runs, shots, obs)
+        e_unc = ep.take(runs, shots, unc)[2]
         start = maintenance_index(e_shots, e_obs, config.reset_drop_um)
         tag = {"epoch": ep.epoch, "profile_name": ep.profile_name, "bin_mm": ep.bin_mm, "current_epoch": ep.current}
-        part = [dict(t, **tag) for t in _trend_rows(launcher_id, e_shots, e_obs, start, limits, config.trend)]
+        part = [dict(t, **tag) for t in _trend_rows(launcher_id, e_shots, e_obs, start, limits, config.trend, e_unc)]
         all_trends += part
         prev = carried.get((ep.profile_sha256, ep.bin_mm))
         fold = fold_epoch(store, launcher_id, ep.epoch, [summaries[i] for i in ep.index], e_shots.astype(np.int64),
@@ -241,8 +267,9 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
             map_rows = dict(fold.map_rows, epoch=repeat(ep.epoch, len(fold.map_rows["z_mm"]))) if fold.map_rows else {}
             alerts += [a for a in _alerts(launcher_id, e_runs, e_shots, e_obs, limits, fleet_rates) if a.kind != "level"]
             # the plan is the current epoch's, from the same fits as its trends (pipelines/plan.py)
-            plan = plan_rows(launcher_id, e_runs, e_shots, e_obs, start, limits, config.trend)
-    alert_rows = [dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts]
+            plan = plan_rows(launcher_id, e_runs, e_shots, e_obs, start, limits, config.trend, e_unc)
+    alert_rows = _alert_u95([dict(asdict(a), message=message(a), limits_source=limits.source) for a in alerts],
+                            [r["run_id"] for r in runs], unc)
     alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
     # where: run, frame, z_mm, s_mm (pipelines/locate.py), from what the fold keeps of each run
     alert_rows = locate_alerts_with(alert_rows, {s.run_id: s.extremes for s in summaries},

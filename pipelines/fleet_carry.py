@@ -30,7 +30,7 @@ from .epochs import profile_sha256
 __all__ = ["CARRY_FORMAT", "Carry", "EpochCarry", "RunSummary", "config_hash", "cover", "order_key",
            "summarise_run", "SUMMARY_METRICS"]
 
-CARRY_FORMAT = "bore-refresh-carry/1"
+CARRY_FORMAT = "bore-refresh-carry/2"  # 2: RunSummary.u95 (issue 18 item 5)
 SUMMARY_METRICS = ("mean_um", "p01_um", "p99_um", "min_um", "max_um")
 STRAIGHTNESS = (("max_abs_side_um", "side_um"), ("max_abs_arch_um", "arch_um"))
 
@@ -55,6 +55,9 @@ class RunSummary:
     span: list | None = None
     regions: list | None = None
     extremes: dict | None = None      # region -> hi frame, z, s, lo frame, z, s
+    # region|metric -> [u95 of the value or None, its systematic part or None] (analytics.uncertainty;
+    # absent for runs stored without them)
+    u95: dict | None = None
 
     @property
     def epoch_key(self) -> tuple[str, float]:
@@ -96,13 +99,20 @@ def summarise_run(store, run_id: str, location: str) -> RunSummary:
                                                 "profile_name"])
     us = {c: _first(runs.set_column(runs.schema.get_field_index(c), c, runs.column(c).cast(pa.int64())), c)
           for c in ("started_at", "ingested_at")}
-    rs = store.read_run_table(run_id, "region_summary", ["region", *SUMMARY_METRICS]).to_pydict()
-    obs = {}
+    rs = store.read_run_table(run_id, "region_summary").to_pydict()
+    obs, u95 = {}, {}
     for i, region in enumerate(rs["region"]):
+        sys = (rs.get("systematic_u95_um") or [None] * (i + 1))[i]
         for m in SUMMARY_METRICS:
             v = rs[m][i]
             obs[f"{region}|{m}"] = float("nan") if v is None else float(v)
-    st = store.read_run_table(run_id, "straightness", ["frame", "z_mm", "side_um", "arch_um"])
+            # the mean's whole u95; of the other figures only the systematic part is known
+            total = (rs.get("mean_u95_um") or [None] * (i + 1))[i] if m == "mean_um" else None
+            if sys is not None or total is not None:
+                u95[f"{region}|{m}"] = [total, sys]
+    st = store.read_run_table(run_id, "straightness")
+    st = st.select([c for c in ("frame", "z_mm", "side_um", "arch_um", "side_u95_um", "arch_u95_um")
+                    if c in st.column_names])
     bows = None
     if st.num_rows:
         for metric, col in STRAIGHTNESS:  # as SQL's max(abs(x)): nulls left out, a NaN wins
@@ -114,10 +124,15 @@ def summarise_run(store, run_id: str, location: str) -> RunSummary:
             frame, z = st.column("frame").to_numpy(zero_copy_only=False), st.column("z_mm").to_numpy(zero_copy_only=False)
             i, j = ok[np.argmax(np.abs(side[ok]))], ok[np.argmax(np.abs(arch[ok]))]
             bows = [int(frame[i]), float(z[i]), int(frame[j]), float(z[j])]
+            for (metric, col), k in zip(STRAIGHTNESS, (i, j)):  # the largest bow's own u95
+                if f"{col[:-3]}_u95_um" in st.column_names:
+                    v = st.column(f"{col[:-3]}_u95_um")[int(k)].as_py()
+                    if v is not None and np.isfinite(v):
+                        u95[f"bore|{metric}"] = [float(v), None]
     sha = profile_sha256(json.loads(store.read_run_bytes(run_id, "profile.json")))
     return RunSummary(run_id, str(location), int(_first(runs, "shot_count")), us["started_at"], us["ingested_at"],
                       _first(runs, "step_mm"), float(_first(runs, "bin_mm") or 1.0), _first(runs, "profile_name"),
-                      sha, obs, bows)
+                      sha, obs, bows, u95=u95 or None)
 
 
 @dataclass

@@ -14,6 +14,7 @@ from analytics.bins import ContourBins
 from analytics.events import Event, EventConfig, TrackedEvent, run_events, track_events
 from analytics.findings import ChangeConfig, FrameCells, cell_sigma_um, detect_changes
 from analytics.profile import BoreProfile
+from analytics.uncertainty import change_u95_um
 from analytics.zgrid import ZGrid, resample_z
 
 __all__ = ["RunCells", "run_cells", "pair_findings", "finding_rows", "run_event_list", "run_span",
@@ -39,6 +40,8 @@ class RunCells:
     level_um: np.ndarray
     #: per region, where its largest and smallest cell are: (frame, z_mm, s_mm) of each (``with_extremes``)
     extremes: dict | None = None
+    #: each usable cell's 95 % uncertainty (F, B) in the order of ``z_mm`` (None: the run has none stored)
+    u95_um: np.ndarray | None = None
 
 
 def _extremes(table) -> dict:
@@ -64,8 +67,13 @@ def run_cells(store, run_id: str, step_mm: float, change: ChangeConfig = ChangeC
     (``with_extremes``: and where each region's extreme cells are)."""
     extra = ["s_mm", "region"] if with_extremes else []
     try:
-        table = store.read_run_table(run_id, "deviation", _COLUMNS + extra)
+        try:
+            table = store.read_run_table(run_id, "deviation", _COLUMNS + ["u95_um"] + extra)
+        except Exception:  # a run stored before the cells carried their uncertainty
+            table = store.read_run_table(run_id, "deviation", _COLUMNS + extra)
         dev = {c: table.column(c).to_numpy() for c in _COLUMNS}
+        if "u95_um" in table.column_names:
+            dev["u95_um"] = table.column("u95_um").to_numpy(zero_copy_only=False)
     except Exception:  # a run stored before the cells carried their support: all trusted, no events
         table = store.read_run_table(run_id, "deviation", _COLUMNS[:5] + extra)
         dev = {c: table.column(c).to_numpy() for c in _COLUMNS[:5]}
@@ -90,13 +98,26 @@ def run_cells(store, run_id: str, step_mm: float, change: ChangeConfig = ChangeC
     dsig[pos[use], b[use]] = sigma[use]
     dall[pos[trusted], b[trusted]] = value[trusted]
     devt[pos[trusted], b[trusted]] = event[trusted]
+    du95 = None
+    if "u95_um" in dev and np.isfinite(np.asarray(dev["u95_um"], float)).any():
+        du95 = np.full(shape, np.nan)
+        du95[pos[use], b[use]] = np.asarray(dev["u95_um"], float)[use]
     order = np.argsort(z, kind="stable")
     z, dense, dsig, dall, devt = z[order], dense[order], dsig[order], dall[order], devt[order]
+    du95 = None if du95 is None else du95[order]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         level = np.nanmedian(dense, axis=0)
     return RunCells(resample_z(z, dense, step_mm, bin_mm, bins.centres_mm, dsig), FrameCells(z, dense, dsig),
-                    bins, z, dall, devt, np.nan_to_num(level), _extremes(table) if with_extremes else None)
+                    bins, z, dall, devt, np.nan_to_num(level), _extremes(table) if with_extremes else None, du95)
+
+
+def _cell_u95(d: RunCells, z_mm: float, col: int) -> float:
+    """The 95 % uncertainty of run ``d``'s measured cell nearest ``z_mm`` in bin ``col`` (NaN if none)."""
+    if d.u95_um is None or d.z_mm.size == 0:
+        return float("nan")
+    i = int(np.nanargmin(np.abs(d.z_mm - z_mm))) if np.isfinite(d.z_mm).any() else 0
+    return float(d.u95_um[i, col])
 
 
 def pair_findings(launcher_id: str, previous: dict, run: dict, a: RunCells, b: RunCells,
@@ -108,6 +129,9 @@ def pair_findings(launcher_id: str, previous: dict, run: dict, a: RunCells, b: R
     for f in detect_changes(a.zgrid, b.zgrid, b.cells, b.bins, change):
         d = asdict(f)
         d["region"] = str(regions[d.pop("region_index")])
+        col = int(np.clip(np.searchsorted(b.bins.hi_mm, f.s_peak_mm), 0, b.bins.n_bins - 1))
+        d["depth_u95_um"] = change_u95_um(_cell_u95(a, f.z_peak_mm, col), _cell_u95(b, f.z_peak_mm, col))
+        d["significant"] = None if not np.isfinite(d["depth_u95_um"]) else bool(abs(f.depth_um) > d["depth_u95_um"])
         out.append(dict(d, launcher_id=launcher_id, run_id=run["run_id"], previous_run_id=previous["run_id"],
                         shot_count=run["shot_count"], previous_shot_count=previous["shot_count"],
                         threshold_um=change.threshold_um))

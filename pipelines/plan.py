@@ -13,14 +13,33 @@ from analytics.limits import MaintenanceLimits
 from analytics.plan import PlanItem, inspection_cadence_shots, plan_item, urgency_key
 from analytics.wear import TrendConfig, fit_trend
 
-__all__ = ["plan_rows", "launcher_plan", "next_inspection_of", "forecast_text", "reached", "HORIZON_X"]
+__all__ = ["plan_rows", "value_u95", "systematic_of", "launcher_plan", "next_inspection_of", "forecast_text", "reached", "HORIZON_X"]
 
 #: Forecasts beyond this many times the latest shot count are shown as ``> N`` (a straight line
 #: carried that far past the inspections says only "not soon"; the view keeps the number).
 HORIZON_X = 10
 
 
-def _row(launcher_id: str, urgency: int, item: PlanItem, run_id: str, start_shots: int) -> dict:
+def value_u95(unc: dict | None, key: tuple, i: int) -> float | None:
+    """The 95 % uncertainty of run ``i``'s value of ``key`` (region, metric): the whole when known, else
+    its systematic part (percentiles and extremes), else None. ``unc[key]`` (N, 2): whole, systematic."""
+    u = (unc or {}).get(key)
+    if u is None or i < 0:
+        return None
+    for v in u[i]:
+        if np.isfinite(v):
+            return float(v)
+    return None
+
+
+def systematic_of(unc: dict | None, key: tuple, start: int = 0):
+    """The runs' systematic bounds of ``key`` from run ``start`` on (None when none is known)."""
+    u = (unc or {}).get(key)
+    return None if u is None else u[start:, 1]
+
+
+def _row(launcher_id: str, urgency: int, item: PlanItem, run_id: str, start_shots: int,
+         u95: float | None = None) -> dict:
     tr, nf = item.trend, item.next_forecast
     row = {"launcher_id": launcher_id, "urgency": urgency, "region": item.region, "metric": item.metric,
            "run_id": run_id, "shot_count": item.shot_count, "value_um": item.value_um, "level": item.level,
@@ -32,7 +51,7 @@ def _row(launcher_id: str, urgency: int, item: PlanItem, run_id: str, start_shot
            "forecast_status": nf.status if nf else "limit reached",
            "next_inspection_shot_count": item.next_inspection_shot_count,
            "next_inspection_rule": item.next_inspection_rule, "since_maintenance_shot_count": start_shots,
-           "n_runs": tr.n_runs}
+           "n_runs": tr.n_runs, "value_u95_um": u95}
     for f in item.forecasts:
         row.update({f"{f.level}_um": f.threshold_um, f"{f.level}_shot_count": f.shot_count,
                     f"{f.level}_low_shot_count": f.low_shot_count, f"{f.level}_high_shot_count": f.high_shot_count})
@@ -40,10 +59,12 @@ def _row(launcher_id: str, urgency: int, item: PlanItem, run_id: str, start_shot
 
 
 def plan_rows(launcher_id: str, runs: list[dict], shots: np.ndarray, obs: dict, start: int,
-              limits: MaintenanceLimits, cfg: TrendConfig) -> list[dict]:
+              limits: MaintenanceLimits, cfg: TrendConfig, unc: dict | None = None) -> list[dict]:
     """The plan's rows, most urgent first: ``runs`` in inspection order, ``shots`` their shot counts,
-    ``obs[(region, metric)]`` the values per run, ``start`` the first run since the last maintenance
-    (the same inputs and fit as ``wear_trends``)."""
+    ``obs[(region, metric)]`` the values per run, ``start`` the first run since the last maintenance,
+    ``unc[(region, metric)]`` (N, 2) each run's 95 % uncertainty and its systematic part (optional;
+    the same inputs and fit as ``wear_trends``: forecasts widened by the systematic part)."""
+
     if not runs:
         return []
     cadence = inspection_cadence_shots(shots)
@@ -52,13 +73,15 @@ def plan_rows(launcher_id: str, runs: list[dict], shots: np.ndarray, obs: dict, 
         lv = limits.levels_for(region, metric)
         if lv is None:
             continue
-        tr = fit_trend(shots[start:], v[start:], cfg)
+        tr = fit_trend(shots[start:], v[start:], cfg, systematic_of(unc, (region, metric), start))
         ok = np.isfinite(v)
         latest = float(v[ok][-1]) if ok.any() else math.nan
-        run_id = runs[int(np.flatnonzero(ok)[-1])]["run_id"] if ok.any() else runs[-1]["run_id"]
-        items.append((plan_item(region, metric, tr, lv, latest, int(shots[-1]), cadence), run_id))
+        last = int(np.flatnonzero(ok)[-1]) if ok.any() else -1
+        run_id = runs[last]["run_id"] if ok.any() else runs[-1]["run_id"]
+        items.append((plan_item(region, metric, tr, lv, latest, int(shots[-1]), cadence), run_id,
+                      value_u95(unc, (region, metric), last)))
     items.sort(key=lambda it: urgency_key(it[0]))
-    return [_row(launcher_id, i, item, rid, int(shots[start])) for i, (item, rid) in enumerate(items, 1)]
+    return [_row(launcher_id, i, item, rid, int(shots[start]), u) for i, (item, rid, u) in enumerate(items, 1)]
 
 
 def launcher_plan(store, launcher_id: str | None = None) -> list[dict]:

@@ -84,6 +84,9 @@ _TRENDS = [
     ("since_maintenance_shot_count", I64),
     # the comparable epoch (pipelines/epochs.py) the trend is of
     ("epoch", STR), ("profile_name", STR), ("bin_mm", F64), ("current_epoch", BOOL),
+    # uncertainty (analytics.uncertainty, analytics.wear; NULL when the runs state none): the latest
+    # value's 95 % uncertainty, its systematic part, and what that adds to each end of the rate's interval
+    ("value_u95_um", F64), ("systematic_u95_um", F64), ("rate_systematic_um_per_shot", F64),
 ]
 
 #: Where something is: run, frame, z (mm from the breech datum), s (mm along the contour), region.
@@ -102,6 +105,8 @@ FLEET_COLUMNS: dict[str, Columns] = {
         ("shot_count", I64), ("raised_run_id", STR), ("raised_shot_count", I64), ("max_level", STR),
         ("cleared_run_id", STR), ("cleared_shot_count", I64), ("cleared_value", F64), ("limits_source", STR),
         *_LOC_EXTRA,
+        # the value's 95 % uncertainty (NULL when not stated; of percentiles and extremes its systematic part)
+        ("value_u95_um", F64),
     ],
     "findings": [
         ("launcher_id", STR), ("run_id", STR), ("previous_run_id", STR), ("shot_count", I64),
@@ -112,6 +117,8 @@ FLEET_COLUMNS: dict[str, Columns] = {
         *_LOC_EXTRA,
         # support (analytics.findings): measured cells of the later run that confirm the change
         ("n_frames", I64), ("n_measured", I64), ("noise_um", F64), ("snr", F64), ("epoch", STR),
+        # the depth's 95 % uncertainty (the two runs' cells'), and whether |depth| exceeds it (NULL: not stated)
+        ("depth_u95_um", F64), ("significant", BOOL),
     ],
     "wear_rate_map": [
         ("launcher_id", STR), ("z_mm", F64), ("s_mm", F64), ("region", STR),
@@ -144,6 +151,7 @@ FLEET_COLUMNS: dict[str, Columns] = {
         ("next_level_shot_count", F64), ("next_level_low_shot_count", F64), ("next_level_high_shot_count", F64),
         ("forecast_status", STR), ("next_inspection_shot_count", F64), ("next_inspection_rule", STR),
         ("since_maintenance_shot_count", I64), ("n_runs", I64),
+        ("value_u95_um", F64),
     ],
 }
 

@@ -231,11 +231,13 @@ def build_report(store, launcher_id: str, progress: Callable[[str], None] | None
     parts.append(table(shown, [("region", "region", None), ("metric", "metric", None),
                                ("rate_um_per_shot", "rate um/shot", 4), ("rate_low_um_per_shot", "low", 4),
                                ("rate_high_um_per_shot", "high", 4), ("n_runs", "runs", 0),
-                               ("latest_value_um", "latest um", 1), ("threshold_um", "limit um", 0),
+                               ("latest_value_um", "latest um", 1), ("value_u95_um", "± um (95 %)", 1),
+                               ("threshold_um", "limit um", 0),
                                ("forecast_shot_count", "limit at shots", 0), ("forecast_low_shot_count", "from", 0),
                                ("forecast_high_shot_count", "to", 0), ("status", "status", None)]))
-    parts.append("<p class='note'>Rate: Theil-Sen slope with its 90 % interval. Forecast: where the line reaches the "
-                 "level, with the 90 % prediction interval; only when the slope is significant (least-squares "
+    parts.append("<p class='note'>Rate: Theil-Sen slope with its 90 % interval, widened by what the runs' "
+                 "systematic uncertainty can move it (when stated). Forecast: where the line reaches the "
+                 "level, with the 90 % prediction interval (widened likewise); only when the slope is significant (least-squares "
                  "t-test, p &lt; 0.05, at least 3 inspections since the last maintenance). Plots: the axes cover the "
                  "inspections and the levels reached plus the next one; the dotted line is the latest inspection.</p>")
     # straightness

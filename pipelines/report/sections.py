@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from analytics.uncertainty import within_u95
 from pipelines.inspections import inspection_rows
 from pipelines.plan import HORIZON_X, forecast_text, next_inspection_of, reached
 
@@ -27,8 +28,10 @@ def plan_section(rows: list[dict], launcher_id: str) -> str:
                    f"({nxt[0] - cur:,.0f} after the latest, at {cur:,} shots): {esc(nxt[1])}.</div>")
     body = []
     for r in rows:
+        u95 = r.get("value_u95_um")
+        value = fmt(r["value_um"], 1) + (f" &plusmn; {fmt(u95, 1)}" if u95 is not None and math.isfinite(u95) else "")
         cells = [f"<td class='num'>{r['urgency']}</td>", f"<td>{esc(r['region'])}</td>", f"<td>{esc(r['metric'])}</td>",
-                 f"<td class='num'>{fmt(r['value_um'], 1)}</td>", f"<td>{badge(r['level'])}</td>"]
+                 f"<td class='num'>{value}</td>", f"<td>{badge(r['level'])}{level_note(r)}</td>"]
         for lv in ("watch", "warning", "limit"):
             text = forecast_text(r[f"{lv}_shot_count"], r[f"{lv}_low_shot_count"], r[f"{lv}_high_shot_count"],
                                  reached(r, lv), horizon, thousands=True)
@@ -37,6 +40,9 @@ def plan_section(rows: list[dict], launcher_id: str) -> str:
                          f"<br><span class='note'>{fmt(r[f'{lv}_um'], 0)} um</span></td>")
         cells.append(f"<td class='num'>{fmt(r['next_inspection_shot_count'], 0)}</td>")
         why = r["next_inspection_rule"]
+        between = limit_between(r)
+        if between:
+            why = f"{between}; {why}"
         if r["next_level"] and not math.isfinite(r["next_level_shot_count"] or math.nan):
             why += f"; no forecast to {r['next_level']}: {no_forecast_reason(r['forecast_status'])}"
         cells.append(f"<td class='note'>{esc(why)}</td>")
@@ -52,8 +58,37 @@ def plan_section(rows: list[dict], launcher_id: str) -> str:
                "few inspections, a slope not significant, or not approaching). <b>Inspect by</b>: the usual interval "
                "between inspections, or sooner, at the lower end of the next level's 90 % interval, but not sooner "
                "than a quarter interval (analytics/plan.py). The same rows: view <code>maintenance_plan</code>, "
-               "<code>bore plan</code>.</p>")
+               "<code>bore plan</code>. <b>&plusmn;</b>: the latest value's 95 % uncertainty when the registration "
+               "states it (of a percentile or an extreme, the part shared by the region's cells); a level within it "
+               "is marked, and the intervals include the part of it that does not average down "
+               "(docs/accuracy.md, section Uncertainty).</p>")
     return "\n".join(out)
+
+
+def level_note(r: dict) -> str:
+    """A plan row's level when its value is within its 95 % uncertainty of a level's threshold: the
+    level may not be reached yet, or the next one may already be (empty otherwise)."""
+    u = r.get("value_u95_um")
+    if u is None or not math.isfinite(u) or r.get("value_um") is None:
+        return ""
+    notes = []
+    for lv, say in ((r.get("level"), "may still be below {lv}"), (r.get("next_level"), "may already be at {lv}")):
+        thr = r.get(f"{lv}_um") if lv and lv != "none" else None
+        if thr is not None and math.isfinite(thr) and within_u95(r["value_um"], thr, u):
+            notes.append(say.format(lv=lv))
+    return "".join(f"<br><span class='note'>{esc(n)} (within &plusmn;{u:.0f} um)</span>" for n in notes)
+
+
+def limit_between(r: dict) -> str:
+    """``limit reached between X and Y shots`` (``after X`` when the interval is open) from a plan row's
+    limit forecast; empty without one."""
+    lo, hi = r.get("limit_low_shot_count"), r.get("limit_high_shot_count")
+    if r.get("limit_shot_count") is None or not math.isfinite(r["limit_shot_count"]) or lo is None \
+            or not math.isfinite(lo):
+        return ""
+    if hi is None or not math.isfinite(hi):
+        return f"limit reached after {max(lo, 0):,.0f} shots (no upper bound)"
+    return f"limit reached between {max(lo, 0):,.0f} and {hi:,.0f} shots"
 
 
 def ack_index(catalog_alerts: list[dict]) -> dict:
@@ -90,11 +125,22 @@ def alerts_section(open_alerts: list[dict], acks: dict, anchors: dict) -> str:
          "<code>bore alerts ack ID --note TEXT</code> records an acknowledgement in the run catalog.</p>")
 
 
+def _significance(f: dict) -> str:
+    """A finding's change against its 95 % uncertainty: ``+- u``, and "not significant" when the change
+    is within it ("-" when no uncertainty is stated)."""
+    u = f.get("depth_u95_um")
+    if u is None or not math.isfinite(u):
+        return "-"
+    return f"± {u:.0f}" + ("" if f.get("significant") else ": not significant")
+
+
 def findings_table(findings: list[dict], anchors: dict) -> str:
-    rows = [dict(f, id=f"F{i}", where=where_link(f, anchors.get(("finding", i)))) for i, f in enumerate(findings, 1)]
+    rows = [dict(f, id=f"F{i}", where=where_link(f, anchors.get(("finding", i))), u95=_significance(f))
+            for i, f in enumerate(findings, 1)]
     return table(rows, [("id", "finding", None), ("kind", "kind", None), ("region", "region", None),
                         ("where", "peak", None), ("z_min_mm", "z from mm", 0), ("z_max_mm", "z to mm", 0),
                         ("s_min_mm", "s from mm", 1), ("s_max_mm", "s to mm", 1), ("depth_um", "change_um", 0),
+                        ("u95", "95 % uncertainty um", None),
                         ("area_mm2", "area_mm2", 0), ("volume_mm3", "volume_mm3", 2)], raw=("where",))
 
 
