@@ -272,8 +272,9 @@ def deviation_grid_reference(frames: PaddedFrames | RaggedFrames, registration: 
 class RegionSummary:
     """Summary of the grid cells of each region over a run: arrays (R,) aligned with ``region``;
     ``mean_u95_um`` the 95 % uncertainty of ``mean_um`` and ``systematic_u95_um`` the part of it the
-    split bound gives, which shifts every cell of the region together and so every figure of it
-    (:mod:`analytics.uncertainty`; NaN when no pose uncertainty is stated)."""
+    split bound gives, which shifts every cell of the region together and so every figure of it;
+    ``cell_u95_um`` the median 95 % uncertainty of its cells, that of a figure resting on one cell or a
+    few (percentiles, extremes) (:mod:`analytics.uncertainty`; NaN when no pose uncertainty is stated)."""
 
     region: tuple[str, ...]
     mean_um: np.ndarray
@@ -284,9 +285,10 @@ class RegionSummary:
     n_cells: np.ndarray
     mean_u95_um: np.ndarray = None
     systematic_u95_um: np.ndarray = None
+    cell_u95_um: np.ndarray = None
 
     def __post_init__(self):
-        for name in ("mean_u95_um", "systematic_u95_um"):
+        for name in ("mean_u95_um", "systematic_u95_um", "cell_u95_um"):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, np.full(len(self.region), np.nan))
 
@@ -311,8 +313,12 @@ def region_summary(grid: DeviationGrid) -> RegionSummary:
         p01, p99 = np.percentile(v, [1, 99])
         names.append(name)
         stats.append((v.mean(), p01, p99, v.min(), v.max(), v.size))
-        unc.append((np.nan, np.nan) if uncertainty is None else region_mean_u95(uncertainty, use & (grid.region == i)))
+        if uncertainty is None:
+            unc.append((np.nan, np.nan, np.nan))
+        else:
+            sel = use & (grid.region == i)
+            unc.append((*region_mean_u95(uncertainty, sel), float(np.median(uncertainty.u95_um[sel]))))
     a = np.array(stats, dtype=float).reshape(-1, 6)
-    u = np.array(unc, dtype=float).reshape(-1, 2)
+    u = np.array(unc, dtype=float).reshape(-1, 3)
     return RegionSummary(tuple(names), a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5].astype(np.int64),
-                         u[:, 0], u[:, 1])
+                         u[:, 0], u[:, 1], u[:, 2])

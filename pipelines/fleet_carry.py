@@ -106,8 +106,8 @@ def summarise_run(store, run_id: str, location: str) -> RunSummary:
         for m in SUMMARY_METRICS:
             v = rs[m][i]
             obs[f"{region}|{m}"] = float("nan") if v is None else float(v)
-            # the mean's whole u95; of the other figures only the systematic part is known
-            total = (rs.get("mean_u95_um") or [None] * (i + 1))[i] if m == "mean_um" else None
+            # the mean's u95; a percentile's or an extreme's is its cells' (median cell u95)
+            total = (rs.get("mean_u95_um" if m == "mean_um" else "cell_u95_um") or [None] * (i + 1))[i]
             if sys is not None or total is not None:
                 u95[f"{region}|{m}"] = [total, sys]
     st = store.read_run_table(run_id, "straightness")

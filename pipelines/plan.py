@@ -21,8 +21,8 @@ HORIZON_X = 10
 
 
 def value_u95(unc: dict | None, key: tuple, i: int) -> float | None:
-    """The 95 % uncertainty of run ``i``'s value of ``key`` (region, metric): the whole when known, else
-    its systematic part (percentiles and extremes), else None. ``unc[key]`` (N, 2): whole, systematic."""
+    """The 95 % uncertainty of run ``i``'s value of ``key`` (region, metric), else its systematic part,
+    else None. ``unc[key]`` (N, 2): whole, systematic."""
     u = (unc or {}).get(key)
     if u is None or i < 0:
         return None

@@ -85,7 +85,8 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
     rs = _keys(r, *key)
     rs.update({"region": list(summ.region), "mean_um": summ.mean_um, "p01_um": summ.p01_um,
                "p99_um": summ.p99_um, "min_um": summ.min_um, "max_um": summ.max_um, "n_cells": summ.n_cells,
-               "mean_u95_um": summ.mean_u95_um, "systematic_u95_um": summ.systematic_u95_um})
+               "mean_u95_um": summ.mean_u95_um, "systematic_u95_um": summ.systematic_u95_um,
+               "cell_u95_um": summ.cell_u95_um})
     now = ingested_at or datetime.now(timezone.utc)
     runs = _keys(1, *key)
     runs.update({

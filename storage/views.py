@@ -65,8 +65,9 @@ DATASET_COLUMNS: dict[str, Columns] = {
     "region_summary": KEYS + [
         ("region", "string"), ("mean_um", "float64"), ("p01_um", "float64"), ("p99_um", "float64"),
         ("min_um", "float64"), ("max_um", "float64"), ("n_cells", "int64"),
-        # mean_um's 95 % uncertainty, and the systematic part (the split bound) that shifts every figure
-        ("mean_u95_um", "float64"), ("systematic_u95_um", "float64"),
+        # mean_um's 95 % uncertainty, the systematic part (the split bound) that shifts every figure,
+        # and the median cell's (that of the percentiles and extremes)
+        ("mean_u95_um", "float64"), ("systematic_u95_um", "float64"), ("cell_u95_um", "float64"),
     ],
 }
 DATASETS = tuple(DATASET_COLUMNS)

@@ -59,7 +59,7 @@ def plan_section(rows: list[dict], launcher_id: str) -> str:
                "between inspections, or sooner, at the lower end of the next level's 90 % interval, but not sooner "
                "than a quarter interval (analytics/plan.py). The same rows: view <code>maintenance_plan</code>, "
                "<code>bore plan</code>. <b>&plusmn;</b>: the latest value's 95 % uncertainty when the registration "
-               "states it (of a percentile or an extreme, the part shared by the region's cells); a level within it "
+               "states it (of a percentile or an extreme, its cells' median); a level within it "
                "is marked, and the intervals include the part of it that does not average down "
                "(docs/accuracy.md, section Uncertainty).</p>")
     return "\n".join(out)
