@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from pipelines import processing
 from pipelines.cli import app
-from sensors.simulator import ScanConfig, save_run, simulate_run
+from sensors.simulator import Pit, ScanConfig, save_run, simulate_run
 from storage.open import open_store
 
 TY_U95, SPLIT = 14.0, 9.0
@@ -27,11 +27,16 @@ def _stating(register):
 
 
 @pytest.fixture(scope="module")
-def stores(tmp_path_factory, launcher):
+def stores(tmp_path_factory, launcher, profile):
+    """Four runs, 0-1,800 shots, a pit born at 1,500 (a finding of the last), ingested with a
+    registration that states a known uncertainty (``stated``)."""
     scan = ScanConfig(n_frames=60, points_per_frame=800)
+    seg = profile.segments[profile.rails["upper_rail"].segment]
+    pit = Pit(s_mm=seg.s0_mm + 0.37 * seg.length_mm, z_mm=scan.z_start_mm + 151.3, born_shot=1500, depth_mm=0.3,
+              sigma_s_mm=1.5, sigma_z_mm=8.0, mature_shots=1)
     root = tmp_path_factory.mktemp("unc")
     for sh in (0, 600, 1200, 1800):
-        sim = simulate_run(launcher, sh, np.random.default_rng(sh + 1), scan)
+        sim = simulate_run(launcher, sh, np.random.default_rng(sh + 1), scan, extra_pits=(pit,) if sh == 1800 else ())
         save_run(sim, root / "runs" / sim.meta["run_id"])
     mp = pytest.MonkeyPatch()
     try:
@@ -62,9 +67,9 @@ def test_stored_columns_and_fleet_carry_the_uncertainty(stores):
     assert plan and all(r["value_u95_um"] is not None for r in plan)
     alerts = store.query("SELECT kind, value_u95_um, message FROM alerts WHERE kind = 'level'").to_pylist()
     assert alerts and all(a["value_u95_um"] is not None and "+- " in a["message"] for a in alerts)
-    f = store.query("SELECT depth_u95_um, significant FROM findings").to_pylist()
-    print("findings", f, "alerts", alerts)
-    assert all(r["depth_u95_um"] is not None and r["significant"] is not None for r in f)
+    f = store.query("SELECT depth_u95_um, significant, depth_um FROM findings ORDER BY depth_um DESC").to_pylist()
+    assert f and all(r["depth_u95_um"] is not None and r["significant"] is not None for r in f)
+    assert f[0]["depth_um"] > 200 and f[0]["significant"] and 10 < f[0]["depth_u95_um"] < 100, f[0]
 
 
 def test_report_shows_the_uncertainty(stores, tmp_path):
