@@ -93,7 +93,8 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
                                                        pa.array(list(regions))).cast(pa.string()),
               "deviation_um": dev.ravel(), "n_points": rng.integers(3, 12, n).astype(np.int32),
               "segment": np.tile(bins.segment, nf).astype(np.int32), "spread_um": np.full(n, 8.0, np.float32),
-              "trusted": np.ones(n, bool), "event": event.ravel()})
+              "trusted": np.ones(n, bool), "event": event.ravel(),
+              "u95_um": pa.nulls(n, pa.float32())})  # the synthetic fleet states no uncertainty
     p = _keys(nf, *key)
     zeros = np.zeros(nf)
     p.update({"frame": np.arange(nf, dtype=np.int32), "z_mm": z, "range_mm": z + 500.0,
@@ -102,12 +103,13 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
               "converged": np.ones(nf, bool), "coarse_roll_rad": zeros, "coarse_tx_mm": zeros, "coarse_ty_mm": zeros,
               "coarse_ok": np.ones(nf, bool), "n_points": np.full(nf, 2000, np.int32), "coverage": np.full(nf, 0.9),
               "status": ["ok"] * nf, "noise_um": np.full(nf, 8.0), "pose_jump_um": np.abs(rng.normal(3, 1, nf)),
-              "n_glints": np.full(nf, 16, np.int32)})
+              "n_glints": np.full(nf, 16, np.int32),
+              **{c: np.full(nf, np.nan) for c in ("tx_u95_um", "ty_u95_um", "roll_u95_rad", "ty_split_bound_um")}})
     s = _keys(nf, *key)
     bow = lrng.uniform(-40, 40) * np.sin(np.pi * z / max(z[-1], 1.0))
     s.update({"frame": np.arange(nf, dtype=np.int32), "z_mm": z, "spot_x_mm": rng.normal(0, 0.01, nf),
               "spot_y_mm": rng.normal(0, 0.01, nf), "x_rp_mm": zeros, "y_rp_mm": zeros, "side_um": bow,
-              "arch_um": 0.5 * bow})
+              "arch_um": 0.5 * bow, "side_u95_um": np.full(nf, np.nan), "arch_u95_um": np.full(nf, np.nan)})
     reg_idx = np.tile(bins.region, nf)
     flat = dev.ravel().astype(float)
     names, mean, p01, p99, lo, hi, cnt = [], [], [], [], [], [], []
@@ -118,7 +120,8 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
         lo.append(v.min()); hi.append(v.max()); cnt.append(v.size)  # noqa: E702
     r = _keys(len(names), *key)
     r.update({"region": names, "mean_um": mean, "p01_um": p01, "p99_um": p99, "min_um": lo, "max_um": hi,
-              "n_cells": cnt})
+              "n_cells": cnt, **{c: np.full(len(names), np.nan) for c in ("mean_u95_um", "systematic_u95_um",
+                                                                           "cell_u95_um")}})
     started = datetime(2026, 1, 1, tzinfo=timezone.utc) + timedelta(days=7 * k, hours=li)
     runs = _keys(1, *key)
     runs.update({"started_at": [started], "n_frames": [nf], "profile_name": [profile.name], "n_frames_total": [nf],
