@@ -13,7 +13,8 @@ from analytics.limits import MaintenanceLimits
 from analytics.plan import PlanItem, inspection_cadence_shots, plan_item, urgency_key
 from analytics.wear import TrendConfig, fit_trend
 
-__all__ = ["plan_rows", "value_u95", "systematic_of", "launcher_plan", "next_inspection_of", "forecast_text", "reached", "HORIZON_X"]
+__all__ = ["plan_rows", "value_u95", "systematic_of", "launcher_plan", "next_inspection_of", "forecast_text", "reached",
+           "HORIZON_X"]
 
 #: Forecasts beyond this many times the latest shot count are shown as ``> N`` (a straight line
 #: carried that far past the inspections says only "not soon"; the view keeps the number).
