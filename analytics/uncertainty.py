@@ -153,16 +153,14 @@ def frame_noise_um(grid) -> np.ndarray:
     without cells. (:func:`analytics.quality.registration_quality`'s ``noise_um`` is the same median
     unscaled.)"""
     use = grid.usable & (np.asarray(grid.n_points) >= 2)
-    out = np.full(grid.n_frames, np.nan)
     if not use.any():
-        return out
-    fpos = grid.frame_pos[use]
-    spread = np.asarray(grid.spread_um, float)[use] * mad_bias_factor(np.asarray(grid.n_points)[use])
-    order = np.lexsort((spread, fpos))
-    f, v = fpos[order], spread[order]
-    uniq, start, count = np.unique(f, return_index=True, return_counts=True)
-    out[uniq] = 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
-    return out
+        return np.full(grid.n_frames, np.nan)
+    scaled = np.asarray(grid.spread_um, float) * mad_bias_factor(grid.n_points)
+    dense = np.sort(grid.dense(scaled, where=use), axis=1)  # NaN last
+    k = np.isfinite(dense).sum(axis=1)
+    rows = np.arange(dense.shape[0])
+    lo, hi = np.maximum((k - 1) // 2, 0), np.maximum(k // 2, 0)
+    return np.where(k > 0, 0.5 * (dense[rows, lo] + dense[rows, np.minimum(hi, dense.shape[1] - 1)]), np.nan)
 
 
 def with_uncertainty(grid, registration, stated_noise_um: float | None = None):
@@ -187,10 +185,8 @@ def region_mean_u95(cu: CellUncertainty, select: np.ndarray) -> tuple[float, flo
         return float("nan"), float("nan")
     fpos = cu.frame_pos[sel]
     var_noise = float((cu.noise_um[sel] ** 2).sum())
-    uniq, inv = np.unique(fpos, return_inverse=True)
-    per_frame = np.zeros((uniq.size, 3))
-    np.add.at(per_frame, inv, cu.pose_um[sel])
-    var_pose = float((per_frame ** 2).sum())
+    n_f = int(fpos.max()) + 1
+    var_pose = sum(float((np.bincount(fpos, weights=cu.pose_um[sel, j], minlength=n_f) ** 2).sum()) for j in range(3))
     sys = abs(float(cu.systematic_um[sel].sum())) / m
     return float(np.sqrt(K95 ** 2 * (var_noise + var_pose) / m ** 2 + sys ** 2)), sys
 
