@@ -43,7 +43,9 @@ DATASET_COLUMNS: dict[str, Columns] = {
         ("coarse_roll_rad", "float64"), ("coarse_tx_mm", "float64"), ("coarse_ty_mm", "float64"),
         ("coarse_ok", "bool"), ("n_points", "int32"), ("coverage", "float64"), ("status", "string"),
         ("noise_um", "float64"), ("pose_jump_um", "float64"), ("n_glints", "int32"),
-        ("roll_u95_rad", "float64"), ("tx_u95_um", "float64"), ("ty_u95_um", "float64"),
+        # the pose's 95 % uncertainty (analytics.registration_types; NULL when not stated): ty's
+        # split bound is its systematic part (not separable from uneven rail wear)
+        ("tx_u95_um", "float64"), ("ty_u95_um", "float64"), ("roll_u95_rad", "float64"),
         ("ty_split_bound_um", "float64"),
     ],
     "deviation": KEYS + [
@@ -52,14 +54,20 @@ DATASET_COLUMNS: dict[str, Columns] = {
         # support (analytics.deviation, analytics.events): the bin's segment, the points' spread,
         # whether the cell is trusted (one surface) and whether it is part of an event
         ("segment", "int32"), ("spread_um", "float32"), ("trusted", "bool"), ("event", "bool"),
+        # the cell's 95 % uncertainty (analytics.uncertainty; NULL when no pose uncertainty is stated)
+        ("u95_um", "float32"),
     ],
     "straightness": KEYS + [
         ("frame", "int32"), ("z_mm", "float64"), ("spot_x_mm", "float64"), ("spot_y_mm", "float64"),
         ("x_rp_mm", "float64"), ("y_rp_mm", "float64"), ("side_um", "float64"), ("arch_um", "float64"),
+        ("side_u95_um", "float64"), ("arch_u95_um", "float64"),
     ],
     "region_summary": KEYS + [
         ("region", "string"), ("mean_um", "float64"), ("p01_um", "float64"), ("p99_um", "float64"),
         ("min_um", "float64"), ("max_um", "float64"), ("n_cells", "int64"),
+        # mean_um's 95 % uncertainty, the systematic part (the split bound) that shifts every figure,
+        # and the median cell's (that of the percentiles and extremes)
+        ("mean_u95_um", "float64"), ("systematic_u95_um", "float64"), ("cell_u95_um", "float64"),
     ],
 }
 DATASETS = tuple(DATASET_COLUMNS)
@@ -77,6 +85,9 @@ _TRENDS = [
     ("since_maintenance_shot_count", I64),
     # the comparable epoch (pipelines/epochs.py) the trend is of
     ("epoch", STR), ("profile_name", STR), ("bin_mm", F64), ("current_epoch", BOOL),
+    # uncertainty (analytics.uncertainty, analytics.wear; NULL when the runs state none): the latest
+    # value's 95 % uncertainty, its systematic part, and what that adds to each end of the rate's interval
+    ("value_u95_um", F64), ("systematic_u95_um", F64), ("rate_systematic_um_per_shot", F64),
 ]
 
 #: Where something is: run, frame, z (mm from the breech datum), s (mm along the contour), region.
@@ -95,6 +106,8 @@ FLEET_COLUMNS: dict[str, Columns] = {
         ("shot_count", I64), ("raised_run_id", STR), ("raised_shot_count", I64), ("max_level", STR),
         ("cleared_run_id", STR), ("cleared_shot_count", I64), ("cleared_value", F64), ("limits_source", STR),
         *_LOC_EXTRA,
+        # the value's 95 % uncertainty (NULL when not stated; of percentiles and extremes its systematic part)
+        ("value_u95_um", F64),
     ],
     "findings": [
         ("launcher_id", STR), ("run_id", STR), ("previous_run_id", STR), ("shot_count", I64),
@@ -105,6 +118,8 @@ FLEET_COLUMNS: dict[str, Columns] = {
         *_LOC_EXTRA,
         # support (analytics.findings): measured cells of the later run that confirm the change
         ("n_frames", I64), ("n_measured", I64), ("noise_um", F64), ("snr", F64), ("epoch", STR),
+        # the depth's 95 % uncertainty (the two runs' cells'), and whether |depth| exceeds it (NULL: not stated)
+        ("depth_u95_um", F64), ("significant", BOOL),
     ],
     "wear_rate_map": [
         ("launcher_id", STR), ("z_mm", F64), ("s_mm", F64), ("region", STR),
@@ -137,6 +152,7 @@ FLEET_COLUMNS: dict[str, Columns] = {
         ("next_level_shot_count", F64), ("next_level_low_shot_count", F64), ("next_level_high_shot_count", F64),
         ("forecast_status", STR), ("next_inspection_shot_count", F64), ("next_inspection_rule", STR),
         ("since_maintenance_shot_count", I64), ("n_runs", I64),
+        ("value_u95_um", F64),
     ],
 }
 

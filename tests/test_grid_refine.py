@@ -182,7 +182,7 @@ def test_live_registration_is_coarse_and_fine_only(profile):
     a = register_frames(sim.padded(), profile, RegistrationConfig())
     b = register_frames(sim.padded(), profile, RegistrationConfig(refine="none"))
     np.testing.assert_array_equal(a.ty_mm, b.ty_mm)
-    assert np.isnan(a.ty_u95_um).all()
+    assert a.ty_u95_um is None and not a.uncertainty_stated
 
 
 def test_apply_correction_composes_the_rigid_motion(profile):
