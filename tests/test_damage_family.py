@@ -201,8 +201,8 @@ def test_the_bench_on_a_small_member():
                                          "arch_rms_um", "fb_min_um")]).all()
     assert -5100 < row["fb_min_um"] <= row["fb_max_um"] < -4900
     assert row["insulator_p99_um"] != row["grid_p99_um"]  # the insulator cells, not every cell
-    # optional columns absent today: not judged, listed as missing
-    assert np.isnan(row["ty_coverage"]) and np.isnan(row["size_p99_um"]) and "size" in row["missing"]
+    # the default states the pose's uncertainty: its coverage is scored
+    assert 0.9 <= row["ty_coverage"] <= 1.0 and 0.9 <= row["cell_coverage"] <= 1.0
     table = member_table([row])
     assert len(table) == 1 and table[0]["member"] == "sim-model-fb"
     worst = worst_of_split(table, "tuning")
@@ -241,11 +241,15 @@ def test_the_scorer_takes_optional_columns_when_they_appear(tmp_path):
     member = MEMBERS["junction-R60"]
     sim = simulate_member(member, 1500, 0, 25, 800)
     d = save_run(sim, tmp_path / "run")
-    _, results, tables, checks = ingest_in_process(d)
+    from analytics.registration import RegistrationConfig
+    from pipelines.config import PipelineConfig
+    # a registration that states no uncertainty (the columns exist, NULL): nothing to score
+    _, results, tables, checks = ingest_in_process(d, PipelineConfig(registration=RegistrationConfig(refine="wear")))
     base = score_run(sim, results, tables, checks, unworn=True)
     assert np.isnan(base["ty_coverage"]) and np.isnan(base["cell_coverage"]) and np.isnan(base["size_p99_um"])
 
     def with_col(t, name, values):
+        t = t.drop([name]) if name in t.column_names else t
         return t.append_column(name, pa.array(np.asarray(values, float)))
     n_p, n_d, n_s = (tables[k].num_rows for k in ("poses", "deviation", "straightness"))
     frames = tables["straightness"].column("frame").to_numpy()

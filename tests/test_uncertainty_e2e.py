@@ -81,7 +81,11 @@ def test_report_shows_the_uncertainty(stores, tmp_path):
 
 
 def test_a_registration_stating_none_stores_null(stores, tmp_path):
-    res = CliRunner().invoke(app, ["ingest", str(stores / "runs"), "--store", str(tmp_path / "plain")])
+    """A per-frame refinement (refine = "wear") states no pose uncertainty: nothing downstream does."""
+    cfg = tmp_path / "wear.json"
+    cfg.write_text('{"registration": {"refine": "wear"}}')
+    res = CliRunner().invoke(app, ["ingest", str(stores / "runs"), "--store", str(tmp_path / "plain"),
+                                   "--config", str(cfg)])
     assert res.exit_code == 0, res.output
     store = open_store(str(tmp_path / "plain"))
     assert store.query("SELECT count(u95_um) AS k FROM deviation").to_pylist()[0]["k"] == 0
