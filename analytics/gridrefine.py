@@ -49,10 +49,11 @@ within the window: a band's edge, a gouge) keeps its pass-1 pose. A frame with f
 ``rail_terms + MIN_RAIL_CELLS_EXTRA`` cells on either rail is not refined (no gauge): it keeps its
 fine pose and states no uncertainty.
 
-Uncertainty (eq. G3, per frame, 95 %): ``u95(q) = 1.96 sqrt(var_2(q) + var_1(q) / n_w) + b(q)``
-for q in (roll, tx, ty): ``var_1`` and ``var_2`` the pose variances of passes 1 and 2 (``s^2 (A' W
-A)^-1``, s the weighted residual RMS), ``n_w`` the window (for a frame that kept its pass-1 pose,
-``var_1`` alone); ``b`` the systematic bound: for ty ``|c| / min ny + |ty_K - ty_{K+2}|`` (the split
+Uncertainty (eq. G3, per frame, 95 %): ``u95(q) = 1.96 sqrt(var_2(q) + 1.2533^2 v_1(q) / n_w) + b(q)``
+for q in (roll, tx, ty): ``var_2`` the pose variance of pass 2 (``s^2 (A' W A)^-1``, s the weighted
+residual RMS), ``v_1`` the larger of pass 1's and of the scatter of pass 1 about pass 2 over the run
+(1.4826 MAD: the cells' errors are correlated, so the covariance alone understates pass 1's noise),
+``n_w`` the window (for a frame that kept its pass-1 pose, ``v_1`` alone); ``b`` the systematic bound: for ty ``|c| / min ny + |ty_K - ty_{K+2}|`` (the split
 bound: an edge level c can hide an offset up to c over the smallest rail normal's y component; plus
 the model-order term, the change of the estimate when the wear model gets two more terms), for tx
 and roll the model-order term alone. The systematic terms are smoothed like the wear (running
@@ -340,7 +341,14 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     n1, n3 = (w1 > 0).sum(1), (w3 > 0).sum(1)
     held = ok1 & (~ok3 | (n1 - n3 > hold_drop_cells))
     pose = np.where(held[:, None], x1[:, :3], x3)
-    var = np.where(held[:, None], var1, var2 + var1 / max(smooth_frames, 1))
+    # what the held wear carries of pass 1's noise: the fit's own variance, or, when larger, the
+    # scatter of pass 1 about pass 2 measured over the run (cells' errors are correlated, the
+    # covariance alone understates it); a median of n_w frames keeps 1.2533^2 / n_w of it
+    diff = (x1[:, :3] - x3)[ok1 & ok3]
+    emp = (1.482602218505602 * np.median(np.abs(diff - np.median(diff, 0)), 0)) ** 2 if diff.shape[0] >= 5 \
+        else np.zeros(3)
+    lf = np.maximum(var1, emp[None, :]) * (1.2533 ** 2 / max(smooth_frames, 1))
+    var = np.where(held[:, None], np.maximum(var1, emp[None, :]), var2 + lf)
 
     order_term = running_median(np.abs(x2[:, :3] - x1[:, :3]), smooth_frames, order, ok1)
     order_term = np.nan_to_num(order_term, nan=0.0)

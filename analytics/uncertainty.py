@@ -20,7 +20,9 @@ from uneven rail wear). Everything here propagates them (GUM, first order, cover
   of a frame is shared by that frame's cells (it adds coherently within a frame) and averages down
   over frames; the systematic part does not average down at all: ``|sum n_y b_f| / N``.
 - **Straightness** (eq. 8, ``side = lambda c_b + (1 - lambda) c_a - c_n`` of the registered spot):
-  random per-frame parts through the three frames' weights; the systematic ty offset cancels in the
+  random per-frame parts through the three frames' weights (the pose's, plus the spot's own noise:
+  the robust scatter of the registered reflector point about its 11-frame running median, which the
+  bore's bow does not reach); the systematic ty offset cancels in the
   chord where ``b`` is the same along the bore, and what is left is ``|lambda b_b + (1 - lambda) b_a - b_n|``.
 
 Without a stated pose uncertainty the figures are NaN (unknown), never a noise-only figure dressed as
@@ -191,6 +193,13 @@ def region_mean_u95(cu: CellUncertainty, select: np.ndarray) -> tuple[float, flo
     return float(np.sqrt(K95 ** 2 * (var_noise + var_pose) / m ** 2 + sys ** 2)), sys
 
 
+#: frames of the running median about which the spot's scatter is taken, and the factor that turns
+#: the scatter about an 11-frame median into the noise's sigma (the median itself carries ~1/sqrt(11
+#: x 2/pi) of it: sqrt(1 + pi / (2 x 11)) = 1.07)
+SCATTER_WINDOW = 11
+SCATTER_WINDOW_FACTOR = float(np.sqrt(1.0 + np.pi / (2 * SCATTER_WINDOW)))
+
+
 def straightness_u95(z_mm, spot_xy_mm, roll_rad, t_mm, pose: PoseUncertainty | None) -> tuple[np.ndarray, np.ndarray]:
     """95 % uncertainty (um, (F,) each) of eq. 8's ``side_um`` and ``arch_um`` from the poses'
     (module docstring); NaN where straightness is NaN or no uncertainty is stated."""
@@ -205,8 +214,20 @@ def straightness_u95(z_mm, spot_xy_mm, roll_rad, t_mm, pose: PoseUncertainty | N
     c, s = np.cos(roll), np.sin(roll)
     dx_droll = -(s * spot[:, 0] + c * spot[:, 1]) * 1000.0  # um per rad
     dy_droll = (c * spot[:, 0] - s * spot[:, 1]) * 1000.0
-    ux = np.sqrt(pose.tx_um ** 2 + (dx_droll * pose.roll_rad) ** 2)
-    uy = np.sqrt(pose.ty_um ** 2 + (dy_droll * pose.roll_rad) ** 2)
+    # the spot's own noise (and whatever else scatters from frame to frame): the robust scatter of
+    # the registered reflector point about its running median along the run, which the bore's
+    # smooth bow does not reach
+    from .gridrefine import running_median
+
+    rp = np.c_[c * spot[:, 0] - s * spot[:, 1] + t[:, 0], s * spot[:, 0] + c * spot[:, 1] + t[:, 1]] * 1000.0
+    order = np.argsort(np.where(np.isfinite(z), z, np.inf), kind="stable")
+    hf = rp - running_median(rp, SCATTER_WINDOW, order)
+    with np.errstate(all="ignore"):
+        scatter = np.array([1.482602218505602 * np.nanmedian(np.abs(hf[:, k])) if np.isfinite(hf[:, k]).any()
+                            else 0.0 for k in range(2)]) * SCATTER_WINDOW_FACTOR
+    scatter = np.nan_to_num(scatter)
+    ux = np.sqrt(pose.tx_um ** 2 + (dx_droll * pose.roll_rad) ** 2 + scatter[0] ** 2)
+    uy = np.sqrt(pose.ty_um ** 2 + (dy_droll * pose.roll_rad) ** 2 + scatter[1] ** 2)
     b = pose.split_u95_um
     out = []
     for u, sys_b in ((ux, np.zeros(f)), (uy, b)):
