@@ -1,8 +1,8 @@
 """The closest point on the design contour: one routine for every kernel, and its batch over points.
 
 :func:`closest_point` is compiled with ``inline="always"``: numba copies it into each caller, where
-it is compiled with the caller's options. So one definition serves both the exact kernels
-(:func:`closest_points`, the deviation grid) and the fast-math ICP solver (:mod:`.fine`), and with
+it is compiled with the caller's options. So one definition serves every kernel (:func:`closest_points`,
+the deviation grid, the ICP solvers of :mod:`.fine`, the refinement), and with
 ``full=False`` (the ICP needs no contour coordinate) the branch computing it is compiled out.
 
 Arc interior test without trigonometry: the unit vector u from the centre lies on the arc iff

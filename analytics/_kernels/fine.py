@@ -2,8 +2,7 @@
 Gauss-Newton) and its batch over frames. They implement the NumPy reference
 :func:`analytics.fine.fine_register_reference` (the tests compare them).
 
-The per-frame solver is compiled with fast-math flags that keep inf/NaN semantics
-(:data:`.jit.FASTMATH`); the closest-point routine is inlined into it and so compiled with them too.
+Compiled without fast-math, like every kernel (:mod:`.jit`: the same bits whichever process compiled it).
 """
 from __future__ import annotations
 
@@ -13,7 +12,7 @@ import numba as nb
 import numpy as np
 
 from .contour import closest_point
-from .jit import FASTMATH, parallel_and_serial
+from .jit import parallel_and_serial
 from .layout import FINE_P2P
 from .linalg import solve3
 
@@ -58,7 +57,7 @@ def kth_smallest(values, buf, k):
     return buf[target]
 
 
-@nb.njit(cache=True, nogil=True, fastmath=FASTMATH)
+@nb.njit(cache=True, nogil=True)
 def _fine_frame(px, py, n, table, a, tx, ty, mode, overlap, tol_um, step_tol_um, max_iter, r_max):
     """Trimmed ICP of one frame from (a, tx, ty). Returns roll, tx, ty, rms_um, iterations, converged."""
     cx = np.empty(n)

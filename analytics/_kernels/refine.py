@@ -14,13 +14,13 @@ import numpy as np
 
 from .contour import closest_point
 from .fine import kth_smallest
-from .jit import FASTMATH, parallel_and_serial
+from .jit import parallel_and_serial
 from .linalg import solve3, solve_n
 
 __all__ = ["refine_batch", "refine_batch_serial"]
 
 
-@nb.njit(cache=True, nogil=True, fastmath=FASTMATH)
+@nb.njit(cache=True, nogil=True)
 def _fit_frame(px, py, n, table, rails, k_terms, c_mm, iters, step_tol_um, r_max, gate_mm, inner, ridge,
                max_condition, a, tx, ty):
     """The robust fit of one frame from (a, tx, ty) with ``k_terms`` wear terms per rail.
