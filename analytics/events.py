@@ -15,6 +15,22 @@ event cells are flagged in the grid (:attr:`DeviationGrid.event`): region summar
 map and the change findings leave them out, so the event cannot drive a trend, its forecast or the
 map; it is reported on its own (:func:`run_events`, :func:`track_events`).
 
+**Runs of any length, and their ends.** The rule must not depend on how long the run is:
+
+- *A level that is itself a feature.* On a short run (the door accepts 3 frames) a body can cover
+  most of a block, and a bin seen only where the body is (the points the body lifts out of an
+  occluded sector) has the body as its only data: its block median is the body. So each block's
+  level is checked against its contour neighbours (the median of the block levels of the bins of
+  the same region within ``contour_window_mm`` along the contour): a block level more than
+  ``min_um`` from that is not a bore level (no bore wears 1 mm more than the bore 20 mm beside it)
+  and is replaced by it. Real wear varies across a rail by a few hundred um at most, so on a normal
+  run no level is replaced.
+- *An area cut by the scan.* An area touching the run's first or last frame may go on beyond the
+  scan: there it needs ``min_cells`` cells but one frame is enough.
+- *An area cut by missing data.* Cells of one frame separated only by cells without a trusted
+  measurement (an occluded sector of the ring, a half-covered bin at the body's edge) over at most
+  ``bridge_mm`` of contour belong to one area, so one body is one event.
+
 Pure: arrays in, frozen dataclasses out.
 """
 from __future__ import annotations
@@ -40,10 +56,14 @@ class EventConfig:
     window_frames: int = 25
     min_cells: int = 3
     min_frames: int = 2
+    contour_window_mm: float = 20.0
+    bridge_mm: float = 8.0
 
     def __post_init__(self):
         if not self.min_um > 0 or not self.k_sigma > 0:
             raise ConfigError("expected positive min_um and k_sigma", field="events")
+        if not self.contour_window_mm > 0 or not self.bridge_mm >= 0:
+            raise ConfigError("expected a positive contour_window_mm and a bridge_mm >= 0", field="events")
         if self.window_frames < 3 or self.min_cells < 1 or self.min_frames < 1:
             raise ConfigError("expected window_frames >= 3, min_cells >= 1, min_frames >= 1", field="events")
 
@@ -57,10 +77,12 @@ def _nanmedian(a, axis):
         return _fast_nanmedian(a, axis)
 
 
-def general_level(dense: np.ndarray, window_frames: int) -> np.ndarray:
+def general_level(dense: np.ndarray, window_frames: int, bins=None, config: "EventConfig | None" = None) -> np.ndarray:
     """The general level (F, B) of a dense grid (F, B, frames in bore order): block medians of
     ``window_frames`` frames per bin, linear between block centres (a bin's overall median where a
-    block has no data)."""
+    block has no data). With ``bins`` (:class:`~analytics.bins.ContourBins`) and ``config``, a block
+    level more than ``config.min_um`` from its contour neighbours' is replaced by theirs (module
+    docstring)."""
     f, b = dense.shape
     if f == 0:
         return dense.copy()
@@ -69,6 +91,8 @@ def general_level(dense: np.ndarray, window_frames: int) -> np.ndarray:
     blocks = np.stack([_nanmedian(dense[edges[i]:edges[i + 1]], 0) for i in range(nb)])  # (nb, B)
     overall = _nanmedian(dense, 0)
     blocks = np.where(np.isnan(blocks), overall[None, :], blocks)
+    if bins is not None and config is not None:
+        blocks = _contour_checked(blocks, bins, config)
     centres = 0.5 * (edges[:-1] + edges[1:] - 1)
     pos = np.arange(f, dtype=float)
     if nb == 1:
@@ -79,25 +103,77 @@ def general_level(dense: np.ndarray, window_frames: int) -> np.ndarray:
     return (1 - w) * blocks[lo] + w * blocks[hi]
 
 
-def _areas(mask: np.ndarray, config: EventConfig):
-    """Labels of the 8-connected areas of ``mask`` (F, B) with enough cells and frames."""
+def _contour_neighbours(bins, window_mm: float) -> np.ndarray:
+    """(B, W) indices of the bins of the same region within ``window_mm`` along the contour of each
+    bin (itself included), -1 padded."""
+    c = bins.centres_mm
+    d = np.abs(c[:, None] - c[None, :])
+    d = np.minimum(d, bins.perimeter_mm - d)
+    near = (d <= window_mm) & (bins.region[:, None] == bins.region[None, :])
+    width = int(near.sum(1).max())
+    idx = np.full((c.size, width), -1, np.int64)
+    rows, cols = np.nonzero(near)
+    slot = np.arange(rows.size) - np.searchsorted(rows, rows)
+    idx[rows, slot] = cols
+    return idx
+
+
+def _contour_checked(blocks: np.ndarray, bins, config: "EventConfig") -> np.ndarray:
+    """``blocks`` (nb, B) with each level more than ``min_um`` from the median of its contour
+    neighbours' levels replaced by that median (a block level that is a feature, not the bore)."""
+    idx = _contour_neighbours(bins, config.contour_window_mm)
+    near = np.where(idx[None] >= 0, blocks[:, np.maximum(idx, 0)], np.nan)  # (nb, B, W)
+    ref = _nanmedian(near, 2)
+    with np.errstate(invalid="ignore"):
+        off = np.abs(blocks - ref) > config.min_um
+    return np.where(off, ref, blocks)
+
+
+def _bridged(mask: np.ndarray, measured: np.ndarray, max_gap: int) -> np.ndarray:
+    """``mask`` (F, B) with, in each frame, the gaps of at most ``max_gap`` bins between two mask
+    cells that hold no measurement (``measured`` False) filled in."""
+    if max_gap <= 0 or not mask.any():
+        return mask
+    r, c = np.nonzero(mask)
+    gap = np.diff(c) - 1
+    pairs = np.flatnonzero((r[1:] == r[:-1]) & (gap >= 1) & (gap <= max_gap))
+    if pairs.size == 0:
+        return mask
+    blocked = np.cumsum(measured & ~mask, axis=1)
+    out = mask.copy()
+    for i in pairs:
+        row, a, b = r[i], c[i], c[i + 1]
+        if blocked[row, b - 1] == blocked[row, a]:
+            out[row, a + 1:b] = True
+    return out
+
+
+def _areas(mask: np.ndarray, config: EventConfig, measured: np.ndarray | None = None, bin_mm: float = 1.0):
+    """Labels (F, B) of the 8-connected areas of ``mask`` (F, B) with enough cells and frames (an
+    area touching the first or last frame: enough cells; module docstring), cells of one frame
+    across a gap of at most ``config.bridge_mm`` without a measurement (``measured`` False) joined;
+    0 elsewhere and on the gap cells."""
     if not mask.any():  # no candidate cell (a run without events): scipy.ndimage is not even loaded
         return np.zeros(mask.shape, dtype=np.int32)
     from scipy import ndimage
 
-    labels, n = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    joined = mask if measured is None else _bridged(mask, measured, int(np.floor(config.bridge_mm / bin_mm + 1e-9)))
+    labels, n = ndimage.label(joined, structure=np.ones((3, 3), bool))
+    last = mask.shape[0] - 1
     keep = np.zeros(n + 1, bool)
     for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
-        sub = labels[sl] == lab
-        keep[lab] = sub.sum() >= config.min_cells and sub.any(axis=1).sum() >= config.min_frames
-    return np.where(keep[labels], labels, 0)
+        sub = (labels[sl] == lab) & mask[sl]
+        at_end = sl[0].start == 0 or sl[0].stop - 1 == last
+        frames = sub.any(axis=1).sum()
+        keep[lab] = sub.sum() >= config.min_cells and (frames >= config.min_frames or (at_end and frames >= 1))
+    return np.where(keep[labels] & mask, labels, 0)
 
 
 def flag_events(grid: DeviationGrid, config: EventConfig = EventConfig()) -> DeviationGrid:
     """``grid`` with :attr:`DeviationGrid.event` set on its event cells (trusted cells only)."""
     use = grid.trusted
     dense = grid.dense(where=use)
-    resid = dense - general_level(dense, config.window_frames)
+    resid = dense - general_level(dense, config.window_frames, grid.bins, config)
     limit = np.full(grid.bins.n_bins, config.min_um)
     for i in range(len(grid.bins.regions)):
         cols = grid.bins.region == i
@@ -108,7 +184,7 @@ def flag_events(grid: DeviationGrid, config: EventConfig = EventConfig()) -> Dev
             limit[cols] = max(config.min_um, config.k_sigma * sigma)
     with np.errstate(invalid="ignore"):
         mask = np.abs(resid) > limit[None, :]
-    labels = _areas(mask, config)
+    labels = _areas(mask, config, np.isfinite(dense), grid.bins.bin_mm)
     event = use & (labels[grid.frame_pos, grid.bin] > 0)
     return replace(grid, event=event)
 
@@ -141,7 +217,7 @@ def run_events(z_mm: np.ndarray, deviation_um: np.ndarray, event: np.ndarray, le
     ``deviation_um`` and ``event`` (F, B) the cells and their event flags, ``level_um`` (B,) each
     bin's general level (for the depth), ``bins`` its :class:`~analytics.bins.ContourBins`."""
     mask = event & np.isfinite(deviation_um)
-    labels = _areas(mask, config)
+    labels = _areas(mask, config, np.isfinite(deviation_um), bins.bin_mm)
     if not labels.any():
         return []
     from scipy import ndimage
