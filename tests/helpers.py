@@ -100,3 +100,49 @@ def moto_server():
     finally:
         server.shutdown()
         thread.join()
+
+
+#: Columns that say where and when a run was stored, not what was measured.
+VOLATILE_COLUMNS = frozenset({"source_path", "ingested_at"})
+
+
+def dataset_table(store, name: str):
+    """A dataset of ``store`` as an Arrow table in a canonical row order (every column but the
+    volatile ones, sorted on all of them), so two stores' tables compare with ``equals``."""
+    cols = [c for c in store.query(f"SELECT * FROM {name} LIMIT 0").column_names if c not in VOLATILE_COLUMNS]
+    t = store.query(f"SELECT {', '.join(f'{chr(34)}{c}{chr(34)}' for c in cols)} FROM {name}")
+    return t.sort_by([(c, "ascending") for c in cols if not str(t.schema.field(c).type).startswith(("list", "struct"))])
+
+
+def assert_same_datasets(a, b, names=None, fleet: bool = False) -> None:
+    """The datasets of stores ``a`` and ``b`` are equal bit for bit: every per-run dataset (and with
+    ``fleet`` every fleet dataset but ``fleet_state``, whose times and owner say when and by whom a
+    refresh ran), compared as tables (not as files, whose bytes carry write times), float columns
+    by their bits (NaN equal to NaN at the same place, -0.0 not equal to 0.0)."""
+    import numpy as np
+    import pyarrow as pa
+
+    from storage.views import DATASETS, FLEET_DATASETS
+
+    if names is None:
+        names = list(DATASETS) + ([n for n in FLEET_DATASETS if n != "fleet_state"] if fleet else [])
+    problems = []
+    for name in names:
+        ta, tb = dataset_table(a, name), dataset_table(b, name)
+        if ta.schema != tb.schema or ta.num_rows != tb.num_rows:
+            problems.append(f"{name}: {ta.num_rows} rows {ta.schema.names} against {tb.num_rows} rows {tb.schema.names}")
+            continue
+        for c in ta.column_names:
+            ca, cb = ta[c].combine_chunks(), tb[c].combine_chunks()
+            if pa.types.is_floating(ca.type):
+                width = {2: np.uint16, 4: np.uint32, 8: np.uint64}[ca.type.byte_width]
+                va = ca.fill_null(0).to_numpy(zero_copy_only=False).view(width)
+                vb = cb.fill_null(0).to_numpy(zero_copy_only=False).view(width)
+                same = ca.is_null().equals(cb.is_null()) and np.array_equal(va, vb)
+            else:
+                same = ca.equals(cb)
+            if not same:
+                rows = [i for i in range(len(ca)) if ca[i] != cb[i]][:3] if len(ca) < 200_000 else []
+                problems.append(f"{name}.{c}: differs, e.g. rows {rows}: "
+                                f"{[ca[i].as_py() for i in rows]} against {[cb[i].as_py() for i in rows]}")
+    assert not problems, "datasets differ:\n" + "\n".join(problems)

@@ -2,7 +2,8 @@
 its own process (as a deployment's run launcher does), on one persistent instance (every step in its own process, so up to five processes want the store at the
 same moment), sharing one store and one catalog (PostgreSQL when a server can be started, else
 SQLite). Afterwards the store and the catalog must be exactly what five sequential ingests give:
-five runs, each complete and equal to a plain `bore ingest` (its own process) of the same run, no staging leftovers, and
+five runs, each complete and equal, every dataset bit for bit, to a plain `bore ingest` (its own process)
+and to `service.ingest_run` in this pytest process (after the rest of the suite) of the same run, no staging leftovers, and
 every catalog row ``ingested`` pointing at its folder."""
 from __future__ import annotations
 
@@ -18,13 +19,17 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from pipelines import service
+from pipelines.config import load_pipeline_config
 from pipelines.dagster import jobs
 from pipelines.dagster import run_assets as ra
+from pipelines.settings import Settings, open_catalog
 from sensors.runformat import run_id_for
 from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.catalog import Catalog
 from storage.store import Store
 
+from .helpers import assert_same_datasets
 from .pg import fresh_database, local_server
 
 pytestmark = [pytest.mark.dagster, pytest.mark.postgres, pytest.mark.slow]
@@ -92,22 +97,21 @@ def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypa
     assert sorted(r["run_id"] for r in got) == sorted(p.name for p in paths)
     assert not any((store_dir / ".staging").iterdir())
     assert len(list(store_dir.glob("runs/*/*/run_id=*"))) == N_RUNS
-    # each run complete and equal to a sequential ingest of the same folder
-    # the reference: a plain sequential `bore ingest` in a process of its own, like a user's (in this
-    # pytest process, after the whole suite, an in-process ingest_run once gave region summaries ~12 um
-    # off its own stored deviation cells: under investigation, see the issue 11 closing note)
+    # each run complete and equal to a sequential ingest of the same folder, every dataset bit for bit:
+    # a plain `bore ingest` in a process of its own (a user's), and `service.ingest_run` in this pytest
+    # process after whatever the suite ran before it (issue 19: in two CI runs the in-process region
+    # summaries once read ~12 um off; docs/determinism.md)
     ref_env = {k: v for k, v in env.items() if not k.startswith("BORE_")}
     r = subprocess.run([sys.executable, "-m", "pipelines.cli", "ingest", *map(str, paths), "--store",
                         str(tmp_path / "reference"), "--no-refresh"], env=ref_env, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
-    ref = Store(tmp_path / "reference")
-    for name, keys in [("deviation", ["run_id", "frame", "bin"]), ("region_summary", ["run_id", "region"]),
-                       ("straightness", ["run_id", "frame"])]:
-        cols = "* EXCLUDE (ingested_at, source_path)" if name == "runs" else "*"
-        a = store.query(f"SELECT {cols} FROM {name}").sort_by([(k, "ascending") for k in keys])
-        b = ref.query(f"SELECT {cols} FROM {name}").sort_by([(k, "ascending") for k in keys])
-        diff = [c for c in a.column_names if a.num_rows == b.num_rows and not a[c].equals(b[c])]
-        assert a.num_rows == b.num_rows > 0 and a.equals(b), (name, diff, [(a[c][:3], b[c][:3]) for c in diff[:2]])
+    here = Store(tmp_path / "in-process")
+    here_catalog = open_catalog(here, Settings(store=str(here.root)))  # SQLite in that store
+    for p in paths:
+        assert service.ingest_run(p, here, here_catalog, load_pipeline_config(None)).ok
+    here_catalog.close()
+    for ref in (Store(tmp_path / "reference"), here):
+        assert_same_datasets(store, ref)
     for f in store_dir.glob("runs/*/*/*/v=*/*.parquet"):
         pq.read_table(f)  # every file whole
     rows = {r["run_id"]: r for r in cat.runs()}
