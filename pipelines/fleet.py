@@ -295,7 +295,7 @@ def alert_records(store, launcher_id: str | None = None, open_only: bool = False
         where.append("status = 'open'")
     sql = "SELECT * FROM alerts" + (" WHERE " + " AND ".join(where) if where else "")
     sql += (" ORDER BY status <> 'open', CASE level WHEN 'limit' THEN 0 WHEN 'warning' THEN 1 ELSE 2 END, "
-            "launcher_id, region, metric")
+            "launcher_id, region, metric, kind, run_id")  # a total order: the same list from every process
     return store.query(sql, params).to_pylist()
 
 

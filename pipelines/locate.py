@@ -27,15 +27,19 @@ def locate_alerts(store, rows: list[dict]) -> list[dict]:
     runs = sorted({r["run_id"] for r in rows if r.get("run_id")})
     if not runs:
         return rows
+    # ties go to the first cell in (frame, bin) order, the first of equals as the refresh's carry
+    # keeps it (fleet_quality._extremes): DuckDB's arg_max/arg_min pick any of equal values, which one
+    # depending on how its threads split the scan
+    hi, lo = "ORDER BY deviation_um DESC, frame, bin", "ORDER BY deviation_um, frame, bin"
     cells = {(c["run_id"], c["region"]): c for c in store.query(
-        "SELECT run_id, region, arg_max(frame, deviation_um) AS hi_frame, arg_max(z_mm, deviation_um) AS hi_z, "
-        "arg_max(s_mm, deviation_um) AS hi_s, arg_min(frame, deviation_um) AS lo_frame, "
-        "arg_min(z_mm, deviation_um) AS lo_z, arg_min(s_mm, deviation_um) AS lo_s "
-        "FROM deviation WHERE list_contains(?, run_id) AND deviation_um IS NOT NULL GROUP BY run_id, region",
+        f"SELECT run_id, region, first(frame {hi}) AS hi_frame, first(z_mm {hi}) AS hi_z, first(s_mm {hi}) AS hi_s, "
+        f"first(frame {lo}) AS lo_frame, first(z_mm {lo}) AS lo_z, first(s_mm {lo}) AS lo_s "
+        "FROM deviation WHERE list_contains(?, run_id) AND isfinite(deviation_um) GROUP BY run_id, region",
         [runs]).to_pylist()}
+    side, arch = "ORDER BY abs(side_um) DESC, frame", "ORDER BY abs(arch_um) DESC, frame"
     bows = {b["run_id"]: b for b in store.query(
-        "SELECT run_id, arg_max(frame, abs(side_um)) AS side_frame, arg_max(z_mm, abs(side_um)) AS side_z, "
-        "arg_max(frame, abs(arch_um)) AS arch_frame, arg_max(z_mm, abs(arch_um)) AS arch_z "
+        f"SELECT run_id, first(frame {side}) AS side_frame, first(z_mm {side}) AS side_z, "
+        f"first(frame {arch}) AS arch_frame, first(z_mm {arch}) AS arch_z "
         "FROM straightness WHERE list_contains(?, run_id) AND isfinite(side_um) AND isfinite(arch_um) "
         "GROUP BY run_id", [runs]).to_pylist()}
     out = []
@@ -60,8 +64,8 @@ def locate_findings(store, rows: list[dict]) -> list[dict]:
     runs = sorted({r["run_id"] for r in rows})
     if not runs:
         return rows
-    poses = store.query("SELECT run_id, frame, z_mm FROM poses WHERE list_contains(?, run_id) AND isfinite(z_mm)",
-                        [runs]).to_pydict()
+    poses = store.query("SELECT run_id, frame, z_mm FROM poses WHERE list_contains(?, run_id) AND isfinite(z_mm) "
+                        "ORDER BY run_id, frame", [runs]).to_pydict()  # the first of equally near frames: the lowest
     by_run: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     rid = np.asarray(poses["run_id"], dtype=object)
     for r in runs:

@@ -90,7 +90,7 @@ def _crops(store, latest, grid, bins, step, open_alerts, findings, events):
 
 def _worst_frame(store, run_id: str, bins, profile):
     rows = store.query("SELECT frame, z_mm, deviation_um FROM deviation WHERE run_id = ? AND deviation_um IS NOT NULL "
-                       "ORDER BY abs(deviation_um) DESC LIMIT 1", [run_id]).to_pylist()
+                       "ORDER BY abs(deviation_um) DESC, frame, bin LIMIT 1", [run_id]).to_pylist()
     if not rows:
         return ""
     w = rows[0]
