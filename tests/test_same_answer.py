@@ -149,7 +149,7 @@ def _the_suites_kinds_of_work(base: Path, launcher, profile, convex_profile) -> 
     for k, cfg in enumerate([PipelineConfig(),
                              PipelineConfig.from_dict({"registration": {"engine": "numpy", "refine": "none"},
                                                        "deviation": {"engine": "numpy", "bin_mm": 2.0}}),
-                             PipelineConfig.from_dict({"registration": {"method": "p2p", "wear_terms": 2},
+                             PipelineConfig.from_dict({"registration": {"method": "tricp", "wear_terms": 2},
                                                        "events": {"min_um": 500.0, "window_frames": 5}})]):
         store = Store(base / f"other-{k}")
         batch = service.ingest_runs(runs, store, catalog_for(store), cfg)
