@@ -132,6 +132,22 @@ def test_dagster_in_process_gives_the_same_datasets(tmp_path, one_run, reference
     assert_same_datasets(Store(tmp_path / "store"), reference, fleet=True)
 
 
+@pytest.mark.slow
+def test_alerts_are_placed_at_the_same_cell_by_sql_and_by_the_refresh(reference):
+    """``locate.locate_alerts`` (SQL, ties to the first cell in (frame, bin) order) puts a region's
+    alert where the refresh puts it (``locate_alerts_with`` over the carry's first-of-equal extremes)."""
+    from pipelines.fleet_quality import _extremes
+    from pipelines.locate import locate_alerts, locate_alerts_with
+
+    run_id = reference.query("SELECT run_id FROM runs").column(0)[0].as_py()
+    regions = reference.query("SELECT DISTINCT region FROM deviation ORDER BY 1").column(0).to_pylist()
+    rows = [{"run_id": run_id, "region": g, "metric": m} for g in regions for m in ("max_um", "min_um", "p99_um")]
+    table = reference.read_run_table(run_id, "deviation", ["frame", "z_mm", "s_mm", "region", "deviation_um"])
+    by_sql = locate_alerts(reference, rows)
+    by_carry = locate_alerts_with(rows, {run_id: _extremes(table)}, {})
+    assert by_sql == by_carry and all(r["frame"] is not None for r in by_sql)
+
+
 # ---------------------------------------------------------------------------- a process that did other work
 def _the_suites_kinds_of_work(base: Path, launcher, profile, convex_profile) -> None:
     """What the other test files do in the pytest process: simulate, ingest with other stage
