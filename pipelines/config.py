@@ -12,6 +12,7 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from analytics.boresize import SizeConfig
 from analytics.deviation import DeviationConfig
 from analytics.errors import BoreError, ConfigError
 from analytics.events import EventConfig
@@ -27,6 +28,7 @@ class PipelineConfig:
     deviation: DeviationConfig = field(default_factory=DeviationConfig)
     min_points_per_frame: int = MIN_POINTS_PER_FRAME
     events: EventConfig = field(default_factory=EventConfig)
+    size: SizeConfig = field(default_factory=SizeConfig)
 
     def __post_init__(self):
         n = self.min_points_per_frame
@@ -44,14 +46,15 @@ class PipelineConfig:
     def from_dict(cls, doc: dict) -> "PipelineConfig":
         if not isinstance(doc, dict):
             raise ConfigError(f"expected a JSON object of stage settings, got {type(doc).__name__}")
-        unknown = set(doc) - {"registration", "deviation", "min_points_per_frame", "events"}
+        unknown = set(doc) - {"registration", "deviation", "min_points_per_frame", "events", "size"}
         if unknown:
             raise ConfigError(f"unknown setting(s) {sorted(unknown)}; expected registration, deviation, "
-                              "min_points_per_frame, events")
+                              "min_points_per_frame, events, size")
         reg = {k: v for k, v in (doc.get("registration") or {}).items() if k != "step_rule_effective"}
         try:
             return cls(RegistrationConfig(**reg), DeviationConfig(**(doc.get("deviation") or {})),
-                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME), EventConfig(**(doc.get("events") or {})))
+                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME), EventConfig(**(doc.get("events") or {})),
+                       SizeConfig(**(doc.get("size") or {})))
         except (TypeError, AttributeError) as exc:
             raise ConfigError(f"unknown or malformed setting: {exc}") from None
 

@@ -1,5 +1,6 @@
 """The one processing path of a run, in small stages: validated run -> poses -> deviation grid ->
-straightness -> region summary. Pure glue over ``analytics/``; ``pipelines.service`` calls these
+straightness -> region summary, and the bore's size (height and width, ``analytics.boresize``) from
+the poses and the grid's events. Pure glue over ``analytics/``; ``pipelines.service`` calls these
 stages for every front end (``bore ingest``, the demo, the Dagster assets)."""
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import Callable
 
 import numpy as np
 
+from analytics.boresize import BoreSize, SizeSummary, bore_size, flag_size_events, size_summary
 from analytics.deviation import DeviationGrid, RegionSummary, deviation_grid, region_summary
 from analytics.errors import DegenerateFitError
 from analytics.events import flag_events
@@ -34,6 +36,8 @@ class RunResults:
     warnings: tuple[str, ...]
     timings_s: dict
     quality: RegistrationQuality
+    size: BoreSize
+    size_summary: SizeSummary
 
 
 def frame_z_mm(run: Run) -> np.ndarray:
@@ -67,16 +71,25 @@ def summarise_run(grid: DeviationGrid) -> RegionSummary:
     return region_summary(grid)
 
 
+def size_run(run: Run, reg: RegistrationResult, grid: DeviationGrid, config: PipelineConfig) -> BoreSize:
+    """The bore's height and width per frame and position, cells under a deviation event flagged."""
+    return flag_size_events(bore_size(run.points, reg, run.profile, config.size), run.profile, grid)
+
+
 def finish_results(run: Run, config: PipelineConfig, reg: RegistrationResult, grid: DeviationGrid,
                    st: Straightness, st_warnings: tuple[str, ...], summary: RegionSummary,
                    timings_s: dict) -> RunResults:
-    """Collect the stages' outputs into ``RunResults`` (with the run's warnings)."""
+    """Collect the stages' outputs into ``RunResults`` (with the run's warnings); the bore's size is
+    computed here, from the poses and the grid (every front end comes through here)."""
     warnings = tuple(st_warnings)
     n_bad = int((~reg.converged).sum())
     if n_bad:
         warnings += (f"{n_bad} frame(s) did not converge or could not be registered",)
+    t0 = time.perf_counter()
+    size = size_run(run, reg, grid, config)
+    timings_s = dict(timings_s, size_s=time.perf_counter() - t0)
     return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s),
-                      registration_quality(grid))
+                      registration_quality(grid), size, size_summary(size))
 
 
 def process_run(run: Run, config: PipelineConfig = PipelineConfig(),

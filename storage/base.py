@@ -36,7 +36,7 @@ from analytics.errors import StoreError
 from .layout import check_move, fleet_file, is_private, run_key
 from .manifest import LEGACY_FLEET, AddRun, Changes, DropRun, Manifest, PutFleet, ReplaceLegacyFleet, new_version
 from .querying import VIEW_SQL, Querying, sql_string
-from .views import DATASETS, FLEET_DATASETS
+from .views import DATASETS, FLEET_DATASETS, OPTIONAL_DATASETS
 
 if TYPE_CHECKING:  # pyarrow is loaded by what writes or returns Arrow, never to read a query's rows
     import pyarrow as pa
@@ -59,14 +59,17 @@ Location = Union[Path, str]
 @dataclass(frozen=True)
 class RunEntry:
     """One stored run as a state lists it: its keys and where its current version is. ``files``: the
-    objects of that version (None: every dataset of ``storage.tables.DATASETS`` and the run's files)."""
+    objects of that version (None: every dataset of ``storage.tables.DATASETS`` but the ones added since
+    such entries were written, ``storage.views.OPTIONAL_DATASETS``, and the run's files)."""
     launcher_id: str
     shot_count: int
     location: Location
     files: tuple[str, ...] | None = None
 
     def has(self, name: str) -> bool:
-        return self.files is None or name in self.files
+        if self.files is None:
+            return name.removesuffix(".parquet") not in OPTIONAL_DATASETS
+        return name in self.files
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,7 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
     rs = _keys(r, *key)
     rs.update({"region": list(summ.region), "mean_um": summ.mean_um, "p01_um": summ.p01_um,
                "p99_um": summ.p99_um, "min_um": summ.min_um, "max_um": summ.max_um, "n_cells": summ.n_cells})
+    size_tables = _size_tables(results, key)
     now = ingested_at or datetime.now(timezone.utc)
     runs = _keys(1, *key)
     runs.update({
@@ -95,4 +96,27 @@ def results_to_tables(results, source_path: str, ingested_at: datetime | None = 
         "n_untrusted_cells": [int((~grid.trusted).sum())],
     })
     return {"runs": _table("runs", runs), "poses": _table("poses", poses), "deviation": _table("deviation", dev),
-            "straightness": _table("straightness", stt), "region_summary": _table("region_summary", rs)}
+            "straightness": _table("straightness", stt), "region_summary": _table("region_summary", rs),
+            **size_tables}
+
+
+def _size_tables(results, key) -> dict[str, pa.Table]:
+    """``bore_size`` and ``size_summary`` of a run (``analytics.boresize``)."""
+    size, summ, run = results.size, results.size_summary, results.run
+    lay = size.layout
+    measures = np.asarray(lay.measures, dtype=object)
+    k = size.frame_pos.size
+    bs = _keys(k, *key)
+    bs.update({"frame": run.frame[size.frame_pos].astype(np.int32), "z_mm": results.z_mm[size.frame_pos],
+               "measure": measures[size.measure] if k else [], "position": size.position.astype(np.int32),
+               "position_mm": size.position_mm, "s_mm": lay.s_mm[size.position],
+               "s_opposite_mm": lay.s_opposite_mm[size.position], "size_mm": size.size_mm,
+               "design_mm": size.design_mm, "size_dev_um": size.size_dev_um.astype(np.float32),
+               "n_points": size.n_points.astype(np.int32), "spread_um": size.spread_um.astype(np.float32),
+               "noise_um": size.noise_um.astype(np.float32), "trusted": size.trusted, "event": size.event})
+    m = len(summ.measure)
+    ss = _keys(m, *key)
+    ss.update({"measure": list(summ.measure), **{c: getattr(summ, c) for c in (
+        "mean_mm", "design_mm", "mean_dev_um", "p05_dev_um", "p50_dev_um", "p95_dev_um", "min_dev_um", "max_dev_um",
+        "n_cells")}})
+    return {"bore_size": _table("bore_size", bs), "size_summary": _table("size_summary", ss)}

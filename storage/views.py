@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 
 __all__ = ["Columns", "DATASETS", "DATASET_COLUMNS", "FLEET_COLUMNS", "FLEET_DATASETS", "FLEET_VIEW_SQL", "KEYS",
-           "LOCATION", "RUNS_FINGERPRINT_SQL", "SCHEMA_DIGEST", "TYPES", "VIEW_COLUMNS", "VIEW_SQL",
+           "LOCATION", "OPTIONAL_DATASETS", "RUN_VIEW_SQL", "RUNS_FINGERPRINT_SQL", "SCHEMA_DIGEST", "TYPES", "VIEW_COLUMNS", "VIEW_SQL",
            "arrow_schema", "view_statements"]
 
 #: (column name, type) in order
@@ -59,8 +59,24 @@ DATASET_COLUMNS: dict[str, Columns] = {
         ("region", "string"), ("mean_um", "float64"), ("p01_um", "float64"), ("p99_um", "float64"),
         ("min_um", "float64"), ("max_um", "float64"), ("n_cells", "int64"),
     ],
+    # bore height (rail to rail, along y at the same x) and width (insulator to insulator, along x at
+    # the same y) per frame and position (analytics/boresize.py): figures that do not need the pose
+    "bore_size": KEYS + [
+        ("frame", "int32"), ("z_mm", "float64"), ("measure", "string"), ("position", "int32"),
+        ("position_mm", "float64"), ("s_mm", "float64"), ("s_opposite_mm", "float64"),
+        ("size_mm", "float64"), ("design_mm", "float64"), ("size_dev_um", "float32"), ("n_points", "int32"),
+        ("spread_um", "float32"), ("noise_um", "float32"), ("trusted", "bool"), ("event", "bool"),
+    ],
+    "size_summary": KEYS + [
+        ("measure", "string"), ("mean_mm", "float64"), ("design_mm", "float64"), ("mean_dev_um", "float64"),
+        ("p05_dev_um", "float64"), ("p50_dev_um", "float64"), ("p95_dev_um", "float64"),
+        ("min_dev_um", "float64"), ("max_dev_um", "float64"), ("n_cells", "int64"),
+    ],
 }
 DATASETS = tuple(DATASET_COLUMNS)
+
+#: The runs stored before a dataset existed have no file of it (their views leave them out).
+OPTIONAL_DATASETS = ("bore_size", "size_summary")
 
 # ---------------------------------------------------------------------------- fleet datasets (storage/fleet.py)
 F64, STR, I64, TS, BOOL = "float64", "string", "int64", "timestamp_utc", "bool"
@@ -171,9 +187,20 @@ FLEET_VIEW_SQL: dict[str, str] = {
 
 FLEET_DATASETS = tuple(FLEET_COLUMNS)
 
+def _size_view(measure: str, position: str) -> str:
+    """``bore_height`` / ``bore_width``: the rows of ``bore_size`` of one measure, named by it."""
+    return (f"SELECT run_id, launcher_id, shot_count, frame, z_mm, position_mm AS {position}, s_mm, s_opposite_mm, "
+            f"size_mm AS {measure}_mm, design_mm AS design_{measure}_mm, size_dev_um AS {measure}_dev_um, "
+            f"n_points, spread_um, noise_um, trusted, event FROM bore_size WHERE measure = '{measure}'")
+
+
+#: Views over the per-run datasets: the bore's height and width under their own names.
+RUN_VIEW_SQL: dict[str, str] = {"bore_height": _size_view("height", "x_mm"),
+                                "bore_width": _size_view("width", "y_mm")}
+
 #: Views computed in SQL over the datasets, created after them (name -> SELECT). ``wear_trends`` and
 #: ``alerts`` are fleet datasets, filled by pipelines/fleet.py after each ingest.
-VIEW_SQL: dict[str, str] = dict(FLEET_VIEW_SQL)
+VIEW_SQL: dict[str, str] = {**RUN_VIEW_SQL, **FLEET_VIEW_SQL}
 
 #: One view per stored dataset, with exactly these columns: the per-run datasets, then the fleet ones.
 VIEW_COLUMNS: dict[str, Columns] = {**DATASET_COLUMNS, **FLEET_COLUMNS}

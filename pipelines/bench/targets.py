@@ -78,6 +78,7 @@ class Acceptance:
     foreign_body_tol_um: float = 25.0    # a 5 mm foreign body reads -5000 um within this
     foreign_body_um: float = -5000.0
     straightness_rms_um: float = 10.0    # side and arch straightness against the truth
+    size_p99_um: float = 20.0            # issue 18: bore height and width error p99 (analytics/boresize.py)
     tricp_fb_offset_um: float = 10.0     # TrICP's offset error on foreign-body frames stays below
     icp_fb_offset_um: float = 100.0      # plain ICP's exceeds
     # issue 6: the trolley side (rendered 1280 x 1024 frames over a ~100 mm field)
