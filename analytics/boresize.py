@@ -309,8 +309,9 @@ def bore_size(frames: PaddedFrames | RaggedFrames, registration: RegistrationRes
 
 
 def flag_size_events(size: BoreSize, profile: BoreProfile, grid) -> BoreSize:
-    """``size`` with ``event`` set where the deviation grid's cell (``analytics.deviation.DeviationGrid``)
-    under either side's design point, in the same frame, is part of an event."""
+    """``size`` with ``event`` set where a deviation grid cell (``analytics.deviation.DeviationGrid``)
+    under either side's bin (its design point and half a bin either way along the contour), in the
+    same frame, is part of an event."""
     if size.frame_pos.size == 0 or grid.frame_pos.size == 0 or not grid.event.any():
         return size
     lay = size.layout
@@ -318,8 +319,9 @@ def flag_size_events(size: BoreSize, profile: BoreProfile, grid) -> BoreSize:
     event = grid.dense(grid.event.astype(float)) > 0.5
     hit = np.zeros(size.frame_pos.size, bool)
     for s_col in (lay.s_mm, lay.s_opposite_mm):
-        b = bins.index_of_s(s_col)[size.position]
-        hit |= event[size.frame_pos, b]
+        for off in (-0.5 * lay.bin_mm, 0.0, 0.5 * lay.bin_mm):
+            b = bins.index_of_s(s_col + off)[size.position]
+            hit |= event[size.frame_pos, b]
     return BoreSize(**{**size.__dict__, "event": hit})
 
 
