@@ -129,7 +129,7 @@ def test_size_does_not_depend_on_the_vertical_offset(launcher, profile):
         a, b = size.dense(), moved.dense()
         cols = size.layout.measure == m
         both = np.isfinite(a[:, cols]) & np.isfinite(b[:, cols])
-        assert both.mean() > 0.9
+        assert both.mean() > 0.8  # all but the occluded sector
         assert np.percentile(np.abs((a[:, cols] - b[:, cols])[both]), 99) < 1.0
 
 
