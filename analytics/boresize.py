@@ -57,7 +57,7 @@ from .frames import PaddedFrames, RaggedFrames, apply_pose
 from .profile import BoreProfile
 from .registration_types import RegistrationResult
 
-__all__ = ["MEASURES", "SizeConfig", "SizeLayout", "BoreSize", "SizeSummary", "size_layout", "bore_size",
+__all__ = ["MEASURES", "SIZE_METRICS", "SizeConfig", "SizeLayout", "BoreSize", "SizeSummary", "size_layout", "bore_size",
            "flag_size_events", "size_summary"]
 
 #: (measure, surface A, surface B, parameter axis): positions along the parameter axis (0 = x,
@@ -330,7 +330,8 @@ class SizeSummary:
     """Per measure over a run's usable cells (trusted, not events): arrays (M,) aligned with
     ``measure``. ``mean_mm`` / ``design_mm`` the mean measured / design size; ``mean_dev_um``,
     ``p05_dev_um``, ``p50_dev_um``, ``p95_dev_um``, ``min_dev_um``, ``max_dev_um`` of
-    ``size_dev_um``; ``n_cells``."""
+    ``size_dev_um``; ``n_cells``; ``max_cell`` / ``min_cell`` (M,) the index (into the
+    :class:`BoreSize` cells) of the cell with the largest / smallest ``size_dev_um``: where it is."""
 
     measure: tuple[str, ...]
     mean_mm: np.ndarray
@@ -342,21 +343,30 @@ class SizeSummary:
     min_dev_um: np.ndarray
     max_dev_um: np.ndarray
     n_cells: np.ndarray
+    max_cell: np.ndarray
+    min_cell: np.ndarray
+
+
+#: The fleet's metrics of a run's sizes (region ``bore``), from its :class:`SizeSummary`: the
+#: bore opened by wear (``p95_dev_um``), its mean, and closed by deposits (``p05_dev_um``), in um.
+SIZE_METRICS = {f"{m}_{name}": (m, col) for m in ("height", "width")
+                for name, col in (("change_um", "p95_dev_um"), ("mean_change_um", "mean_dev_um"),
+                                  ("p05_change_um", "p05_dev_um"))}
 
 
 def size_summary(size: BoreSize) -> SizeSummary:
     """:class:`SizeSummary` of ``size``; measures without a usable cell are left out."""
     names, stats = [], []
-    use = size.usable
+    use = np.flatnonzero(size.usable)
     meas = size.measure[use]
     for m, name in enumerate(size.layout.measures):
-        sel = meas == m
-        if not sel.any():
+        cells = use[meas == m]
+        if not cells.size:
             continue
-        dev = size.size_dev_um[use][sel]
+        dev = size.size_dev_um[cells]
         p05, p50, p95 = np.percentile(dev, [5, 50, 95])
         names.append(name)
-        stats.append((size.size_mm[use][sel].mean(), size.design_mm[use][sel].mean(), dev.mean(), p05, p50, p95,
-                      dev.min(), dev.max(), dev.size))
-    a = np.array(stats, float).reshape(-1, 9)
-    return SizeSummary(tuple(names), *(a[:, i] for i in range(8)), a[:, 8].astype(np.int64))
+        stats.append((size.size_mm[cells].mean(), size.design_mm[cells].mean(), dev.mean(), p05, p50, p95,
+                      dev.min(), dev.max(), dev.size, cells[np.argmax(dev)], cells[np.argmin(dev)]))
+    a = np.array(stats, float).reshape(-1, 11)
+    return SizeSummary(tuple(names), *(a[:, i] for i in range(8)), *(a[:, i].astype(np.int64) for i in (8, 9, 10)))

@@ -7,6 +7,8 @@ Maintenance limits come from a TOML document (see ``pipelines/limits.example.tom
   wear metrics alert when the value is at or above the level; metrics whose levels are negative
   (``min_um`` of an insulator: deposit) alert at or below;
 - straightness (``[straightness] max_abs_side_um = {...}``, ``max_abs_arch_um``), region ``bore``;
+- the bore's size (``[size] height_change_um = {...}``, the metrics of
+  ``analytics.boresize.SIZE_METRICS``: height and width against the design), region ``bore``;
 - rate of change (``[rate]``): between two consecutive inspections (at least ``min_shots`` apart)
   a metric's rate (um/shot) compared with the launcher's own earlier rates (median) and the fleet's
   (median rate of the other launchers), as a ratio (``own = {watch = 2, ...}``). Rates below
@@ -23,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .boresize import SIZE_METRICS
 from .errors import ConfigError
 
 __all__ = ["LEVELS", "STRAIGHTNESS_METRICS", "Levels", "RateLimits", "MaintenanceLimits", "Alert", "alert_episodes",
@@ -80,16 +83,17 @@ class RateLimits:
 
 @dataclass(frozen=True)
 class MaintenanceLimits:
-    """All limits: ``regions[region][metric]``, ``straightness[metric]`` and ``rate``."""
+    """All limits: ``regions[region][metric]``, ``straightness[metric]``, ``size[metric]`` and ``rate``."""
 
     regions: dict = field(default_factory=dict)
     straightness: dict = field(default_factory=dict)
     rate: RateLimits = RateLimits()
     source: str = ""
+    size: dict = field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, doc: dict, source: str = "") -> "MaintenanceLimits":
-        known = {"regions", "straightness", "rate", "about"}
+        known = {"regions", "straightness", "size", "rate", "about"}
         extra = set(doc) - known
         if extra:
             raise ConfigError(f"unknown section(s) {sorted(extra)}; expected {sorted(known)}", file=source or None)
@@ -101,6 +105,10 @@ class MaintenanceLimits:
             if bad:
                 raise ConfigError(f"unknown metric(s) {sorted(bad)}; expected {list(STRAIGHTNESS_METRICS)}",
                                   field="straightness")
+            size = {m: Levels.parse(v, f"size.{m}") for m, v in doc.get("size", {}).items()}
+            bad = set(size) - set(SIZE_METRICS)
+            if bad:
+                raise ConfigError(f"unknown metric(s) {sorted(bad)}; expected {list(SIZE_METRICS)}", field="size")
             r = doc.get("rate", {})
             unknown = set(r) - {"metrics", "min_shots", "min_rate_um_per_shot", "own", "fleet"}
             if unknown:
@@ -113,7 +121,7 @@ class MaintenanceLimits:
             raise exc.with_file(source) if source else exc
         except AttributeError:
             raise ConfigError("expected tables of metrics per region", file=source or None) from None
-        return cls(regions, st, rate, source)
+        return cls(regions, st, rate, source, size)
 
     @classmethod
     def from_toml(cls, text: str, source: str = "") -> "MaintenanceLimits":
@@ -125,7 +133,7 @@ class MaintenanceLimits:
 
     def levels_for(self, region: str, metric: str) -> Levels | None:
         if region == "bore":
-            return self.straightness.get(metric)
+            return self.straightness.get(metric) or self.size.get(metric)
         return self.regions.get(region, {}).get(metric)
 
 
@@ -197,10 +205,16 @@ def inter_inspection_rates(shots, values, min_shots: int):
 
 def message(a: Alert, unit: str = "um") -> str:
     """One sentence a maintenance planner understands."""
-    where = "the bore's straightness" if a.region == "bore" else a.region.replace("_", " ")
+    where = a.region.replace("_", " ")
+    if a.region == "bore":
+        where = "the bore's size" if a.metric.startswith(("height_", "width_")) else "the bore's straightness"
     what = {"p99_um": "wear depth (99th percentile)", "mean_um": "mean wear", "max_um": "deepest wear",
             "min_um": "deposit or foreign body (lowest point)", "p01_um": "deposit (1st percentile)",
-            "max_abs_side_um": "side (horizontal) bow", "max_abs_arch_um": "arch (vertical) bow"}.get(a.metric, a.metric)
+            "max_abs_side_um": "side (horizontal) bow", "max_abs_arch_um": "arch (vertical) bow",
+            **{f"{m}_change_um": f"{m} opened against the design (95th percentile)" for m in ("height", "width")},
+            **{f"{m}_mean_change_um": f"mean {m} change against the design" for m in ("height", "width")},
+            **{f"{m}_p05_change_um": f"{m} closed against the design (5th percentile)" for m in ("height", "width")},
+            }.get(a.metric, a.metric)
     if a.kind == "rate":
         base, _, ref = a.metric.partition("_rate_vs_")
         what = {"p99_um": "wear depth (99th percentile)", "mean_um": "mean wear"}.get(base, base)

@@ -195,7 +195,7 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
     for rid, entry in sorted((rid, e) for rid, e in state.runs.items() if e.launcher_id == launcher_id):
         s = known.get(rid)
         summaries.append(s if s is not None and s.location == str(entry.location)
-                         else summarise_run(store, rid, str(entry.location)))
+                         else summarise_run(store, rid, str(entry.location), entry))
     summaries.sort(key=order_key)
     runs = [s.as_run() for s in summaries]
     shots = np.array([s.shot_count for s in summaries], float)
@@ -246,7 +246,7 @@ def compute_launcher(store, launcher_id: str, limits: MaintenanceLimits | None =
     alert_rows.sort(key=lambda a: (a["status"] != "open", -LEVELS.index(a["level"]), a["region"], a["metric"]))
     # where: run, frame, z_mm, s_mm (pipelines/locate.py), from what the fold keeps of each run
     alert_rows = locate_alerts_with(alert_rows, {s.run_id: s.extremes for s in summaries},
-                                    {s.run_id: s.bows for s in summaries})
+                                    {s.run_id: s.bows for s in summaries}, {s.run_id: s.sizes for s in summaries})
     # an event's alert is where the event is (its peak in the latest run that shows it)
     old_located, located = (carry.located if carry else {}), {}
     for a, e in zip(event_alerts, event_rows):

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from analytics.boresize import SIZE_METRICS
 from analytics.zgrid import RateSums
 
 from .epochs import profile_sha256
@@ -55,6 +56,7 @@ class RunSummary:
     span: list | None = None
     regions: list | None = None
     extremes: dict | None = None      # region -> hi frame, z, s, lo frame, z, s
+    sizes: dict | None = None         # bore size metric -> frame, z, s of its extreme cell (analytics.boresize)
 
     @property
     def epoch_key(self) -> tuple[str, float]:
@@ -87,9 +89,9 @@ def _first(table, col):
     return v
 
 
-def summarise_run(store, run_id: str, location: str) -> RunSummary:
+def summarise_run(store, run_id: str, location: str, entry=None) -> RunSummary:
     """Read what the refresh needs of one stored run (its small files: runs, region summary,
-    straightness, profile)."""
+    straightness, size summary, profile); ``entry`` its ``storage.base.RunEntry`` (None: looked up)."""
     import pyarrow as pa
 
     runs = store.read_run_table(run_id, "runs", ["shot_count", "started_at", "ingested_at", "step_mm", "bin_mm",
@@ -114,10 +116,29 @@ def summarise_run(store, run_id: str, location: str) -> RunSummary:
             frame, z = st.column("frame").to_numpy(zero_copy_only=False), st.column("z_mm").to_numpy(zero_copy_only=False)
             i, j = ok[np.argmax(np.abs(side[ok]))], ok[np.argmax(np.abs(arch[ok]))]
             bows = [int(frame[i]), float(z[i]), int(frame[j]), float(z[j])]
+    sizes = _size_obs(store, run_id, obs, entry or store.state().runs.get(run_id))
     sha = profile_sha256(json.loads(store.read_run_bytes(run_id, "profile.json")))
     return RunSummary(run_id, str(location), int(_first(runs, "shot_count")), us["started_at"], us["ingested_at"],
                       _first(runs, "step_mm"), float(_first(runs, "bin_mm") or 1.0), _first(runs, "profile_name"),
-                      sha, obs, bows)
+                      sha, obs, bows, sizes=sizes)
+
+
+def _size_obs(store, run_id: str, obs: dict, entry) -> dict | None:
+    """The run's bore size metrics (``analytics.boresize.SIZE_METRICS``, region ``bore``) into ``obs``,
+    and where each one's extreme cell is; None for a run stored before the sizes were (no file)."""
+    if entry is None or not entry.has("size_summary.parquet"):
+        return None
+    t = store.read_run_table(run_id, "size_summary").to_pylist()
+    by = {r["measure"]: r for r in t}
+    where = {}
+    for metric, (measure, col) in SIZE_METRICS.items():
+        r = by.get(measure)
+        v = None if r is None else r[col]
+        obs[f"bore|{metric}"] = float("nan") if v is None else float(v)
+        if r is not None:
+            side = "min" if col == "p05_dev_um" else "max"
+            where[metric] = [r[f"{side}_frame"], r[f"{side}_z_mm"], r[f"{side}_s_mm"]]
+    return where
 
 
 @dataclass

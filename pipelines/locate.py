@@ -5,6 +5,9 @@ z_mm, s_mm, region) filled in from the stored runs.
   the largest deviation in the alert's latest run; ``min_um`` / ``p01_um`` (deposit): the lowest.
 - A straightness alert (region ``bore``): the frame of the largest ``|side_um|`` (``|arch_um|``) of
   the run; ``s_mm`` is null (the whole cross-section).
+- A bore size alert (region ``bore``, ``height_*`` / ``width_*``, ``analytics.boresize.SIZE_METRICS``):
+  the cell of the run's largest ``size_dev_um`` (``*_p05_change_um``: the smallest), ``s_mm`` on the
+  upper rail (height) or the right insulator (width).
 - A finding: its peak (``z_peak_mm``, ``s_peak_mm``) and the run's frame nearest to it.
 """
 from __future__ import annotations
@@ -41,7 +44,9 @@ def locate_alerts(store, rows: list[dict]) -> list[dict]:
     out = []
     for r in rows:
         loc = {"frame": None, "z_mm": None, "s_mm": None}
-        if r["region"] == "bore":
+        if r["region"] == "bore" and _is_size(r["metric"]):
+            pass  # the refresh places these (locate_alerts_with)
+        elif r["region"] == "bore":
             b = bows.get(r["run_id"])
             axis = "arch" if "arch" in r["metric"] else "side"
             if b is not None:
@@ -76,14 +81,23 @@ def locate_findings(store, rows: list[dict]) -> list[dict]:
     return out
 
 
-def locate_alerts_with(rows: list[dict], extremes: dict, bows: dict) -> list[dict]:
+def _is_size(metric: str) -> bool:
+    return metric.startswith(("height_", "width_"))
+
+
+def locate_alerts_with(rows: list[dict], extremes: dict, bows: dict, sizes: dict | None = None) -> list[dict]:
     """:func:`locate_alerts` from what the refresh keeps per run (pipelines/fleet_carry.py):
     ``extremes[run_id][region]`` the (frame, z, s) of its largest then smallest cell, ``bows[run_id]``
-    the (frame, z) of its largest ``|side_um|`` then ``|arch_um|``."""
+    the (frame, z) of its largest ``|side_um|`` then ``|arch_um|``, ``sizes[run_id][metric]`` the
+    (frame, z, s) of a size metric's extreme cell."""
     out = []
     for r in rows:
         loc = {"frame": None, "z_mm": None, "s_mm": None}
-        if r["region"] == "bore":
+        if r["region"] == "bore" and _is_size(r["metric"]):
+            c = ((sizes or {}).get(r["run_id"]) or {}).get(_base(r["metric"]))
+            if c is not None:
+                loc = {"frame": c[0], "z_mm": c[1], "s_mm": c[2]}
+        elif r["region"] == "bore":
             b = bows.get(r["run_id"])
             if b is not None:
                 i = 2 if "arch" in r["metric"] else 0

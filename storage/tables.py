@@ -119,4 +119,8 @@ def _size_tables(results, key) -> dict[str, pa.Table]:
     ss.update({"measure": list(summ.measure), **{c: getattr(summ, c) for c in (
         "mean_mm", "design_mm", "mean_dev_um", "p05_dev_um", "p50_dev_um", "p95_dev_um", "min_dev_um", "max_dev_um",
         "n_cells")}})
+    for side, cell in (("max", summ.max_cell), ("min", summ.min_cell)):
+        ss.update({f"{side}_frame": run.frame[size.frame_pos[cell]].astype(np.int32),
+                   f"{side}_z_mm": results.z_mm[size.frame_pos[cell]], f"{side}_position_mm": size.position_mm[cell],
+                   f"{side}_s_mm": lay.s_mm[size.position[cell]]})
     return {"bore_size": _table("bore_size", bs), "size_summary": _table("size_summary", ss)}

@@ -71,6 +71,9 @@ DATASET_COLUMNS: dict[str, Columns] = {
         ("measure", "string"), ("mean_mm", "float64"), ("design_mm", "float64"), ("mean_dev_um", "float64"),
         ("p05_dev_um", "float64"), ("p50_dev_um", "float64"), ("p95_dev_um", "float64"),
         ("min_dev_um", "float64"), ("max_dev_um", "float64"), ("n_cells", "int64"),
+        # where the largest and the smallest size_dev_um are (an alert's place)
+        ("max_frame", "int32"), ("max_z_mm", "float64"), ("max_position_mm", "float64"), ("max_s_mm", "float64"),
+        ("min_frame", "int32"), ("min_z_mm", "float64"), ("min_position_mm", "float64"), ("min_s_mm", "float64"),
     ],
 }
 DATASETS = tuple(DATASET_COLUMNS)
