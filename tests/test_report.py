@@ -33,7 +33,7 @@ def test_report_is_self_contained_with_alerts_first(small_store, tmp_path):
     assert text.count("data:image/png;base64,") >= 5
     order = [text.index(h) for h in ("Time to act", "Open alerts", "Latest deviation map", "Cross-section",
                                      "Changes since the previous inspection", "Events (", "Wear trends", "Straightness",
-                                     "Where it wears", "Every inspection run", "Cleared alerts")]
+                                     "Bore height and width", "Where it wears", "Every inspection run", "Cleared alerts")]
     assert order == sorted(order)
     # the 5 mm foreign body of the last run: an event on the left insulator with its own open alert,
     # not a wear finding and not a trend (issue 12), located and cropped like the alerts
@@ -68,3 +68,38 @@ def test_eq29_root_sum_square_and_the_attitude_command():
         rss_um(-1.0)
     res = CliRunner().invoke(app, ["attitude", "--lift-mm", "0,5"])
     assert res.exit_code == 0 and "test_accuracy_um" in res.output and "eq. 29" in res.output
+
+
+def test_the_bore_size_has_its_views_trends_alerts_and_section(small_store, tmp_path):
+    """Issue 18: the bore's height and width come out of every run as figures of their own."""
+    from storage.open import open_store
+
+    store = open_store(str(small_store / "store"))
+    got = store.query("SELECT shot_count, measure, design_mm, p50_dev_um, n_cells FROM size_summary "
+                      "ORDER BY shot_count, measure").to_pylist()
+    assert [(r["shot_count"], r["measure"]) for r in got] == [(s, m) for s in (0, 300, 600) for m in ("height", "width")]
+    h = [r for r in got if r["measure"] == "height"]
+    assert h[0]["design_mm"] == pytest.approx(75.0, abs=5.0) and all(r["n_cells"] > 1000 for r in got)
+    assert abs(h[0]["p50_dev_um"]) < 10 < h[2]["p50_dev_um"], "no wear at 0 shots, both rails' wear at 600"
+    cells = store.query("SELECT count(*) AS n, min(height_mm) AS lo, max(x_mm) AS x FROM bore_height").to_pylist()[0]
+    assert cells["n"] > 3000 and cells["lo"] > 60 and cells["x"] < 25
+    assert store.query("SELECT count(*) AS n FROM bore_width WHERE width_dev_um < -4000").to_pylist()[0]["n"] > 0
+    trends = store.query("SELECT metric FROM wear_trends WHERE region = 'bore' AND metric LIKE 'height%'").to_pylist()
+    assert {t["metric"] for t in trends} >= {"height_change_um", "height_mean_change_um"}
+    limits = tmp_path / "limits.toml"
+    limits.write_text("[size]\nheight_change_um = { watch = 1.0, warning = 5000.0, limit = 9000.0 }\n")
+    cli = CliRunner()
+    try:
+        res = cli.invoke(app, ["refresh", "--store", str(small_store / "store"), "--limits", str(limits)])
+        assert res.exit_code == 0, res.output
+        a = store.query("SELECT * FROM alerts WHERE region = 'bore' AND metric = 'height_change_um'").to_pylist()
+        assert len(a) == 1 and a[0]["status"] == "open" and a[0]["z_mm"] is not None and a[0]["s_mm"] is not None
+        assert "the bore's size: height opened" in a[0]["message"]
+        out = tmp_path / "r.html"
+        res = cli.invoke(app, ["report", "--launcher", "L01", "--out", str(out), "--store", str(small_store / "store")])
+        assert res.exit_code == 0, res.output
+        section = out.read_text().split("Bore height and width</h2>")[1].split("<h2")[0]
+        assert "height_dev_um" in section and "width_dev_um" in section and "height_change_um" in section
+        assert section.count("data:image/png;base64,") >= 2
+    finally:
+        assert cli.invoke(app, ["refresh", "--store", str(small_store / "store")]).exit_code == 0

@@ -32,7 +32,7 @@ from storage.files import atomic_write_bytes
 from ..fleet import alert_records, grid_step_mm, load_limits
 from ..fleet_quality import run_cells
 from ..plan import launcher_plan
-from . import maps, sections, trends
+from . import maps, sections, size, trends
 from .html import CSS, esc, level_text, table
 
 __all__ = ["build_report", "write_report"]
@@ -248,6 +248,10 @@ def build_report(store, launcher_id: str, progress: Callable[[str], None] | None
     st_plan = {p["metric"]: p for p in plan_rows if p["region"] == "bore"}
     parts.append("<h2 id='straightness'>Straightness (eq. 8)</h2>")
     parts.append(trends.straightness_plot(curves, st_levels, st_plan))
+    # the bore's size (analytics/boresize.py)
+    say("bore height and width")
+    parts.append("<h2 id='size'>Bore height and width</h2>")
+    parts.append(size.size_section(q, tmap, plan_rows, limits, current, latest["run_id"]))
     # where it wears
     say("wear-rate map and hot spots")
     rm = q("SELECT z_mm, s_mm, rate_um_per_shot FROM wear_rate_map WHERE launcher_id = ?")
