@@ -129,6 +129,8 @@ def _size_obs(store, run_id: str, obs: dict, entry) -> dict | None:
     if entry is None or not entry.has("size_summary.parquet"):
         return None
     t = store.read_run_table(run_id, "size_summary").to_pylist()
+    if not t:
+        return None
     by = {r["measure"]: r for r in t}
     where = {}
     for metric, (measure, col) in SIZE_METRICS.items():

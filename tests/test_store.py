@@ -165,7 +165,7 @@ def test_both_stores_implement_the_interface(tmp_path):
 
 def test_write_run_requires_every_table(tmp_path):
     store = Store(tmp_path / "s")
-    with pytest.raises(StoreError, match=r"tables missing for run r1: \['deviation'"):
+    with pytest.raises(StoreError, match=r"tables missing for run r1: \['bore_size', 'deviation'"):
         store.write_run("r1", "L01", 300, {"runs": None}, {})
     assert store.run_paths("r1") == []
 

@@ -12,6 +12,7 @@ import pytest
 
 from analytics.errors import StoreError
 from storage.store import Store
+from storage.tables import DATASETS
 from tests.helpers import ingest, ingest_ok, store_tree
 
 VIEWS = ("runs", "poses", "deviation", "straightness", "region_summary", "wear_trends", "alerts", "findings",
@@ -77,15 +78,14 @@ def test_run_id_of_another_launcher_is_refused_then_moved_on_purpose(tmp_path, s
     assert store_tree(store.root) == before  # not a byte changed
     assert store.stored_launcher("R-1") == "G01"
     # the same write through the store, refused, then moved with allow_move
-    tables = {name: store.read_run_table("R-1", name) for name in ("runs", "poses", "deviation", "straightness",
-                                                                    "region_summary")}
+    tables = {name: store.read_run_table("R-1", name) for name in DATASETS}
     moved = {name: t.set_column(t.schema.get_field_index("launcher_id"), "launcher_id",
                                 pa.array(["F01"] * t.num_rows, pa.string())) for name, t in tables.items()}
     with pytest.raises(StoreError, match="'G01'.*'F01'"):
         store.write_run("R-1", "F01", 300, moved, {})
     store.write_run("R-1", "F01", 300, moved, {}, allow_move=True)
     assert store.stored_launcher("R-1") == "F01"
-    for view in ("runs", "poses", "deviation", "straightness", "region_summary"):
+    for view in DATASETS:
         got = store.query(f"SELECT DISTINCT launcher_id FROM {view} WHERE run_id = 'R-1'").column(0).to_pylist()
         assert got == ["F01"], view
     assert store.query("SELECT count(*) FROM runs").column(0)[0].as_py() == 1

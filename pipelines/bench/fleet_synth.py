@@ -132,7 +132,8 @@ def synth_run_tables(spec: FleetSpec, li: int, k: int, bins, profile, rng: np.ra
     dev_tab = pa.table({f.name: (d[f.name] if isinstance(d[f.name], pa.Array) else pa.array(d[f.name], f.type))
                         for f in SCHEMAS["deviation"]}, schema=SCHEMAS["deviation"])
     return {"runs": _table("runs", runs), "poses": _table("poses", p), "deviation": dev_tab,
-            "straightness": _table("straightness", s), "region_summary": _table("region_summary", r)}
+            "straightness": _table("straightness", s), "region_summary": _table("region_summary", r),
+            **{name: SCHEMAS[name].empty_table() for name in ("bore_size", "size_summary")}}  # no sizes synthesised
 
 
 def synth_run(spec: FleetSpec, li: int, k: int, rng: np.random.Generator, bins_profile=None) -> tuple:

@@ -9,8 +9,8 @@ import numpy as np
 
 from analytics.boresize import SIZE_METRICS
 
-from . import trends
 from .html import esc, level_text, table
+from .trends import trend_plot
 
 __all__ = ["size_section"]
 
@@ -68,7 +68,7 @@ def size_section(q, tmap: dict, plan_rows: list[dict], limits, current: float, l
         y = np.array([np.nan if s[col] is None else s[col] for s in hist], float)
         p = plans.get(("bore", metric))
         title = f"bore {metric}: {level_text(p['level']) if p else 'no limits'}"
-        plots.append(trends.trend_plot(x, y, t, p, lv, title, current))
+        plots.append(trend_plot(x, y, t, p, lv, title, current))
     out.append("<div class='grid2'>" + "".join(plots) + "</div>")
     if rows:
         out.append(table(rows, [("metric", "metric", None), ("rate_um_per_shot", "rate um/shot", 4),
