@@ -9,7 +9,7 @@ the same bench run, between our repeats): the speed-up is the peer's wall s over
 after the first: (total - single) / (n - 1), each batch timed right after a one-run ingest, the
 median of the repeats), against its **compute per run**: the median over the
 batch's runs after the first of the stage times each stored (``timings_s`` of its config.json:
-read_s + register_s + grid_s + straightness_summary_s, the run's own work, in-process); the batch
+read_s + register_s + grid_s + straightness_summary_s + size_s, the run's own work, in-process); the batch
 may cost at most 1.3x that per run (checks, the store write, the catalog and the launcher refresh
 are the rest); (c) ``bore query`` of a one-row answer (wall s, best of the repeats; its ratio to a
 bare DuckDB process and the start-up of ``bore --version``/``--help`` are ``pipelines.bench.startup``'s);
@@ -42,7 +42,7 @@ _LAUNCHER = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
              "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
 ONE_ROW_SQL = "SELECT count(*) AS n FROM runs"
 #: what a run's config.json times of its own work (pipelines.processing, pipelines.service)
-COMPUTE_STAGES = ("read_s", "register_s", "grid_s", "straightness_summary_s")
+COMPUTE_STAGES = ("read_s", "register_s", "grid_s", "straightness_summary_s", "size_s")
 
 
 def bore_command(*args: str) -> list[str]:
