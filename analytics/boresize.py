@@ -15,8 +15,8 @@ trimmed mean of its points' offsets,
 
     D_A(f, k) = mean{ d_i : |d_i - med_i d| <= max(trim_sigma * sigma_A, trim_floor_um) },
 
-with ``sigma_A`` 1.4826 x the median absolute deviation (a glint, 0.3-4 mm off, is dropped; the
-trimmed mean keeps the efficiency of a mean, which the plain median of ~8 points loses). Then
+with ``sigma_A`` the interquartile range of the offsets / 1.349 (a glint, 0.3-4 mm off, is dropped;
+the trimmed mean keeps the efficiency of a mean, which the plain median of ~8 points loses). Then
 
     size_mm(f, k)      = design_mm(k) + sign * (D_A - D_B)
     design_mm(k)       = sign * (c_A(p_k) - c_B(p_k))
@@ -37,7 +37,7 @@ noise and the registration's ``tx`` (resp. ``ty``) and roll, not its ``ty`` (res
 sides, ``spread_um`` is the larger of the two sides' spreads: above ``max_spread_um`` a side holds
 two surfaces (a body's edge) and the cell is ``trusted = False``. ``noise_um`` is the standard
 uncertainty the point noise gives: ``1000 sqrt(sigma_A^2 / n_A + sigma_B^2 / n_B)``. A cell is an
-``event`` when the deviation grid's cell under either side is one (:func:`flag_size_events`): a
+``event`` when a deviation grid cell under either side's bin is one (:func:`flag_size_events`): a
 foreign body or a deposit lump is reported as an event, and left out of :func:`size_summary`.
 
 Vectorised over frames (``chunk_frames`` at a time); the closest points are
@@ -51,7 +51,6 @@ import numpy as np
 
 from ._kernels import ENGINES
 from .bins import ContourBins
-from .deviation import MAD_TO_SIGMA, group_median
 from .errors import ConfigError
 from .frames import PaddedFrames, RaggedFrames, apply_pose
 from .profile import BoreProfile
@@ -63,6 +62,7 @@ __all__ = ["MEASURES", "SIZE_METRICS", "SizeConfig", "SizeLayout", "BoreSize", "
 #: (measure, surface A, surface B, parameter axis): positions along the parameter axis (0 = x,
 #: 1 = y), the size measured along the other one.
 MEASURES = (("height", "upper_rail", "lower_rail", 0), ("width", "right_insulator", "left_insulator", 1))
+IQR_TO_SIGMA = 1.3489795003921634  # the interquartile range of a unit normal
 
 
 @dataclass(frozen=True)
@@ -242,18 +242,30 @@ class BoreSize:
 
 
 def _side_stats(key: np.ndarray, d_um: np.ndarray, config: SizeConfig):
-    """Per key: trimmed mean (um), count kept, spread (um)."""
+    """Per key (one sort of the points by key, then offset): trimmed mean (um), count kept, spread
+    (um, the interquartile range / 1.349)."""
     if key.size == 0:
         z = np.zeros(0)
         return np.zeros(0, np.int64), z, np.zeros(0, np.int64), z
-    k, med, _ = group_median(key, d_um)
-    pos = np.searchsorted(k, key)
-    _, mad, _ = group_median(key, np.abs(d_um - med[pos]))
-    spread = MAD_TO_SIGMA * mad
-    keep = np.abs(d_um - med[pos]) <= np.maximum(config.trim_sigma * spread[pos], config.trim_floor_um)
-    n = np.bincount(pos[keep], minlength=k.size)
-    total = np.bincount(pos[keep], weights=d_um[keep], minlength=k.size)
-    return k, total / np.maximum(n, 1), n, spread
+    # keys are whole numbers and |d| < 5e4 um after the clip (50 mm: never a median): one float sort
+    order = np.argsort(key * 1e5 + np.clip(d_um, -4.9e4, 4.9e4), kind="stable")
+    k, v = key[order], d_um[order]
+    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    count = np.diff(np.r_[start, k.size])
+    grp = np.repeat(np.arange(start.size), count)
+
+    def quantile(q):
+        pos = start + q * (count - 1)
+        lo = np.floor(pos).astype(np.int64)
+        hi = np.minimum(lo + 1, start + count - 1)
+        return v[lo] + (pos - lo) * (v[hi] - v[lo])
+
+    med = quantile(0.5)
+    spread = (quantile(0.75) - quantile(0.25)) / IQR_TO_SIGMA
+    keep = np.abs(v - med[grp]) <= np.maximum(config.trim_sigma * spread[grp], config.trim_floor_um)
+    n = np.bincount(grp[keep], minlength=start.size)
+    total = np.bincount(grp[keep], weights=v[keep], minlength=start.size)
+    return k[start], total / np.maximum(n, 1), n, spread
 
 
 def bore_size(frames: PaddedFrames | RaggedFrames, registration: RegistrationResult, profile: BoreProfile,
