@@ -252,7 +252,7 @@ def test_every_stage_setting_and_variable_is_in_docs_settings():
         cells = [c.strip() for c in line.split("|")[1:-1]]
         stage = cells[0] or stage
         documented |= {(stage, name) for name in re.findall(r"`(\w+)`", cells[1])}
-    stages = {"registration": "registration", "deviation": "deviation", "events": "events"}
+    stages = {"registration": "registration", "deviation": "deviation", "events": "events", "size": "size"}
     expected = {("run reader", "min_points_per_frame")}
     for f in fields(PipelineConfig):
         if f.name in stages:
