@@ -63,7 +63,9 @@ def test_stored_columns_and_fleet_carry_the_uncertainty(stores):
     tr = store.query("SELECT * FROM wear_trends WHERE region = 'upper_rail' AND metric = 'mean_um'").to_pylist()[0]
     assert tr["systematic_u95_um"] == pytest.approx(rs["upper_rail"]["s"], rel=0.2)
     assert tr["rate_systematic_um_per_shot"] > 0 and tr["value_u95_um"] >= tr["systematic_u95_um"]
-    plan = store.query("SELECT value_u95_um FROM maintenance_plan").to_pylist()
+    # (the bore size's metrics state no pose uncertainty: they do not depend on the pose)
+    plan = store.query("SELECT value_u95_um FROM maintenance_plan WHERE metric NOT LIKE 'height%' "
+                       "AND metric NOT LIKE 'width%'").to_pylist()
     assert plan and all(r["value_u95_um"] is not None for r in plan)
     alerts = store.query("SELECT kind, value_u95_um, message FROM alerts WHERE kind = 'level'").to_pylist()
     assert alerts and all(a["value_u95_um"] is not None and "+- " in a["message"] for a in alerts)
