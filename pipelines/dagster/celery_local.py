@@ -208,10 +208,15 @@ def create_database(server_url: str, name: str) -> str:
     return make_url(server_url).set(database=name).render_as_string(hide_password=False)
 
 
-def instance_yaml(dagster_pg_url: str) -> str:
-    """The Dagster instance of the cluster: PostgreSQL storage, pool ``bore_store`` limited to one step."""
+def instance_yaml(dagster_pg_url: str, max_concurrent_runs: Optional[int] = None) -> str:
+    """The Dagster instance of the cluster: PostgreSQL storage, pool ``bore_store`` limited to one step;
+    with ``max_concurrent_runs``, the run queue of deploy/dagster.yaml (``QueuedRunCoordinator``, that
+    many runs at once), which the daemon drains."""
+    queue = ("" if max_concurrent_runs is None else
+             "run_coordinator:\n  module: dagster._core.run_coordinator\n  class: QueuedRunCoordinator\n"
+             f"  config:\n    max_concurrent_runs: {int(max_concurrent_runs)}\n")
     return (f"storage:\n  postgres:\n    postgres_url: {dagster_pg_url}\n"
-            "concurrency:\n  pools:\n    default_limit: 1\n"
+            "concurrency:\n  pools:\n    default_limit: 1\n" + queue +
             "run_monitoring:\n  enabled: false\ntelemetry:\n  enabled: false\n")
 
 
@@ -235,6 +240,7 @@ class Cluster:
     broker: str
     workers: dict = field(default_factory=dict)
     runs: list = field(default_factory=list)
+    daemon: Optional[Process] = None
 
     @property
     def home(self) -> Path:
@@ -268,6 +274,15 @@ class Cluster:
                 time.sleep(0.5)
         finally:
             app.close()
+
+    def start_daemon(self, module: str = CODE_MODULE) -> Process:
+        """``dagster-daemon run -m module`` (docker-compose.yml's ``daemon``, with the code location
+        loaded by the daemon itself): the sensors, the schedule and the run queue, whose runs the
+        default run launcher starts, each in its own process (``dagster api execute_run``), as the
+        ``code`` container does."""
+        self.daemon = p = Process("daemon", [str(BIN / "dagster-daemon"), "run", "-m", module], self.env, self.root,
+                                  self.root / "daemon.log")
+        return p
 
     def kill_worker(self, name: str) -> None:
         """``kill -9`` the worker's whole process group (its main process and its pool processes)."""
@@ -308,9 +323,11 @@ class Cluster:
 
 @contextmanager
 def local_cluster(root: Path, *, store: str, inbox: str, pg_server_url: Optional[str] = None,
-                  visibility_timeout_s: float = 900.0, extra_env: Optional[dict] = None) -> Iterator[Cluster]:
+                  visibility_timeout_s: float = 900.0, extra_env: Optional[dict] = None,
+                  max_concurrent_runs: Optional[int] = None) -> Iterator[Cluster]:
     """Redis, PostgreSQL (``pg_server_url``, else one started here), a Dagster home and the
-    environment every worker and run shares; no worker yet (:meth:`Cluster.start_worker`)."""
+    environment every worker and run shares; no worker yet (:meth:`Cluster.start_worker`), no daemon
+    (:meth:`Cluster.start_daemon`; ``max_concurrent_runs``: the run queue it drains)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     with ExitStack() as stack:
@@ -322,7 +339,7 @@ def local_cluster(root: Path, *, store: str, inbox: str, pg_server_url: Optional
         dagster_url = create_database(pg_server_url, f"dagster_{tag}").replace("+psycopg", "+psycopg2")
         home = root / "dagster_home"
         home.mkdir(exist_ok=True)
-        (home / "dagster.yaml").write_text(instance_yaml(dagster_url))
+        (home / "dagster.yaml").write_text(instance_yaml(dagster_url, max_concurrent_runs))
         (root / "io").mkdir(exist_ok=True)
         env = {**os.environ,
                "PATH": os.pathsep.join([str(BIN), os.environ.get("PATH", "")]),
@@ -336,7 +353,8 @@ def local_cluster(root: Path, *, store: str, inbox: str, pg_server_url: Optional
         try:
             yield cluster
         finally:
-            for p in cluster.runs + list(cluster.workers.values()):
+            procs = cluster.runs + list(cluster.workers.values()) + ([cluster.daemon] if cluster.daemon else [])
+            for p in procs:
                 p.kill(signal.SIGKILL)
-            for p in cluster.runs + list(cluster.workers.values()):
+            for p in procs:
                 p.stop(grace_s=0)

@@ -3,6 +3,7 @@ Built from ``pipelines.settings`` (every ``BORE_*`` variable is read there, once
 catalog are opened through ``pipelines.settings.open_store`` / ``open_catalog``."""
 # no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
 import dataclasses
+import threading
 from pathlib import Path
 from typing import Optional
 
@@ -11,6 +12,25 @@ import dagster as dg
 from pipelines.checks import CheckThresholds
 from pipelines.config import load_pipeline_config
 from pipelines.settings import get_settings, open_catalog, open_store
+
+
+_CATALOGS: dict = {}
+_CATALOGS_LOCK = threading.Lock()
+
+
+def _cached_catalog(url, root, read_only, open_new):
+    """One catalog per (url, store, read-only) per process: a long-lived process (a Celery worker, the
+    warm run worker, the code server's sensors) opens it, and migrates it, once, not at every step.
+    Every later use marks interrupted the attempts whose holder is gone, as an open does."""
+    key = (url, str(root), read_only)
+    with _CATALOGS_LOCK:
+        cat = _CATALOGS.get(key)
+        if cat is None:
+            cat = _CATALOGS[key] = open_new()
+            return cat
+    if not read_only:
+        cat.mark_interrupted()
+    return cat
 
 
 class BoreResource(dg.ConfigurableResource):
@@ -42,7 +62,9 @@ class BoreResource(dg.ConfigurableResource):
 
     def catalog(self, store=None):
         # the store's location is enough (SQLite in a store folder): no need to open an S3 store for it
-        return open_catalog(store if store is not None else self.store_dir, settings=self.settings())
+        where, s = (store if store is not None else self.store_dir), self.settings()
+        root = where if isinstance(where, (str, Path)) else where.root
+        return _cached_catalog(s.catalog_url, root, s.read_only, lambda: open_catalog(where, settings=s))
 
     def pipeline_config(self):
         """The stage settings (``BORE_CONFIG``); ConfigError naming the file when unreadable."""
