@@ -35,7 +35,7 @@ from .pg import local_server
 pytestmark = [pytest.mark.distributed, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = ScanConfig(n_frames=48, points_per_frame=500)
+SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 STEPS = {a.key.to_user_string() for a in PER_RUN}
 FLEET_STEPS = {"wear_trends", "maintenance_alerts", "inspections"}
 VIEWS = {"runs": "run_id", "poses": "run_id, frame", "deviation": "run_id, frame, bin",
@@ -43,6 +43,7 @@ VIEWS = {"runs": "run_id", "poses": "run_id, frame", "deviation": "run_id, frame
          "wear_trends": "launcher_id, region, metric", "findings": "run_id, z_min_mm, s_min_mm",
          "wear_rate_map": "launcher_id, z_mm, s_mm", "alerts": "launcher_id, metric, region, raised_run_id"}
 WALL_CLOCK = {"ingested_at", "computed_at", "refreshed_at", "created_at", "updated_at"}
+WHERE_FROM = {"source_path"}  # the inbox copy here, the simulator's folder for the reference
 CATALOG_FIELDS = ("run_id", "launcher_id", "shot_count", "status", "reason", "config_hash", "n_frames",
                   "n_frames_skipped", "rms_median_um", "attempts")
 
@@ -50,7 +51,7 @@ CATALOG_FIELDS = ("run_id", "launcher_id", "shot_count", "status", "reason", "co
 def _tables(store) -> dict:
     out = {}
     for view, order in VIEWS.items():
-        cols = [c for c in store.query(f"SELECT * FROM {view} LIMIT 0").column_names if c not in WALL_CLOCK]
+        cols = [c for c in store.query(f"SELECT * FROM {view} LIMIT 0").column_names if c not in WALL_CLOCK | WHERE_FROM]
         keys = [k.strip() for k in order.split(",") if k.strip() in cols]
         sql = f"SELECT {', '.join(cols)} FROM {view}" + (f" ORDER BY {', '.join(keys)}" if keys else "")
         nan = lambda v: "NaN" if isinstance(v, float) and math.isnan(v) else v  # noqa: E731
@@ -93,9 +94,7 @@ def runs(tmp_path_factory) -> list[Path]:
     sim = tmp_path_factory.mktemp("daemon-sim")
     paths = (simulate_campaign(sim, "L01", shots=(0, 300), scan=SMALL, seed=21, bore_length_mm=2000.0)
              + simulate_campaign(sim, "L02", shots=(0,), scan=SMALL, seed=22, bore_length_mm=2000.0))
-    for p in paths:
-        (p / "DONE").unlink()  # deliver() writes it, last
-    return paths
+    return paths  # deliver() copies them without DONE, then writes DONE last
 
 
 @pytest.fixture(scope="module")
@@ -175,15 +174,28 @@ def _check(got: dict, runs: list[Path], reference: dict) -> None:
         assert cols == ref_cols, view
         assert len(rows) == len(ref_rows), (view, len(rows), len(ref_rows))
         diff = [(a, b) for a, b in zip(rows, ref_rows) if a != b]
-        assert not diff, (view, diff[:2])
+        assert not diff, (view, sorted({c for a, b in diff for c, x, y in zip(cols, a, b) if x != y}), diff[:1])
     assert got["catalog"] == reference["catalog"]
 
 
 def test_the_daemon_ingests_the_inbox_through_celery(pg_server, runs, reference, tmp_path):
     got = _drive(tmp_path, runs, pg_server, str(tmp_path / "store"), {})
     _check(got, runs, reference)
-    with pytest.raises(ProcessLookupError):
-        os.killpg(got["daemon_pgid"], 0)
+    assert not _group_members(got["daemon_pgid"])  # the daemon, its code server and run processes are gone
+
+
+def _group_members(pgid: int) -> list[str]:
+    """Live (not zombie) processes of a process group, from /proc."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(f[2]) == pgid and f[0] != "Z":
+                out.append(f"{d.name} {(d / 'cmdline').read_bytes()[:80]!r}")
+    return out
 
 
 @pytest.mark.s3

@@ -89,13 +89,28 @@ def _cpu_s(pids: Iterable[int]) -> float:
     return total
 
 
-def idle_cpu_percent(pid: int, idle_s: float = 20.0) -> float:
+def _name(pid: int) -> str:
+    try:
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return "?"
+    words = [a.decode(errors="replace").rsplit("/", 1)[-1] for a in args if a]
+    return " ".join(words[:4])
+
+
+def idle_cpu_percent(pid: int, idle_s: float = 20.0, per_process: dict | None = None) -> float:
     """CPU of ``pid``'s process tree over ``idle_s`` seconds, % of one core (processes that exist at
-    both ends; none is expected to come or go while idle)."""
+    both ends; none is expected to come or go while idle). ``per_process``: filled with each
+    process's share (its command line's first words -> %)."""
     pids = _tree(pid)
-    before, t0 = _cpu_s(pids), time.monotonic()
+    before, t0 = {p: _cpu_s([p]) for p in pids}, time.monotonic()
     time.sleep(idle_s)
-    return 100.0 * (_cpu_s(pids) - before) / (time.monotonic() - t0)
+    dt = time.monotonic() - t0
+    used = {p: _cpu_s([p]) - before[p] for p in pids}
+    if per_process is not None:
+        for p, u in used.items():
+            per_process[f"{p} {_name(p)}"] = round(100.0 * u / dt, 1)
+    return 100.0 * sum(max(u, 0.0) for u in used.values()) / dt
 
 
 def _plain_ingest_s(paths: list[Path], root: Path, env: dict) -> list[float]:
@@ -112,11 +127,9 @@ def _plain_ingest_s(paths: list[Path], root: Path, env: dict) -> list[float]:
     return out
 
 
-def measure(n_workers: int, sim: list[Path], root: Path, pg_url: str, gap_s: float, concurrent_runs: int,
-            idle_s: float, echo: Callable[[str], None]) -> dict:
-    """One campaign through the daemon with ``n_workers`` workers; the figures of one row."""
-    import dagster as dg
-
+def measure_celery(n_workers: int, sim: list[Path], root: Path, pg_url: str, gap_s: float, concurrent_runs: int,
+                   idle_s: float, echo: Callable[[str], None]) -> dict:
+    """One campaign through the daemon and ``n_workers`` Celery workers; the figures of one row."""
     from pipelines.dagster.celery_local import local_cluster
     from storage.catalog import Catalog
     from storage.store import Store
@@ -133,81 +146,144 @@ def measure(n_workers: int, sim: list[Path], root: Path, pg_url: str, gap_s: flo
         daemon = cl.start_daemon()
         instance = cl.instance()
         alive = lambda: None if daemon.alive() else f"the daemon died: {daemon.tail()}"  # noqa: E731
-        # the daemon is up once its sensors ticked on the empty inbox
-        wait_until("the daemon's first inbox tick", lambda: instance.get_ticks(
-            _origin_id(instance, "inbox_sensor"), _selector_id(instance, "inbox_sensor"), limit=1)
-            if _origin_id(instance, "inbox_sensor") else None, 180, alive=alive)
-        echo(f"  {n_workers} worker(s): dropping {len(sim)} runs, one every {gap_s:g} s")
-        done_t = {}
-        for p in sim:
-            dst = deliver(p, inbox)
-            done_t[p.name] = (dst / "DONE").stat().st_mtime
-            time.sleep(gap_s)
+        wait_until("the daemon's sensors", lambda: _sensor_ticked(instance, "inbox_sensor"), 300, alive=alive)
+        echo(f"  daemon + {n_workers} Celery worker(s): {len(sim)} runs, one every {gap_s:g} s")
         cat = Catalog(cl.env["BORE_CATALOG_URL"])
-
-        def all_ingested():
-            rows = {r["run_id"]: r for r in cat.runs()}
-            failed = [k for k, r in rows.items() if r["status"] == "failed"]
-            if failed:
-                raise RuntimeError(f"runs failed: {failed}")
-            return rows if len(rows) == len(sim) and all(r["status"] == "ingested" for r in rows.values()) else None
-
-        rows = wait_until("every run queryable", all_ingested, 300 + 120 * len(sim), alive=alive)
-        last_stored = max(r["finished_at"].timestamp() for r in rows.values())
-
-        def fleet_done():
-            recs = instance.get_run_records(dg.RunsFilter(job_name="fleet_job",
-                                                          statuses=[dg.DagsterRunStatus.SUCCESS]))
-            return [r for r in recs if r.start_time and r.start_time >= last_stored - 1] or None
-
-        fleet = wait_until("the fleet sensor's refresh", fleet_done, 300, alive=alive)
-        fleet_s = min(r.end_time - r.start_time for r in fleet)
-        fleet_lag = min(r.end_time for r in fleet) - last_stored
-        time.sleep(2.0)  # let the last run's process exit
-        idle = idle_cpu_percent(daemon.popen.pid, idle_s)
+        row = {"deployment": "daemon + celery", "workers": n_workers,
+               **_measure_campaign(sim, inbox, cat, instance, gap_s, alive)}
+        time.sleep(3.0)  # let the last run's process exit
+        parts: dict = {}
+        row["idle_cpu_pct"] = round(idle_cpu_percent(daemon.popen.pid, idle_s, parts), 1)
+        echo(f"  daemon idle CPU by process (% of a core over {idle_s:g} s): {parts}")
         cat.close()
         instance.dispose()
+    return row
+
+
+def _sensor_ticked(instance, sensor: str) -> bool:
+    """The sensor has been evaluated at least once (the daemon is up and has loaded the code)."""
+    for st in instance.all_instigator_state():
+        if st.name == sensor:
+            return bool(instance.get_ticks(st.instigator_origin_id, st.selector_id, limit=1))
+    return False
+
+
+def _measure_campaign(sim: list[Path], inbox: Path, catalog, instance, gap_s: float, alive) -> dict:
+    """Drop the runs (one every ``gap_s`` s), wait until all are queryable and the fleet sensor's
+    refresh after the last one ended; the figures of one row."""
+    import dagster as dg
+
+    done_t = {}
+    for p in sim:
+        dst = deliver(p, inbox)
+        done_t[p.name] = (dst / "DONE").stat().st_mtime
+        time.sleep(gap_s)
+
+    def all_ingested():
+        rows = {r["run_id"]: r for r in catalog.runs() if r["run_id"] in done_t}
+        failed = [k for k, r in rows.items() if r["status"] == "failed"]
+        if failed:
+            raise RuntimeError(f"runs failed: {[rows[k]['reason'] for k in failed]}")
+        return rows if len(rows) == len(sim) and all(r["status"] == "ingested" for r in rows.values()) else None
+
+    rows = wait_until("every run queryable", all_ingested, 300 + 120 * len(sim), alive=alive)
+    last_stored = max(r["finished_at"].timestamp() for r in rows.values())
+
+    def fleet_done():
+        recs = instance.get_run_records(dg.RunsFilter(job_name="fleet_job", statuses=[dg.DagsterRunStatus.SUCCESS]))
+        return [r for r in recs if r.start_time and r.start_time >= last_stored - 1] or None
+
+    fleet = wait_until("the fleet sensor's refresh", fleet_done, 300, alive=alive)
     lag = [rows[k]["finished_at"].timestamp() - done_t[k] for k in done_t]
     span = max(rows[k]["finished_at"].timestamp() for k in done_t) - min(done_t.values())
-    return {"workers": n_workers, "runs": len(sim), "done_to_queryable_median_s": round(statistics.median(lag), 1),
+    return {"runs": len(sim), "done_to_queryable_median_s": round(statistics.median(lag), 1),
             "done_to_queryable_max_s": round(max(lag), 1), "runs_per_min": round(len(sim) / span * 60, 2),
-            "fleet_job_s": round(fleet_s, 1), "stored_to_refreshed_s": round(fleet_lag, 1),
-            "daemon_idle_cpu_pct": round(idle, 1)}
+            "fleet_job_s": round(min(r.end_time - r.start_time for r in fleet), 1),
+            "stored_to_refreshed_s": round(min(r.end_time for r in fleet) - last_stored, 1)}
 
 
-def _origin_id(instance, sensor: str):
-    for s in instance.all_instigator_state():
-        if s.name == sensor:
-            return s.instigator_origin_id
-    return None
+def measure_dev(n_workers: int, sim: list[Path], warm_run: Path, root: Path, gap_s: float, idle_s: float,
+                echo: Callable[[str], None]) -> dict:
+    """``dagster dev`` as ``make dagster`` starts it (pipelines/dagster/dagster-dev.yaml, the warm run
+    launcher with ``n_workers`` workers; SQLite instance, folder store, SQLite catalog). One warm-up
+    run first (the workers start and load on the first launch; its latency is reported apart), then
+    the campaign; then its idle CPU."""
+    import urllib.request
+
+    import dagster as dg
+
+    from pipelines.dagster.celery_local import BIN, ROOT, Process, free_port
+    from storage.catalog import Catalog
+    from storage.store import Store
+
+    home, inbox, store = root / "home", root / "inbox", root / "store"
+    for d in (home, inbox):
+        d.mkdir(parents=True)
+    yaml = (ROOT / "pipelines" / "dagster" / "dagster-dev.yaml").read_text()
+    (home / "dagster.yaml").write_text(yaml.replace("workers: 1", f"workers: {int(n_workers)}"))
+    Store(store)
+    port = free_port()
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")}, "DAGSTER_HOME": str(home),
+           "BORE_STORE": str(store), "BORE_INBOX": str(inbox),
+           "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
+    dev = Process("dagster-dev", [str(BIN / "dagster"), "dev", "-m", "pipelines.dagster.definitions", "-h", "127.0.0.1",
+                                  "-p", str(port)], env, root, root / "dev.log")
+    alive = lambda: None if dev.alive() else f"dagster dev died: {dev.tail()}"  # noqa: E731
+    try:
+        def up():
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/server_info", timeout=2) as r:
+                    return r.status == 200
+            except OSError:
+                return False
+
+        wait_until("dagster dev's UI", up, 300, poll_s=1.0, alive=alive)
+        instance = dg.DagsterInstance.from_config(str(home))
+        cat = Catalog(None, store_root=store)
+        wait_until("the daemon's sensors", lambda: _sensor_ticked(instance, "inbox_sensor"), 300, alive=alive)
+        echo(f"  dagster dev, {n_workers} warm worker(s): one warm-up run, then {len(sim)} runs, one every {gap_s:g} s")
+        warm = _measure_campaign([warm_run], inbox, cat, instance, 0.0, alive)
+        row = {"deployment": "dagster dev", "workers": n_workers, **_measure_campaign(sim, inbox, cat, instance, gap_s, alive),
+               "first_run_after_start_s": warm["done_to_queryable_max_s"]}
+        time.sleep(3.0)
+        parts: dict = {}
+        row["idle_cpu_pct"] = round(idle_cpu_percent(dev.popen.pid, idle_s, parts), 1)
+        echo(f"  idle CPU by process (% of a core over {idle_s:g} s): {parts}")
+        cat.close()
+        instance.dispose()
+        return row
+    finally:
+        dev.stop(grace_s=20)
 
 
-def _selector_id(instance, sensor: str):
-    for s in instance.all_instigator_state():
-        if s.name == sensor:
-            return s.selector_id
-    return None
-
-
-def run_live_bench(workers: list[int], runs: int, frames: int, points: int, gap_s: float, concurrent_runs: int,
-                   idle_s: float, echo: Callable[[str], None], print_table: Callable[[list[dict]], None]) -> list[dict]:
-    """Every worker count's row, then the plain CLI over the same runs and the ratios."""
+def run_live_bench(deployments: list[str], workers: list[int], runs: int, frames: int, points: int, gap_s: float,
+                   concurrent_runs: int, idle_s: float, echo: Callable[[str], None],
+                   print_table: Callable[[list[dict]], None]) -> list[dict]:
+    """Every deployment and worker count's row, then the plain CLI over the same runs and the ratios."""
     from pipelines.dagster.celery_local import local_postgres, unavailable
 
-    why = unavailable()
-    if why:
-        raise RuntimeError(f"cannot start a loopback deployment: {why}")
+    if "celery" in deployments:
+        why = unavailable()
+        if why:
+            raise RuntimeError(f"cannot start a loopback Celery deployment: {why} (--deployment dev runs without)")
     root = Path(tempfile.mkdtemp(prefix="bore-live-"))
+    t_start = time.monotonic()
     try:
-        echo(f"simulating {runs} runs of {frames} frames x {points} points")
+        echo(f"simulating {runs} runs of {frames} frames x {points} points (and one warm-up run)")
         sim = _campaign(root / "sim", runs, frames, points)
-        for p in sim:  # the simulator writes DONE; deliver() writes it anew, last
-            (p / "DONE").unlink(missing_ok=True)
+        from sensors.campaign import simulate_campaign
+
+        (warm_run,) = simulate_campaign(root / "warm", "W00", shots=(0,), scan=ScanConfig(n_frames=frames, points_per_frame=points),
+                                        seed=99)
         rows = []
-        with local_postgres() as pg_url:
+        if "dev" in deployments:
             for n in workers:
-                rows.append(measure(n, sim, root / f"w{n}", pg_url, gap_s, concurrent_runs, idle_s, echo))
-        echo("  the same runs, one plain `bore ingest` process each, in order")
+                rows.append(measure_dev(n, sim, warm_run, root / f"dev-w{n}", gap_s, idle_s, echo))
+        if "celery" in deployments:
+            with local_postgres() as pg_url:
+                for n in workers:
+                    rows.append(measure_celery(n, sim, root / f"celery-w{n}", pg_url, gap_s, concurrent_runs, idle_s, echo))
+        echo("  the same runs, one plain `bore ingest` process each, in order (same sitting)")
         plain = _plain_ingest_s(sim, root, dict(os.environ))
         cli = statistics.median(plain)
         for r in rows:
@@ -215,12 +291,63 @@ def run_live_bench(workers: list[int], runs: int, frames: int, points: int, gap_
             r["done_to_queryable_over_plain_x"] = round(r["done_to_queryable_median_s"] / cli, 2)
             r["runs_per_min_over_plain_x"] = round(r["runs_per_min"] / (60.0 / cli), 2)
         print_table(rows)
-        echo(f"plain `bore ingest`: {', '.join(f'{s:.1f}' for s in plain)} s (median {cli:.1f} s, "
-             f"{60.0 / cli:.2f} runs/min one after another); DONE-to-queryable includes the inbox "
-             f"sensor's interval (5 s) and the run queue's")
+        echo(f"plain `bore ingest` per run: {', '.join(f'{s:.1f}' for s in plain)} s (median {cli:.1f} s, "
+             f"{60.0 / cli:.2f} runs/min one after another). DONE-to-queryable includes the inbox sensor's "
+             f"interval ({_inbox_interval_s()} s, so {_inbox_interval_s() / 2:g} s on average) and the run queue's "
+             f"dequeue interval. Target: <= 1.3x plain + the sensor interval; idle <= 5 % of a core. "
+             f"The bench took {(time.monotonic() - t_start) / 60:.1f} min.")
         return rows
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
 
-__all__ = ["ScanConfig", "deliver", "idle_cpu_percent", "measure", "run_live_bench", "wait_until"]
+def _inbox_interval_s() -> int:
+    from pipelines.dagster.sensors import inbox_sensor
+
+    return int(inbox_sensor.minimum_interval_seconds or 30)
+
+
+def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 20.0, settle_s: float = 30.0,
+                     echo: Callable[[str], None] = lambda m: None) -> dict:
+    """``dagster dev -m pipelines.dagster.definitions`` as ``make dagster`` starts it (fresh home, store
+    and inbox; ``instance_yaml``: its dagster.yaml, None: Dagster's defaults), left alone: seconds to
+    the UI answering, then the CPU its process tree (webserver, daemon, code servers) uses over
+    ``idle_s`` s after ``settle_s`` s, as % of one core."""
+    import urllib.request
+
+    from pipelines.dagster.celery_local import BIN, ROOT, Process, free_port
+
+    root = Path(tempfile.mkdtemp(prefix="bore-dev-idle-"))
+    try:
+        home, inbox = root / "home", root / "inbox"
+        home.mkdir()
+        inbox.mkdir()
+        if instance_yaml is not None:
+            (home / "dagster.yaml").write_text(instance_yaml)
+        port = free_port()
+        env = {**os.environ, "DAGSTER_HOME": str(home), "BORE_STORE": str(root / "store"), "BORE_INBOX": str(inbox),
+               "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
+        env.pop("BORE_CATALOG_URL", None)
+        t0 = time.monotonic()
+        p = Process("dagster-dev", [str(BIN / "dagster"), "dev", "-m", "pipelines.dagster.definitions",
+                                    "-h", "127.0.0.1", "-p", str(port)], env, root, root / "dev.log")
+        try:
+            def up():
+                try:
+                    with urllib.request.urlopen(f"http://127.0.0.1:{port}/server_info", timeout=2) as r:
+                        return r.status == 200
+                except OSError:
+                    return False
+
+            wait_until("dagster dev's UI", up, 300, poll_s=1.0,
+                       alive=lambda: None if p.alive() else f"dagster dev died: {p.tail()}")
+            start_s = time.monotonic() - t0
+            echo(f"  dagster dev up in {start_s:.1f} s; settling {settle_s:g} s, then {idle_s:g} s idle")
+            time.sleep(settle_s)
+            parts: dict = {}
+            pct = idle_cpu_percent(p.popen.pid, idle_s, parts)
+            return {"ui_up_s": round(start_s, 1), "idle_cpu_pct": round(pct, 1), "per_process_pct": parts}
+        finally:
+            p.stop(grace_s=15)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)

@@ -192,5 +192,37 @@ def campaign(
         raise typer.Exit(1)
 
 
+@bench_app.command("live", cls=BoreCommand)
+def live(
+    deployment: str = typer.Option("dev,celery", help="Deployments, comma-separated: dev (dagster dev as make "
+                                   "dagster starts it, warm run workers) and celery (dagster-daemon + Celery workers, "
+                                   "redis-server and PostgreSQL on 127.0.0.1)."),
+    workers: str = typer.Option("1,2", help="Worker counts, comma-separated (warm run workers, or Celery workers)."),
+    runs: int = typer.Option(6, min=1, help="Runs of the campaign (launchers of 3 runs at 0, 300, 600 shots)."),
+    frames: int = typer.Option(833, min=10, help="Frames per run."),
+    points: int = typer.Option(2000, min=100, help="Points per frame."),
+    gap: float = typer.Option(2.0, min=0.0, help="Seconds between two runs' DONE (the trolley's pace)."),
+    concurrent_runs: int = typer.Option(4, min=1, help="The run queue's max_concurrent_runs (celery)."),
+    idle: float = typer.Option(20.0, min=1.0, help="Seconds of idle CPU measured after each campaign."),
+):
+    """The deployment on loopback, driven only by its sensors: a campaign dropped into the inbox (files
+    first, DONE last); per deployment and worker count, DONE to queryable per run (median, max), runs
+    per minute, the fleet refresh and the idle CPU; then the same runs through one plain `bore ingest`
+    process each, timed in the same sitting, and the ratios (docs/benchmarks.md#live-ingestion)."""
+    from pipelines.bench.live import run_live_bench
+
+    kinds = [k.strip() for k in deployment.split(",") if k.strip()]
+    bad = sorted(set(kinds) - {"dev", "celery"})
+    if bad or not kinds:
+        typer.echo(f"bore bench live: --deployment takes dev and/or celery, got {deployment!r}", err=True)
+        raise typer.Exit(2)
+    try:
+        run_live_bench(kinds, ints(workers, "--workers"), runs, frames, points, gap, concurrent_runs, idle,
+                       echo=lambda m: typer.echo(m, err=True), print_table=lambda rows: print_table(rows_table(rows)))
+    except RuntimeError as exc:
+        typer.echo(f"bore bench live: {exc}", err=True)
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(bench_app, name="bench")

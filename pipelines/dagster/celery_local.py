@@ -213,10 +213,10 @@ def instance_yaml(dagster_pg_url: str, max_concurrent_runs: Optional[int] = None
     with ``max_concurrent_runs``, the run queue of deploy/dagster.yaml (``QueuedRunCoordinator``, that
     many runs at once), which the daemon drains."""
     queue = ("" if max_concurrent_runs is None else
-             "run_coordinator:\n  module: dagster._core.run_coordinator\n  class: QueuedRunCoordinator\n"
-             f"  config:\n    max_concurrent_runs: {int(max_concurrent_runs)}\n")
+             "run_coordinator:\n  module: dagster._core.run_coordinator\n  class: QueuedRunCoordinator\n")
+    runs = "" if max_concurrent_runs is None else f"  runs:\n    max_concurrent_runs: {int(max_concurrent_runs)}\n"
     return (f"storage:\n  postgres:\n    postgres_url: {dagster_pg_url}\n"
-            "concurrency:\n  pools:\n    default_limit: 1\n" + queue +
+            "concurrency:\n  pools:\n    default_limit: 1\n" + runs + queue +
             "run_monitoring:\n  enabled: false\ntelemetry:\n  enabled: false\n")
 
 

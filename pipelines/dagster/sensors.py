@@ -48,7 +48,7 @@ def _read_cursor(cursor: str | None) -> tuple[dict[str, float], set[str]]:
     return {k: float(v) for k, v in doc.get("done", {}).items()}, set(doc.get("seen", []))
 
 
-@dg.sensor(job=ingest_job, minimum_interval_seconds=5, default_status=dg.DefaultSensorStatus.RUNNING)
+@dg.sensor(job=ingest_job, minimum_interval_seconds=10, default_status=dg.DefaultSensorStatus.RUNNING)
 def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
     """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
     ingestion once per delivery. The cursor holds, per run id, the modification time of the DONE it
@@ -105,7 +105,7 @@ def _launcher_of(record) -> str | None:
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", dg.SupersessionWarning)
 
-    @dg.multi_asset_sensor(monitored_assets=[STORED_RUN], job=fleet_job, minimum_interval_seconds=10,
+    @dg.multi_asset_sensor(monitored_assets=[STORED_RUN], job=fleet_job, minimum_interval_seconds=30,
                            default_status=dg.DefaultSensorStatus.RUNNING)
     def fleet_sensor(context: dg.MultiAssetSensorEvaluationContext):
         """After runs are stored, refresh the wear trends and maintenance alerts of their launchers: reads
@@ -133,7 +133,7 @@ def _fleet_tick(context: dg.MultiAssetSensorEvaluationContext):
                          tags={"bore/launchers": ",".join(launchers) or "*"})
 
 
-@dg.sensor(job=reprocess_job, minimum_interval_seconds=60, default_status=dg.DefaultSensorStatus.RUNNING)
+@dg.sensor(job=reprocess_job, minimum_interval_seconds=300, default_status=dg.DefaultSensorStatus.RUNNING)
 def config_change_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
     """When the effective configuration changes (BORE_CONFIG), re-process every ingested run whose stored
     config hash differs, launcher by launcher (run_key reprocess:<run_id>:<hash>, so once per change)."""

@@ -1,0 +1,23 @@
+# $DAGSTER_HOME/dagster.yaml of `make dagster` (`dagster dev -m pipelines.dagster.definitions`), copied
+# there when it has none. docs/deployment.md#dagster-dev-warm-runs-and-idle-cost says why each line is here.
+telemetry:
+  enabled: false
+# runs go to long-lived warm processes (pipelines/dagster/warm.py), not one new process per run
+run_launcher:
+  module: pipelines.dagster.warm
+  class: WarmRunLauncher
+  config:
+    workers: 1
+run_coordinator:
+  module: dagster._core.run_coordinator
+  class: QueuedRunCoordinator
+  config:
+    dequeue_interval_seconds: 2    # Dagster's default, 5 s, is added to every run's latency
+# nothing here is automated by Dagster's own conditions or freshness policies: their daemons only cost CPU
+auto_materialize:
+  enabled: false
+freshness:
+  enabled: false
+# the warm launcher reports no worker health; a dead worker's runs are failed by its replacement
+run_monitoring:
+  enabled: false
