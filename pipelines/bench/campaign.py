@@ -125,6 +125,40 @@ def projection(row: dict, machines: list[int], cores_per_machine: int,
     return out
 
 
+def _in_process_write_s(paths: list[Path], root: Path, pg_url: str) -> list[float]:
+    """``service.store_run`` timed in this process (the write a plain ``bore ingest`` does): each run
+    validated and processed here first, then written to a fresh folder store with its catalog on the
+    same PostgreSQL server as the deployment's (a database of its own)."""
+    from pipelines import processing, service
+    from pipelines.config import PipelineConfig
+    from pipelines.dagster.celery_local import create_database
+    from storage.catalog import Catalog
+    from storage.store import Store
+
+    store = Store(root / "in-process-store")
+    cat = Catalog(create_database(pg_url, f"bore_inproc_{os.getpid()}_{time.time_ns() % 10**9}"))
+    config, out = PipelineConfig(), []
+    try:
+        for p in paths:
+            t0 = time.perf_counter()
+            service.begin(cat, p, config, "cli")
+            results = processing.process_run(service.validate(p, config), config)
+            t1 = time.perf_counter()
+            service.store_run(store, cat, results, p, t0)
+            out.append(time.perf_counter() - t1)
+    finally:
+        cat.close()
+    return out
+
+
+def _against_targets(figures: dict, echo: Callable[[str], None]) -> None:
+    from .targets import BENCH_TARGETS
+
+    for name, value in figures.items():
+        t = BENCH_TARGETS[name]
+        echo(f"  {name} = {value:g} (target {t.text()}): {'met' if t.met(value) else 'NOT met'}")
+
+
 def run_campaign_bench(workers: list[int], runs: int, frames: int, points: int, concurrent_runs: int,
                        machines: list[int], cores_per_machine: int, echo: Callable[[str], None],
                        print_table: Callable[[list[dict]], None]) -> list[dict]:
@@ -142,10 +176,22 @@ def run_campaign_bench(workers: list[int], runs: int, frames: int, points: int, 
         with local_postgres() as pg_url:
             for n in workers:
                 rows.append(measure(n, sim, root / f"w{n}", pg_url, concurrent_runs, echo))
+            echo("  references in the same sitting: one plain `bore ingest` process per run, and the store "
+                 "write in one process (service.store_run)")
+            from .live import _plain_ingest_s
+
+            plain = statistics.median(_plain_ingest_s(sim, root, dict(os.environ)))
+            write = statistics.median(_in_process_write_s(sim, root, pg_url))
         base = rows[0]["runs_per_min"]
         for r in rows:
             r["speedup"] = round(r["runs_per_min"] / base, 2)
+            r["plain_ingest_s"] = round(plain, 2)
+            r["worker_s_over_plain_x"] = round(r["worker_s_per_run"] / plain, 2)
+            r["in_process_write_s"] = round(write, 3)
+            r["store_write_over_in_process_x"] = round(r["store_write_s_per_run"] / write, 2)
         print_table(rows)
+        _against_targets({"celery_worker_s_over_plain_x": rows[0]["worker_s_over_plain_x"],
+                          "celery_store_write_over_in_process_x": rows[0]["store_write_over_in_process_x"]}, echo)
         echo(f"Projection on paper (not measured): {FLEET_LAUNCHERS} launchers x {FLEET_INSPECTIONS} inspections "
              f"of {frames} frames, from the {rows[0]['workers']}-worker row's per-run costs "
              f"({rows[0]['worker_s_per_run']} worker s, {rows[0]['store_write_s_per_run']} s store write):")

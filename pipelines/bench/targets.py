@@ -62,6 +62,11 @@ BENCH_TARGETS = _targets(
     Target("fleet_launcher_trend_s", "<=", 0.2, "s"),
     Target("fleet_worst_locations_s", "<=", 3.0, "s"),
     Target("fleet_run_map_s", "<=", 0.5, "s"),
+    # bore bench campaign / live (issue 22): ratios to a reference timed in the same sitting
+    Target("celery_worker_s_over_plain_x", "<=", 1.3, "x"),          # worker s per run / a plain `bore ingest`
+    Target("celery_store_write_over_in_process_x", "<=", 1.5, "x"),  # stored_run step / service.store_run in-process
+    Target("live_done_to_queryable_over_plain_x", "<=", 1.3, "x"),   # after the inbox sensor's interval is taken off
+    Target("dagster_dev_idle_cpu_pct", "<=", 5.0, "% of a core"),    # dagster dev left alone, 20 s
 )
 
 
