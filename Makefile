@@ -19,9 +19,11 @@ test: install
 test-fast: install
 	$(BIN)/python -m pytest -q -m "not slow and not postgres and not s3 and not dagster and not distributed"
 
-# The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox.
+# The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox. The home's
+# dagster.yaml (when it has none): warm run workers, the run queue, no unused daemons (docs/deployment.md).
 dagster: install
 	mkdir -p dagster-local/inbox dagster-local/home
+	test -f dagster-local/home/dagster.yaml || cp pipelines/dagster/dagster-dev.yaml dagster-local/home/dagster.yaml
 	DAGSTER_HOME=$(CURDIR)/dagster-local/home BORE_STORE=$(CURDIR)/dagster-local/store \
 	BORE_INBOX=$(CURDIR)/dagster-local/inbox $(BIN)/dagster dev -m pipelines.dagster.definitions -h 127.0.0.1 -p 3000
 

@@ -13,7 +13,7 @@ coordinator, ``max_concurrent_runs: 4``); then one ``fleet_job``. Measured:
 - per-run costs from Dagster's event log: worker seconds (the steps' STEP_START to STEP_SUCCESS,
   summed) and the store write (``stored_run``, serialised by the pool ``bore_store``).
 
-The sensors' tick (5 s) is not included: runs are launched directly, as the run queue would.
+The inbox sensor's tick is not included: runs are launched directly, as the run queue would.
 :func:`projection` turns the per-run costs into a fleet's figures on paper.
 """
 from __future__ import annotations
