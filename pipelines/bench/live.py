@@ -106,7 +106,8 @@ def idle_cpu_percent(pid: int, idle_s: float = 20.0, per_process: dict | None = 
     before, t0 = {p: _cpu_s([p]) for p in pids}, time.monotonic()
     time.sleep(idle_s)
     dt = time.monotonic() - t0
-    used = {p: _cpu_s([p]) - before[p] for p in pids}
+    # a process gone meanwhile (its CPU no longer readable) is left out
+    used = {p: _cpu_s([p]) - before[p] for p in pids if Path(f"/proc/{p}").exists()}
     if per_process is not None:
         for p, u in used.items():
             per_process[f"{p} {_name(p)}"] = round(100.0 * u / dt, 1)
@@ -151,7 +152,7 @@ def measure_celery(n_workers: int, sim: list[Path], root: Path, pg_url: str, gap
         cat = Catalog(cl.env["BORE_CATALOG_URL"])
         row = {"deployment": "daemon + celery", "workers": n_workers,
                **_measure_campaign(sim, inbox, cat, instance, gap_s, alive)}
-        time.sleep(3.0)  # let the last run's process exit
+        time.sleep(10.0)  # let the last run's process exit
         parts: dict = {}
         row["idle_cpu_pct"] = round(idle_cpu_percent(daemon.popen.pid, idle_s, parts), 1)
         echo(f"  daemon idle CPU by process (% of a core over {idle_s:g} s): {parts}")
@@ -245,7 +246,7 @@ def measure_dev(n_workers: int, sim: list[Path], warm_run: Path, root: Path, gap
         warm = _measure_campaign([warm_run], inbox, cat, instance, 0.0, alive)
         row = {"deployment": "dagster dev", "workers": n_workers, **_measure_campaign(sim, inbox, cat, instance, gap_s, alive),
                "first_run_after_start_s": warm["done_to_queryable_max_s"]}
-        time.sleep(3.0)
+        time.sleep(10.0)
         parts: dict = {}
         row["idle_cpu_pct"] = round(idle_cpu_percent(dev.popen.pid, idle_s, parts), 1)
         echo(f"  idle CPU by process (% of a core over {idle_s:g} s): {parts}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dagster as dg
 
 from .fleet_assets import FLEET
+from .io import run_memory_io_manager
 from .jobs import JOBS, parallel_ingest_job
 from .resources import BoreResource
 from .run_assets import PER_RUN
@@ -16,7 +17,9 @@ from .sensors import SCHEDULES, SENSORS
 
 def build_definitions(bore: BoreResource | None = None) -> dg.Definitions:
     return dg.Definitions(assets=PER_RUN + FLEET, jobs=JOBS, sensors=SENSORS, schedules=SCHEDULES,
-                          resources={"bore": bore or BoreResource.from_settings()})
+                          resources={"bore": bore or BoreResource.from_settings(),
+                                     # a run's in-process steps hand on their results in memory
+                                     "io_manager": run_memory_io_manager})
 
 
 defs = build_definitions()

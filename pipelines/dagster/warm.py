@@ -6,7 +6,7 @@ SQLAlchemy, numba), the code location's load, numba's first-kernel load and the 
 migration check, seconds of CPU before the run's own work. :class:`WarmRunLauncher` instead drops the
 run's id into a queue folder (``$DAGSTER_HOME/warm/pending``) and ``workers`` long-lived processes
 (``python -m pipelines.dagster.warm``), started by the launcher on first use and each warmed once
-(the modules imported, the kernels loaded by a tiny in-memory run), take runs from it one at a time
+(the modules imported, the kernels loaded by a small simulated run processed in memory), take runs from it one at a time
 and execute each in-process exactly as ``dagster api execute_run`` does
 (``dagster._cli.api._execute_run_command_body``: the same engine events, the same run status
 handling, in dagster 1.13.27). With the in-process executor of ``ingest_run_job`` the run's steps
@@ -186,7 +186,8 @@ def warm_up() -> float:
         import storage.catalog  # noqa: F401
 
         with tempfile.TemporaryDirectory(prefix="bore-warm-") as d:
-            (path,) = simulate_campaign(Path(d), "WARMUP", shots=(0,), scan=ScanConfig(n_frames=24, points_per_frame=300),
+            # a real run's point density (the kernels' paths depend on it), few frames
+            (path,) = simulate_campaign(Path(d), "WARMUP", shots=(0,), scan=ScanConfig(n_frames=60),
                                         seed=0, bore_length_mm=1000.0)
             config = PipelineConfig()
             processing.process_run(service.validate(path, config), config)
