@@ -1,20 +1,24 @@
-"""``bore bench live``: the deployment on loopback as the range runs it, driven by its own daemon.
+"""``bore bench live``: the deployment on loopback as the range runs it, driven only by its sensors.
 
-For each worker count: ``pipelines.dagster.celery_local`` starts Debian's redis-server and PostgreSQL
-on 127.0.0.1, the Celery workers (docker-compose.yml's worker command, one step at a time each) and
-``dagster-daemon run -m pipelines.dagster.celery_definitions`` (the sensors, the run queue of
-``max_concurrent_runs`` runs, the default run launcher: one ``dagster api execute_run`` process per
-run, the orchestrator of its Celery steps). A campaign is then dropped into the inbox as the trolley
-delivers it (every file first, ``DONE`` last), one run every ``--gap`` seconds, and nothing else is
-done: the inbox sensor requests the runs, the run queue launches them, the fleet sensor refreshes
-the launchers once the burst is stored. Measured per run: DONE (the file's mtime) to queryable (the
-catalog's ``finished_at``, written once the run is in the store's views). Then the same runs, one
-plain ``bore ingest`` process each, timed in the same sitting, and the ratios.
+Per deployment and worker count: ``dev`` is ``dagster dev -m pipelines.dagster.definitions`` as
+``make dagster`` starts it (``pipelines/dagster/dagster-dev.yaml``: the warm run launcher with N
+workers; one warm-up run first, reported apart, since the workers start on the first launch);
+``celery`` is ``pipelines.dagster.celery_local``'s redis-server and PostgreSQL on 127.0.0.1, N Celery
+workers (docker-compose.yml's worker command, one step at a time each) and ``dagster-daemon run -m
+pipelines.dagster.celery_definitions`` (the sensors, the run queue of ``max_concurrent_runs`` runs,
+the default run launcher: one ``dagster api execute_run`` process per run, the orchestrator of its
+Celery steps). A campaign is then dropped into the inbox as the trolley delivers it (every file
+first, ``DONE`` last), one run every ``--gap-s`` seconds, and nothing else is done: the inbox sensor
+requests the runs, the run queue launches them, the fleet sensor refreshes the launchers once the
+burst is stored. Measured per run: DONE (the file's mtime) to queryable (the catalog's
+``finished_at``, written once the run is in the store's views). Then the same runs, one plain
+``bore ingest`` process each, timed in the same sitting, and the ratios.
 
-The daemon's idle CPU: after the campaign, the CPU seconds the daemon's process tree (daemon, code
-server, its gRPC children) used over ``idle_s`` seconds, as % of one core (``/proc/PID/stat``).
+Idle CPU: after the campaign, the CPU seconds the deployment's process tree used over ``idle_s``
+seconds, as % of one core (``/proc/PID/stat``), with each process's share.
 
-:func:`deliver` and :func:`wait_until` are what ``tests/test_daemon_celery.py`` drives the daemon with.
+:func:`deliver` and :func:`wait_until` are what ``tests/test_daemon_celery.py`` and
+``tests/test_warm_launcher.py`` drive the daemon with.
 """
 from __future__ import annotations
 

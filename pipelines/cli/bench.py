@@ -201,9 +201,9 @@ def live(
     runs: int = typer.Option(6, min=1, help="Runs of the campaign (launchers of 3 runs at 0, 300, 600 shots)."),
     frames: int = typer.Option(833, min=10, help="Frames per run."),
     points: int = typer.Option(2000, min=100, help="Points per frame."),
-    gap: float = typer.Option(2.0, min=0.0, help="Seconds between two runs' DONE (the trolley's pace)."),
+    gap_s: float = typer.Option(2.0, "--gap-s", min=0.0, help="Seconds between two runs' DONE (the trolley's pace)."),
     concurrent_runs: int = typer.Option(4, min=1, help="The run queue's max_concurrent_runs (celery)."),
-    idle: float = typer.Option(20.0, min=1.0, help="Seconds of idle CPU measured after each campaign."),
+    idle_s: float = typer.Option(20.0, "--idle-s", min=1.0, help="Seconds of idle CPU measured after each campaign."),
 ):
     """The deployment on loopback, driven only by its sensors: a campaign dropped into the inbox (files
     first, DONE last); per deployment and worker count, DONE to queryable per run (median, max), runs
@@ -217,7 +217,7 @@ def live(
         typer.echo(f"bore bench live: --deployment takes dev and/or celery, got {deployment!r}", err=True)
         raise typer.Exit(2)
     try:
-        run_live_bench(kinds, ints(workers, "--workers"), runs, frames, points, gap, concurrent_runs, idle,
+        run_live_bench(kinds, ints(workers, "--workers"), runs, frames, points, gap_s, concurrent_runs, idle_s,
                        echo=lambda m: typer.echo(m, err=True), print_table=lambda rows: print_table(rows_table(rows)))
     except RuntimeError as exc:
         typer.echo(f"bore bench live: {exc}", err=True)
