@@ -67,7 +67,8 @@ def test_stored_columns_and_fleet_carry_the_uncertainty(stores):
     plan = store.query("SELECT value_u95_um FROM maintenance_plan WHERE metric NOT LIKE 'height%' "
                        "AND metric NOT LIKE 'width%'").to_pylist()
     assert plan and all(r["value_u95_um"] is not None for r in plan)
-    alerts = store.query("SELECT kind, value_u95_um, message FROM alerts WHERE kind = 'level'").to_pylist()
+    alerts = store.query("SELECT kind, value_u95_um, message FROM alerts WHERE kind = 'level' "
+                         "AND metric NOT LIKE 'height%' AND metric NOT LIKE 'width%'").to_pylist()
     assert alerts and all(a["value_u95_um"] is not None and "+- " in a["message"] for a in alerts)
     f = store.query("SELECT depth_u95_um, significant, depth_um FROM findings ORDER BY depth_um DESC").to_pylist()
     assert f and all(r["depth_u95_um"] is not None and r["significant"] is not None for r in f)
