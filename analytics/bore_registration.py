@@ -30,15 +30,19 @@ JUMP_WINDOW = 11
 def repair_mode_jumps(frames, profile: BoreProfile, reg: RegistrationResult, config: RegistrationConfig,
                       order: np.ndarray | None = None) -> tuple[RegistrationResult, np.ndarray]:
     """Frames whose pose jumps away from their neighbours' (``JUMP_*``) are registered again by the
-    fine stage from the running median of the neighbours' poses; the new pose is kept when its
-    trimmed RMS is no worse. Returns the result and the frames re-registered (bool (F,))."""
+    fine stage from the running median of the neighbours' poses; the new pose is kept when it stays
+    with the neighbours and its trimmed RMS is at most twice the old (or 20 um more). Returns the
+    result and the frames that jumped (bool (F,))."""
     from .fine import fine_register
     from .gridrefine import running_median
 
     ok = reg.registered
     if ok.sum() < 3:
         return reg, np.zeros(reg.n_frames, dtype=bool)
-    roll_u = np.unwrap(np.where(ok, reg.roll_rad, 0.0))
+    # roll about the run's median, in (-pi, pi] (no unwrapping: a frame off by pi is an outlier of
+    # the median, not a step of the run)
+    r0 = float(np.median(reg.roll_rad[ok]))
+    roll_u = r0 + np.angle(np.exp(1j * (np.where(ok, reg.roll_rad, r0) - r0)))
     med = running_median(np.c_[roll_u, reg.tx_mm, reg.ty_mm], JUMP_WINDOW, order, ok)
     jump = ok & np.isfinite(med).all(1) & (
         (np.abs(np.angle(np.exp(1j * (reg.roll_rad - med[:, 0])))) > JUMP_ROLL_RAD)
@@ -48,7 +52,12 @@ def repair_mode_jumps(frames, profile: BoreProfile, reg: RegistrationResult, con
         return reg, jump
     sub = frames.subset(idx) if hasattr(frames, "subset") else frames.padded().subset(idx)
     roll, t, rms, it, conv = fine_register(sub, profile, med[idx, 0], med[idx, 1:3], config)
-    better = np.isfinite(rms) & (rms <= reg.rms_um[idx] + 1e-9)
+    # the new pose is taken when it stays with the neighbours and fits about as well: the RMS cannot
+    # tell the modes apart (a profile turned upside down fits a symmetric design as well as the right
+    # way up), the neighbours can
+    stays = (np.abs(np.angle(np.exp(1j * (roll - med[idx, 0])))) <= JUMP_ROLL_RAD) & (
+        np.hypot(t[:, 0] - med[idx, 1], t[:, 1] - med[idx, 2]) <= JUMP_OFFSET_MM)
+    better = np.isfinite(rms) & stays & (rms <= np.maximum(2.0 * reg.rms_um[idx], reg.rms_um[idx] + 20.0))
     pick = idx[better]
     new = {k: getattr(reg, k).copy() for k in ("roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations", "converged")}
     new["roll_rad"][pick], new["tx_mm"][pick], new["ty_mm"][pick] = roll[better], t[better, 0], t[better, 1]

@@ -198,3 +198,23 @@ def test_apply_correction_composes_the_rigid_motion(profile):
     np.testing.assert_allclose(moved.roll_rad, reg.roll_rad + th)
     np.testing.assert_allclose(moved.tx_mm, np.cos(th) * reg.tx_mm - np.sin(th) * reg.ty_mm + corr.d_tx_mm)
     assert correct_grid(grid, corr).deviation_um.shape == grid.deviation_um.shape
+
+
+def test_a_frame_turned_upside_down_is_brought_back_by_its_neighbours(profile):
+    """A symmetric profile fits upside down as well as the right way up (roll off by pi): the RMS
+    cannot tell, the neighbours' poses can."""
+    from analytics.bore_registration import repair_mode_jumps
+
+    scan = ScanConfig(n_frames=30)
+    sim = simulate_run(LauncherModel.build("L01", profile, seed=0), 600, np.random.default_rng(3), scan)
+    frames = sim.padded()
+    reg = register_frames(frames, profile, RegistrationConfig())
+    flipped = reg.roll_rad.copy()
+    flipped[12] += np.pi
+    from dataclasses import replace
+    bad = replace(reg, roll_rad=flipped, tx_mm=np.where(np.arange(30) == 12, -reg.tx_mm, reg.tx_mm),
+                  ty_mm=np.where(np.arange(30) == 12, -reg.ty_mm, reg.ty_mm))
+    fixed, jumped = repair_mode_jumps(frames, profile, bad, RegistrationConfig())
+    assert jumped[12] and jumped.sum() == 1
+    assert abs(fixed.roll_rad[12] - sim.truth.roll_rad[12]) < 1e-3
+    assert abs(fixed.ty_mm[12] - sim.truth.ty_mm[12]) < 0.02
