@@ -64,16 +64,22 @@ def _size_errors_um(sim, tables, frame_to_pos) -> np.ndarray:
     t = tables.get("bore_size")
     if t is None or "frame" not in t.column_names:
         return np.array([])
-    c = _cols(t, "frame", "x_mm", "height_mm", "height_um", "y_mm", "width_mm", "width_um", "kind",
-              "position_mm", "size_mm", "size_um")
+    c = _cols(t, "frame", "x_mm", "height_mm", "height_um", "y_mm", "width_mm", "width_um", "kind", "measure",
+              "position_mm", "size_mm", "size_um", "trusted", "event")
+    if "kind" not in c and "measure" in c:          # storage's bore_size: measure = height | width
+        c["kind"] = c.pop("measure")
+    if "trusted" in c:                             # the cells the figures use: trusted, not events
+        use = c.pop("trusted").astype(bool) & ~c.pop("event", np.zeros(len(c["frame"]), bool)).astype(bool)
+        c = {k: v[use] for k, v in c.items()}
     pos = frame_to_pos(c["frame"])
     z = sim.truth.z_mm[pos]
     errs = []
 
-    def one(kind, where, value_mm):
+    def one(kind, where, value_mm, zz=None):
+        zz = z if zz is None else zz
         ok = np.isfinite(value_mm) & np.isfinite(where)
         if ok.any():
-            true = true_bore_size_mm(sim.launcher, sim.shots, kind, where[ok], z[ok])
+            true = true_bore_size_mm(sim.launcher, sim.shots, kind, where[ok], zz[ok])
             errs.append(1000.0 * (value_mm[ok] - true))
     for kind, coord in (("height", "x_mm"), ("width", "y_mm")):
         val = c.get(f"{kind}_mm", c[f"{kind}_um"] / 1000.0 if f"{kind}_um" in c else None)
@@ -84,7 +90,7 @@ def _size_errors_um(sim, tables, frame_to_pos) -> np.ndarray:
         if val is not None:
             for kind in ("height", "width"):
                 m = c["kind"].astype(str) == kind
-                one(kind, c["position_mm"][m].astype(float), val[m].astype(float))
+                one(kind, c["position_mm"][m].astype(float), val[m].astype(float), z[m])
     return np.concatenate(errs) if errs else np.array([])
 
 
