@@ -246,7 +246,8 @@ def test_the_scorer_takes_optional_columns_when_they_appear(tmp_path):
     # a registration that states no uncertainty (the columns exist, NULL): nothing to score
     _, results, tables, checks = ingest_in_process(d, PipelineConfig(registration=RegistrationConfig(refine="wear")))
     base = score_run(sim, results, tables, checks, unworn=True)
-    assert np.isnan(base["ty_coverage"]) and np.isnan(base["cell_coverage"]) and np.isnan(base["size_p99_um"])
+    assert np.isnan(base["ty_coverage"]) and np.isnan(base["cell_coverage"])
+    assert 0 < base["size_p99_um"] <= 20.0          # the stored bore_size dataset, scored
 
     def with_col(t, name, values):
         t = t.drop([name]) if name in t.column_names else t
