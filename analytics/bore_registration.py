@@ -100,15 +100,10 @@ def apply_correction(reg: RegistrationResult, corr: GridRefinement) -> Registrat
 
 def grid_settings(config: RegistrationConfig) -> dict:
     """The keyword arguments of :func:`analytics.gridrefine.grid_refine` from ``config``."""
-    kw = dict(rail_model=config.grid_rail_model, smooth_frames=config.grid_smooth_frames,
+    return dict(rail_terms=config.grid_wear_terms, smooth_frames=config.grid_smooth_frames,
               insulator_terms=config.grid_insulator_terms, tukey_k=config.grid_tukey_k,
               min_scale_um=config.grid_min_scale_um, hold_drop_cells=config.grid_hold_drop_cells,
               rail_tilt=config.grid_rail_tilt)
-    if config.grid_rail_model == "edges":
-        kw["edge_mm"] = config.grid_edge_mm
-    else:
-        kw["rail_terms"] = config.grid_wear_terms
-    return kw
 
 
 def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,

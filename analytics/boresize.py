@@ -52,7 +52,7 @@ import numpy as np
 from ._kernels import ENGINES
 from .bins import ContourBins
 from .errors import ConfigError
-from .frames import PaddedFrames, RaggedFrames, apply_pose
+from .frames import PaddedFrames, RaggedFrames, apply_pose, block_bounds
 from .profile import BoreProfile
 from .registration_types import RegistrationResult
 
@@ -282,8 +282,10 @@ def bore_size(frames: PaddedFrames | RaggedFrames, registration: RegistrationRes
         seg_side[m, b.segments] = 1
     out = []
     ok_rows = np.flatnonzero(registration.registered)
-    for start in range(0, ok_rows.size, config.chunk_frames):
-        rows = ok_rows[start:start + config.chunk_frames]
+    # blocks bounded by points, not only by frames (analytics.frames.block_bounds): one big frame
+    # among many must not pad a whole block to its size
+    for start, stop in block_bounds(np.asarray(frames.counts)[ok_rows], config.chunk_frames):
+        rows = ok_rows[start:stop]
         sub = frames.subset(rows)
         cur = apply_pose(sub.xy, registration.roll_rad[rows], registration.t_mm[rows])[sub.mask]
         fpos = np.broadcast_to(rows[:, None], sub.mask.shape)[sub.mask].astype(np.int64)

@@ -80,8 +80,6 @@ GRID_IRLS = 3
 K95 = 1.959963984540054
 #: a frame is refined when each rail keeps at least ``rail_terms`` + this many cells in pass 1
 MIN_RAIL_CELLS_EXTRA = 6
-#: ``rail_model = "edges"``: a frame is refined when each rail keeps at least this many edge cells
-MIN_EDGE_CELLS = 2
 #: how the rails' lean (a wear term linear across the rail, not zero at its edges) is modelled
 RAIL_TILTS = ("common", "per_rail")
 
@@ -97,7 +95,6 @@ class GridDesign:
     n_rail_terms: int
     is_rail: np.ndarray
     rail_pairs: tuple = ()
-    x_mm: np.ndarray = None
 
 
 @dataclass(frozen=True)
@@ -279,7 +276,7 @@ def _split_shapes(des: GridDesign, wear_x: np.ndarray):
     return sym, anti, 0.5 * (wear_x[:, up] - wear_x[:, low])
 
 
-def grid_refine(grid: DeviationGrid, profile: BoreProfile, rail_model: str = "legendre", **kw) -> GridRefinement:
+def grid_refine(grid: DeviationGrid, profile: BoreProfile, **kw) -> GridRefinement:
     """Refine the poses of a run from its deviation grid at the fine poses (eq. G1-G3); see
     :func:`grid_refine_unlimited` for the arguments. The matrix products run on one BLAS thread
     (``threadpoolctl``): they are small (a few hundred cells by 20 terms per frame), so threads only
@@ -287,8 +284,6 @@ def grid_refine(grid: DeviationGrid, profile: BoreProfile, rail_model: str = "le
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
-        if rail_model == "edges":
-            return grid_refine_edges(grid, profile, **kw)
         return grid_refine_unlimited(grid, profile, **kw)
 
 
@@ -367,125 +362,3 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
         ty_u95_um=u95[:, 2] + split, ty_split_bound_um=split, edge_wear_um=edge, held=held,
         scale_um=np.where(held, sc1, sc3), n_cells=np.where(held, n1, n3), fitted=fitted)
 
-
-def edge_design(grid_bins, profile: BoreProfile, edge_mm: float, insulator_terms: int,
-                rail_tilt: str = "common") -> tuple[GridDesign, np.ndarray]:
-    """The columns of eq. G1' (``rail_model = "edges"``): the pose; on the rail cells within
-    ``edge_mm`` of a rail's end, the common edge level ``c`` and the lean ``b ξ``; the insulators'
-    shared Legendre shape. The rails' interior cells get no column (their wear is free: they take no
-    part in pass 1). Returns the design and ``edge`` (C,) bool."""
-    bins = grid_bins
-    names = np.asarray(bins.regions, dtype=object)[bins.region]
-    rail_seg = {r: profile.rails[r].segment for r in RAIL_REGIONS}
-    on_rail = np.zeros(bins.n_bins, dtype=bool)
-    for r in RAIL_REGIONS:
-        on_rail |= bins.segment == rail_seg[r]
-    on_ins = np.array(["insulator" in str(n) for n in names]) & ~on_rail
-    cells = np.flatnonzero(on_rail | on_ins)
-    p, n = bins.point_mm[cells], bins.normal[cells]
-    pose = np.stack([p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n[:, 0], n[:, 1]], axis=1)
-    is_rail = on_rail[cells]
-    edge = np.zeros(cells.size, dtype=bool)
-    for r in RAIL_REGIONS:
-        sg = profile.segments[rail_seg[r]]
-        on = bins.segment[cells] == rail_seg[r]
-        s = bins.centres_mm[cells] - sg.s0_mm
-        edge |= on & ((s <= edge_mm) | (s >= sg.length_mm - edge_mm))
-    half_chord = max(profile.rails[r].half_chord_mm for r in RAIL_REGIONS)
-    ins_y = p[~is_rail, 1]
-    half_h = max(float(np.max(np.abs(ins_y))) if ins_y.size else 1.0, 1e-6)
-    cols = [edge.astype(float)]
-    pairs = {r: [] for r in RAIL_REGIONS}
-    for r in RAIL_REGIONS:
-        on = edge & (bins.segment[cells] == rail_seg[r])
-        if rail_tilt == "per_rail":
-            pairs[r].append(len(cols))
-            cols.append(np.where(on, p[:, 0] / half_chord, 0.0))
-        elif r == RAIL_REGIONS[0]:
-            cols.append(np.where(edge, p[:, 0] / half_chord, 0.0))
-    eta = np.clip(p[:, 1] / half_h, -1.0, 1.0)
-    leg = _legendre(eta, insulator_terms)
-    cols.extend(np.where(~is_rail, leg[:, k], 0.0) for k in range(insulator_terms))
-    rail_pairs = tuple(np.asarray(pairs[r], dtype=np.int64) for r in RAIL_REGIONS)
-    return GridDesign(cells, pose, np.stack(cols, axis=1), 0, is_rail, rail_pairs, p[:, 0].copy()), edge
-
-
-def grid_refine_edges(grid: DeviationGrid, profile: BoreProfile, *, edge_mm: float = 1.5, insulator_terms: int = 4,
-                      smooth_frames: int = 11, tukey_k: float = 4.685, min_scale_um: float = 2.0,
-                      hold_drop_cells: int = 16, rail_tilt: str = "common",
-                      order: np.ndarray | None = None) -> GridRefinement:
-    """:func:`grid_refine` with the rails' interior wear left free (``rail_model = "edges"``).
-
-    Pass 1 (eq. G1'): per frame, the pose, the common rail-edge level and lean, and the insulators'
-    shared shape, from the rail cells within ``edge_mm`` of the rails' ends and the insulator cells.
-    Pass 2 (eq. G2'): every cell's wear at the pass-1 pose, ``d + A_pose Δ_1``, held at its running
-    median over ``smooth_frames`` frames; the pose refitted from all cells against the held wear,
-    with the rails' common level and lean and the insulators' level free per frame. A frame whose
-    pass 2 gives no weight to more than ``hold_drop_cells`` of its measured rail cells (its wear
-    changed within the window) keeps its pass-1 pose. Uncertainty as eq. G3, the model-order term
-    being the change of pass 1 when the edge zone is twice as wide."""
-    f = grid.n_frames
-    if rail_tilt not in RAIL_TILTS:
-        raise ValueError(f"rail_tilt must be one of {RAIL_TILTS}, got {rail_tilt!r}")
-    des, edge = edge_design(grid.bins, profile, edge_mm, insulator_terms, rail_tilt)
-    col = np.full(grid.bins.n_bins, -1)
-    col[des.cells] = np.arange(des.cells.size)
-    keep = grid.trusted & (col[grid.bin] >= 0) & np.isfinite(grid.deviation_um)
-    d = np.zeros((f, des.cells.size))
-    m = np.zeros((f, des.cells.size), dtype=bool)
-    d[grid.frame_pos[keep], col[grid.bin[keep]]] = grid.deviation_um[keep]
-    m[grid.frame_pos[keep], col[grid.bin[keep]]] = True
-    surface = grid.bins.segment[des.cells]
-
-    use1 = edge | ~des.is_rail
-    a1 = np.concatenate([-des.pose, des.wear], axis=1)
-    x1, w1, sc1, hi1, s21, ok1 = _irls(d, m & use1[None, :], a1, tukey_k, min_scale_um, surface=surface)
-    both = np.ones(f, dtype=bool)
-    for seg in (profile.rails[r].segment for r in RAIL_REGIONS):
-        on = edge & (surface == seg)
-        both &= ((w1 > 0) & on[None, :]).sum(1) >= MIN_EDGE_CELLS
-    ok1 &= both
-    var1 = s21[:, None] * np.einsum("fii->fi", hi1)[:, :3]
-    # the model-order term: pass 1 with an edge zone twice as wide
-    des2, edge2 = edge_design(grid.bins, profile, 2.0 * edge_mm, insulator_terms, rail_tilt)
-    use2 = edge2 | ~des2.is_rail
-    x2, *_ = _irls(d, m & use2[None, :], np.concatenate([-des2.pose, des2.wear], axis=1), tukey_k, min_scale_um,
-                   n_iter=1, surface=surface)
-
-    # pass 2: every cell's wear at the pass-1 pose, held along the run; the pose from all cells
-    wear = d + x1[:, :3] @ des.pose.T
-    held = running_median(np.where(m, wear, np.nan), smooth_frames, order, ok1)
-    m2 = m & np.isfinite(held)
-    d2 = np.where(m2, d - np.nan_to_num(held), 0.0)
-    sym = np.stack([des.is_rail.astype(float), np.where(des.is_rail, _xi(des, profile), 0.0),
-                    (~des.is_rail).astype(float)], axis=1)
-    x3, w3, sc3, hi3, s23, ok3 = _irls(d2, m2, np.concatenate([-des.pose, sym], axis=1), tukey_k, min_scale_um,
-                                       surface=surface)
-    var2 = s23[:, None] * np.einsum("fii->fi", hi3)[:, :3]
-    rail_m = m2 & des.is_rail[None, :]
-    dropped = (rail_m & (w3 == 0)).sum(1)
-    ok3 &= both
-    held_f = ok1 & (~ok3 | (dropped > hold_drop_cells))
-    pose = np.where(held_f[:, None], x1[:, :3], x3[:, :3])
-    var = np.where(held_f[:, None], var1, var2 + var1 / max(smooth_frames, 1))
-
-    order_term = np.nan_to_num(running_median(np.abs(x2[:, :3] - x1[:, :3]), smooth_frames, order, ok1), nan=0.0)
-    edge_level = np.nan_to_num(running_median(x1[:, 3], smooth_frames, order, ok1), nan=0.0)
-    ny = np.abs(des.pose[edge, 2])
-    ny_min = max(float(ny.min()), 0.5) if ny.size else 1.0
-    split = np.abs(edge_level) / ny_min + order_term[:, 2]
-    u95 = K95 * np.sqrt(np.maximum(var, 0.0))
-    fitted = both & (ok1 | ok3)
-    pose[~fitted] = 0.0
-    return GridRefinement(
-        d_roll_rad=pose[:, 0] * 1e-3, d_tx_mm=pose[:, 1] * 1e-3, d_ty_mm=pose[:, 2] * 1e-3,
-        roll_u95_rad=(u95[:, 0] + order_term[:, 0]) * 1e-3, tx_u95_um=u95[:, 1] + order_term[:, 1],
-        ty_u95_um=u95[:, 2] + split, ty_split_bound_um=split, edge_wear_um=edge_level, held=held_f,
-        scale_um=np.where(held_f, sc1, sc3), n_cells=np.where(held_f, (w1 > 0).sum(1), (w3 > 0).sum(1)),
-        fitted=fitted)
-
-
-def _xi(des: GridDesign, profile: BoreProfile) -> np.ndarray:
-    """ξ = x / half chord of every cell (C,)."""
-    half_chord = max(profile.rails[r].half_chord_mm for r in RAIL_REGIONS)
-    return des.x_mm / half_chord

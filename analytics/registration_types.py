@@ -94,8 +94,6 @@ class RegistrationConfig:
     grid_min_scale_um: float = 2.0
     grid_hold_drop_cells: int = 16
     grid_rail_tilt: str = "common"
-    grid_rail_model: str = "legendre"
-    grid_edge_mm: float = 1.5
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -117,11 +115,6 @@ class RegistrationConfig:
         if not (self.grid_tukey_k > 0 and self.grid_min_scale_um > 0):
             raise ConfigError(f"expected positive grid_tukey_k and grid_min_scale_um, got {self.grid_tukey_k}, "
                               f"{self.grid_min_scale_um}", field="registration.grid_tukey_k")
-        if self.grid_rail_model not in ("legendre", "edges"):
-            raise ConfigError(f"expected 'legendre' or 'edges', got {self.grid_rail_model!r}",
-                              field="registration.grid_rail_model")
-        if not self.grid_edge_mm > 0:
-            raise ConfigError(f"expected a positive width in mm, got {self.grid_edge_mm}", field="registration.grid_edge_mm")
         if self.grid_rail_tilt not in ("common", "per_rail"):
             raise ConfigError(f"expected 'common' or 'per_rail', got {self.grid_rail_tilt!r}",
                               field="registration.grid_rail_tilt")

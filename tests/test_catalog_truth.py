@@ -176,7 +176,7 @@ def test_a_run_id_of_another_launcher_is_refused_unless_moved(tmp_path, small_ru
     # moved on purpose: stored under F01 only; both launchers refreshed
     r = cli("ingest", f01, "--store", store, "--move")
     assert r.exit_code == 0, r.output
-    assert "launcher F01: 22 trends" in r.stdout and "launcher G01: 0 trends" in r.stdout
+    assert "launcher F01: 28 trends" in r.stdout and "launcher G01: 0 trends" in r.stdout
     assert rows(store, "SELECT launcher_id FROM runs") == [{"launcher_id": "F01"}]
     assert rows(store, "SELECT DISTINCT launcher_id FROM wear_trends") == [{"launcher_id": "F01"}]
     assert Catalog(store_root=store).run("X-1")["launcher_id"] == "F01"

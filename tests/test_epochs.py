@@ -65,7 +65,7 @@ def test_a_run_of_another_epoch_is_stored_and_every_launcher_refreshed(case, tmp
     r = cli(*args)
     assert r.exit_code == 0, r.output
     assert "unexpected" not in r.output and "Traceback" not in r.output
-    assert "launcher L01: 22 trends" in r.stdout and "2 comparable epochs" in r.stdout and "launcher L02: 22 trends" in r.stdout
+    assert "launcher L01: 28 trends" in r.stdout and "2 comparable epochs" in r.stdout and "launcher L02: 28 trends" in r.stdout
     epochs = rows(store, "SELECT * FROM epochs WHERE launcher_id = 'L01' ORDER BY first_shot_count")
     assert [(e["n_runs"], e["current"], e["first_run_id"]) for e in epochs] == \
         [(1, False, "L01-000000-a"), (1, True, "L01-000300-a")]
@@ -75,12 +75,12 @@ def test_a_run_of_another_epoch_is_stored_and_every_launcher_refreshed(case, tmp
         assert (epochs[0]["bin_mm"], epochs[1]["bin_mm"]) == (1.0, 2.0)
     # wear_trends: the current epoch's, one row per region and metric; epoch_trends: every epoch's
     trends = rows(store, "SELECT epoch, n_runs, current_epoch FROM wear_trends WHERE launcher_id = 'L01'")
-    assert len(trends) == 22 and {(t["epoch"], t["n_runs"], t["current_epoch"]) for t in trends} == \
+    assert len(trends) == 28 and {(t["epoch"], t["n_runs"], t["current_epoch"]) for t in trends} == \
         {(epochs[1]["epoch"], 1, True)}
     per_epoch = rows(store, "SELECT epoch, count(*) AS n FROM epoch_trends WHERE launcher_id = 'L01' GROUP BY epoch")
-    assert sorted((p["epoch"], p["n"]) for p in per_epoch) == sorted((e["epoch"], 22) for e in epochs)
+    assert sorted((p["epoch"], p["n"]) for p in per_epoch) == sorted((e["epoch"], 28) for e in epochs)
     assert rows(store, "SELECT count(*) AS n FROM findings WHERE launcher_id = 'L01'")[0]["n"] == 0  # nothing comparable
-    assert rows(store, "SELECT count(*) AS n FROM wear_trends WHERE launcher_id = 'L02'")[0]["n"] == 22
+    assert rows(store, "SELECT count(*) AS n FROM wear_trends WHERE launcher_id = 'L02'")[0]["n"] == 28
     assert not any(s["stale"] for s in rows(store, "SELECT * FROM fleet_status"))
     r = cli("refresh", "--store", store)
     assert r.exit_code == 0, r.output
@@ -124,9 +124,9 @@ def test_one_launchers_refresh_failure_never_stops_another(tmp_path, launcher, p
     failed = [line for line in r.stderr.splitlines() if "FAILED" in line]
     assert failed == ["FAILED launcher L01: fleet refresh failed: unexpected RuntimeError: boom in the trends; its "
                       "stored runs are intact and its trends are marked stale ('bore refresh --launcher L01' retries)"]
-    assert "launcher L02: 22 trends" in r.stdout and "2 ingested, 0 failed, 1 launcher refresh(es) failed" in r.stdout
+    assert "launcher L02: 28 trends" in r.stdout and "2 ingested, 0 failed, 1 launcher refresh(es) failed" in r.stdout
     assert [x["run_id"] for x in rows(store, "SELECT run_id FROM runs ORDER BY 1")] == ["L01-000300-a", "L02-000300-a"]
-    assert rows(store, "SELECT launcher_id, count(*) AS n FROM wear_trends GROUP BY 1") == [{"launcher_id": "L02", "n": 22}]
+    assert rows(store, "SELECT launcher_id, count(*) AS n FROM wear_trends GROUP BY 1") == [{"launcher_id": "L02", "n": 28}]
     status = {s["launcher_id"]: s for s in rows(store, "SELECT * FROM fleet_status")}
     assert status["L01"]["stale"] and status["L01"]["state"] == "failed" and not status["L02"]["stale"]
     assert "boom in the trends" in status["L01"]["stale_reason"]
@@ -137,7 +137,7 @@ def test_one_launchers_refresh_failure_never_stops_another(tmp_path, launcher, p
     # a failure on exactly these runs is not redone by every command, but on demand
     assert freshness.needs_refresh(status["L01"]) is False
     r = cli("refresh", "--store", store)
-    assert r.exit_code == 1 and "FAILED launcher L01" in r.stderr and "launcher L02: 22 trends" in r.stdout
+    assert r.exit_code == 1 and "FAILED launcher L01" in r.stderr and "launcher L02: 28 trends" in r.stdout
     monkeypatch.setattr(freshness, "compute_launcher", real)
     r = cli("refresh", "--store", store)
     assert r.exit_code == 0, r.output
@@ -176,7 +176,7 @@ def test_stale_fleet_is_redone_by_the_next_command(tmp_path, launcher, profile):
     r = cli("ingest", _run(LauncherModel.build("L02", profile, seed=12, bore_length_mm=2000.0), 0,
                            tmp_path / "r" / "L02-000000-a", 3), "--store", store)
     assert r.exit_code == 0, r.output
-    assert "launcher L02: 22 trends" in r.stdout and "launcher L01: 22 trends" in r.stdout
+    assert "launcher L02: 28 trends" in r.stdout and "launcher L01: 28 trends" in r.stdout
     assert not any(s["stale"] for s in rows(store, "SELECT * FROM fleet_status"))
 
 

@@ -175,7 +175,7 @@ def test_glb_in_three_js_shows_rdbu_r_and_passes_the_gltf_validator(stored, tmp_
     # the foreign body RdBu_r's darkest blue (clipped)
     assert all(v["pixels"][0]["visible"] for v in unlit)
     worn = np.array(unlit[0]["pixels"][0]["rgb"])
-    assert worn[0] - worn[2] > 80, worn
+    assert worn[0] >= 100 and worn[0] > 3 * worn[2] and worn[1] < 40, worn   # deep red (RdBu_r's end: 103, 0, 31)
     assert np.abs(np.array(unlit[1]["pixels"][0]["rgb"]) - [5, 48, 97]).max() <= 2
     # the lit fallback under an ambient light alone: the same colours, dimmed by one factor, never black
     shown, wanted = _srgb_to_linear(np.concatenate(shown)), _srgb_to_linear(np.concatenate(wanted))

@@ -93,7 +93,8 @@ def test_plan_at_watch_is_sorted_by_urgency_and_equals_the_wear_trends_fits(watc
         thr = top[f"{lv}_um"]
         assert top[f"{lv}_shot_count"] == pytest.approx((thr - t["intercept_um"]) / t["rate_um_per_shot"], rel=1e-9)
         f = fit.forecast(thr, below=False)
-        assert (top[f"{lv}_low_shot_count"], top[f"{lv}_high_shot_count"]) == pytest.approx((f.shots_low, f.shots_high))
+        # the fit's 90 % interval, widened by the runs' stated systematic uncertainty (analytics.wear)
+        assert top[f"{lv}_low_shot_count"] <= f.shots_low + 1e-6 and top[f"{lv}_high_shot_count"] >= f.shots_high - 1e-6
         assert 900 < top[f"{lv}_low_shot_count"] < top[f"{lv}_shot_count"] < top[f"{lv}_high_shot_count"]
     assert top["warning_shot_count"] < top["limit_shot_count"]
     assert top["next_level_shot_count"] == top["warning_shot_count"]

@@ -90,7 +90,10 @@ def test_forecast_of_500um_within_10pct_and_covered_by_the_90pct_interval(campai
         t = campaign["trends"][(rail, "p99_um")]
         assert t["threshold_um"] == LIMIT_UM and t["confidence"] == 0.90
         assert t["forecast_shot_count"] == pytest.approx(fc.shots)
-        assert (t["forecast_low_shot_count"], t["forecast_high_shot_count"]) == pytest.approx((fc.shots_low, fc.shots_high))
+        # the stored interval is the fit's, widened by the runs' stated systematic uncertainty
+        # (analytics.wear: the central forecast is unchanged)
+        assert t["forecast_low_shot_count"] <= fc.shots_low + 1e-6 and t["forecast_high_shot_count"] >= fc.shots_high - 1e-6
+        assert t["systematic_u95_um"] is not None
 
 
 def test_too_little_data_says_so():
