@@ -1,23 +1,39 @@
-# The commands of the README: `make demo`, `make test` (and `make test-fast`).
+# The commands of the README: `make demo`, `make test` (and `make test-fast`, `make test-soak`).
 # Each creates .venv, installs the project (and the Debian libraries its packages need), then runs.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo-output
+# pytest-xdist workers of `make test` and `make test-fast`: many tests wait (subprocesses, servers,
+# timeouts) rather than compute, so a third worker fills the two cores of a small laptop. `--dist
+# loadfile` keeps each file in one worker (its module fixtures are built once). TEST_WORKERS=0 runs
+# in this process, one test at a time.
+TEST_WORKERS ?= 3
+XDIST = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
-.PHONY: demo test test-fast install system-deps clean dagster deploy-init
+.PHONY: demo test test-fast test-soak warm-kernels install system-deps clean dagster deploy-init
 
 demo: install
 	$(BIN)/bore demo --out $(DEMO_DIR)
 
-test: install
-	$(BIN)/python -m pytest -q
+# everything but the long soaks (`make test-soak`; .ci/run runs both)
+test: install warm-kernels
+	$(BIN)/python -m pytest -q $(XDIST) -m "not soak"
 
 # everything but the slow tests and those needing PostgreSQL, S3, Dagster or the loopback Celery
 # deployment (markers in pyproject.toml)
-test-fast: install
-	$(BIN)/python -m pytest -q -m "not slow and not postgres and not s3 and not dagster and not distributed"
+test-fast: install warm-kernels
+	$(BIN)/python -m pytest -q $(XDIST) -m "not slow and not soak and not postgres and not s3 and not dagster and not distributed"
+
+# the long soaks: 20 kill -9 during ingests, every fuzz variant, five Dagster runs at once
+test-soak: install warm-kernels
+	$(BIN)/python -m pytest -q $(XDIST) -m soak
+
+# compile the numba kernels into their cache beside the sources once, before the workers start (with
+# a warm cache: a few seconds), instead of in every worker
+warm-kernels: install
+	$(BIN)/python -m tests.warm_kernels
 
 # The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox.
 dagster: install

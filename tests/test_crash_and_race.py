@@ -2,8 +2,11 @@
 
 - 6 pairs and 4 triples of concurrent ingests of the same new run: no "unexpected" error, every one
   exits 0, one stored run, the catalog consistent (ingested, one attempt per process), nothing stale;
-- 20 random ``kill -9`` during ingests into a store with other runs: no stored data lost, no run left
+- ``kill -9`` during ingests into a store with other runs: no stored data lost, no run left
   ``processing`` after the next command, no stale trends shown as current (the refresh state tells).
+  ``make test`` kills one ingest in each phase, at the moment the store shows it has begun (processing,
+  writing the run's files, the run committed, writing the fleet files, the fleet committed); the soak
+  (``make test-soak``) kills 20 at random moments.
 """
 from __future__ import annotations
 
@@ -110,8 +113,50 @@ def test_concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile):
     assert _stale_shown_as_current(store, load_limits(store_dir)) == []
 
 
-def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
-    rng = np.random.default_rng(2026)
+def _state(store_dir: Path) -> dict:
+    """What the store folder shows of a writer's progress: the catalog's files changed (an attempt
+    begun), intents of writes in progress, the manifest's inode (replaced by each commit)."""
+    def sig(p):
+        try:
+            st = p.stat()
+            return st.st_ino, st.st_mtime_ns, st.st_size
+        except FileNotFoundError:
+            return None
+    return {"catalog": tuple(sig(store_dir / f"catalog.sqlite{x}") for x in ("", "-wal", "-journal")),
+            "intents": any((store_dir / ".staging").glob("*.intent")),
+            "manifest": sig(store_dir / "manifest.json")}
+
+
+#: the phases of an ingest, and when the store shows one has begun (``seen``: the states so far)
+PHASES = {
+    "processing": lambda first, now, seen: now["catalog"] != first["catalog"],
+    "writing the run": lambda first, now, seen: now["intents"],
+    "run committed": lambda first, now, seen: now["manifest"] != first["manifest"],
+    "writing the fleet": lambda first, now, seen: now["intents"] and seen["committed"],
+    "fleet committed": lambda first, now, seen: (seen["committed"] and now["manifest"] != seen["committed"]),
+}
+
+
+def _kill_at(p: subprocess.Popen, store_dir: Path, phase: str, first: dict, timeout_s: float = 300) -> bool:
+    """``kill -9`` of ``p`` as soon as the store shows ``phase`` has begun; False if it exited before."""
+    seen = {"committed": None}
+    deadline = time.monotonic() + timeout_s
+    while p.poll() is None:
+        now = _state(store_dir)
+        if seen["committed"] is None and now["manifest"] != first["manifest"]:
+            seen["committed"] = now["manifest"]
+        if PHASES[phase](first, now, seen):
+            os.kill(p.pid, signal.SIGKILL)
+            p.communicate()
+            return True
+        assert time.monotonic() < deadline, f"no {phase!r} seen"
+        time.sleep(0.001)
+    p.communicate()
+    return False
+
+
+def _store_with_runs(tmp_path, launcher, profile):
+    """A store holding four runs of two launchers; the sources of those and of two more."""
     store_dir = tmp_path / "store"
     scan = ScanConfig(n_frames=200, points_per_frame=1000)
     sources = {}
@@ -122,20 +167,95 @@ def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
     first = [p for rid, p in sources.items() if not rid.endswith("600-a")]
     store = Store(store_dir)
     assert service.ingest_runs(first, store, Catalog(store_root=store_dir)).exit_code == 0
-    kept = counts(store)  # the data that must never be lost
+    return store_dir, sources
+
+
+class _Audit:
+    """After each kill: the next command opens the catalog, and the store is checked."""
+
+    def __init__(self, store_dir: Path):
+        self.store_dir, self.limits = store_dir, load_limits(store_dir)
+        self.kept = counts(Store(store_dir))  # the data that must never be lost
+        self.processing_left = self.stale_flagged = 0
+        self.after_kill: dict[str, int] = {}  # the killed run's latest attempt, as the next command sees it
+        self.lost, self.shown_as_current = [], []
+
+    def __call__(self, p: subprocess.Popen, src: Path):
+        r = bore("runs", "--store", self.store_dir, "--format", "json")
+        out, err = r.communicate(timeout=300)
+        assert r.returncode == 0, err
+        runs = json.loads(out)
+        self.processing_left += sum(x["status"] == "processing" or x["last_attempt_status"] == "processing"
+                                    for x in runs)
+        if p.returncode == -signal.SIGKILL:
+            rid = json.loads((src / "run.json").read_text())["run_id"]
+            state = next((f"{x['status']}/{x['last_attempt_status']}" for x in runs if x["run_id"] == rid),
+                         "not yet seen")
+            self.after_kill[state] = self.after_kill.get(state, 0) + 1
+        st = Store(self.store_dir)
+        now = counts(st)
+        self.lost += [k for k, n in self.kept.items() if now.get(k) != n]
+        self.stale_flagged += sum(bool(s["stale"]) for s in fleet_status(st))
+        self.shown_as_current += _stale_shown_as_current(st, self.limits)
+        for k, n in now.items():  # a new run that was stored whole is data too, from now on
+            self.kept.setdefault(k, n)
+
+    def summary(self) -> str:
+        return (f"lost {len(self.lost)}, left processing {self.processing_left}, killed runs after the next "
+                f"command (status/last attempt) {self.after_kill}, stale launchers flagged {self.stale_flagged}, "
+                f"stale shown as current {len(self.shown_as_current)}")
+
+    def assert_clean(self):
+        assert self.lost == [] and self.processing_left == 0 and self.shown_as_current == []
+        r = bore("refresh", "--store", self.store_dir)
+        out, err = r.communicate(timeout=600)
+        assert r.returncode == 0, err
+        st = Store(self.store_dir)
+        assert not any(s["stale"] for s in fleet_status(st))
+        assert _stale_shown_as_current(st, self.limits) == []
+
+
+def test_a_kill_9_in_each_phase_of_an_ingest(tmp_path, launcher, profile):
+    """One ``kill -9`` in each phase of an ingest, new runs and re-ingests of stored ones by turns."""
+    store_dir, sources = _store_with_runs(tmp_path, launcher, profile)
+    assert _ingest_ok(sources["L01-000600-a"], store_dir)
+    audit = _Audit(store_dir)
+    killed = []
+    for k, phase in enumerate(PHASES):
+        if k % 2 == 0:  # a new run
+            src = _copy(sources["L02-000600-a"], tmp_path / "new" / f"n{k}", run_id=f"L02-new-{k:02d}",
+                        shot_count=900 + 100 * k)
+        else:  # a re-ingest of a stored one
+            src = sources["L01-000300-a" if k == 1 else "L02-000300-a"]
+        first = _state(store_dir)
+        p = bore("ingest", src, "--store", store_dir)
+        if _kill_at(p, store_dir, phase, first):
+            killed.append(phase)
+        audit(p, src)
+    print(f"\nkill -9 by phase: killed in {killed} of {list(PHASES)}; {audit.summary()}")
+    assert killed == list(PHASES), f"ingests ended before their phase was seen: {set(PHASES) - set(killed)}"
+    audit.assert_clean()
+
+
+def _ingest_ok(src: Path, store_dir: Path) -> bool:
+    p = bore("ingest", src, "--store", store_dir)
+    assert p.wait(600) == 0, p.stderr.read()
+    return True
+
+
+@pytest.mark.soak
+def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
+    rng = np.random.default_rng(2026)
+    store_dir, sources = _store_with_runs(tmp_path, launcher, profile)
     # how long an uninterrupted ingest takes here (the kills are spread over it)
     t0 = time.perf_counter()
     p = bore("ingest", sources["L01-000600-a"], "--store", store_dir)
     assert p.wait(600) == 0, p.stderr.read()
     duration = time.perf_counter() - t0
     elapsed = [duration]
-    kept = counts(Store(store_dir))
-    limits = load_limits(store_dir)
+    audit = _Audit(store_dir)
     candidates = list(sources.values())
-    kills = finished = stale_flagged = processing_left = 0
-    after_kill: dict[str, int] = {}  # the killed run's latest attempt, as the next command sees it
-    lost, shown_as_current = [], []
-    new_runs = 0
+    kills = finished = new_runs = 0
     while kills < 20:
         if rng.random() < 0.4:  # a new run, else a re-ingest of a stored one
             new_runs += 1
@@ -156,31 +276,7 @@ def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
             os.kill(p.pid, signal.SIGKILL)
             p.communicate()
             kills += 1
-        # the next command opens the catalog
-        r = bore("runs", "--store", store_dir, "--format", "json")
-        out, err = r.communicate(timeout=300)
-        assert r.returncode == 0, err
-        runs = json.loads(out)
-        processing_left += sum(x["status"] == "processing" or x["last_attempt_status"] == "processing" for x in runs)
-        if p.returncode == -signal.SIGKILL:
-            rid = json.loads((src / "run.json").read_text())["run_id"]
-            state = next((f"{x['status']}/{x['last_attempt_status']}" for x in runs if x["run_id"] == rid), "not yet seen")
-            after_kill[state] = after_kill.get(state, 0) + 1
-        st = Store(store_dir)
-        now = counts(st)
-        lost += [k for k, n in kept.items() if now.get(k) != n]
-        stale_flagged += sum(bool(s["stale"]) for s in fleet_status(st))
-        shown_as_current += _stale_shown_as_current(st, limits)
-        for k, n in now.items():  # a new run that was stored whole is data too, from now on
-            kept.setdefault(k, n)
+        audit(p, src)
     print(f"\nkill -9: {kills} kills ({finished} ingests finished before their kill), uninterrupted ingest "
-          f"{duration:.1f} s; lost {len(lost)}, left processing {processing_left}, killed runs after the next command "
-          f"(status/last attempt) {after_kill}, stale launchers flagged {stale_flagged}, stale shown as current "
-          f"{len(shown_as_current)}")
-    assert lost == [] and processing_left == 0 and shown_as_current == []
-    r = bore("refresh", "--store", store_dir)
-    out, err = r.communicate(timeout=600)
-    assert r.returncode == 0, err
-    st = Store(store_dir)
-    assert not any(s["stale"] for s in fleet_status(st))
-    assert _stale_shown_as_current(st, limits) == []
+          f"{duration:.1f} s; {audit.summary()}")
+    audit.assert_clean()

@@ -6,7 +6,10 @@ field, broken profiles -- each ingested into a store holding another run.
 Each outcome is classified: ``ingested`` (stored, the other run untouched), ``refused`` (one line
 naming a file of the run, or a blocking check, and the store unchanged), ``stored_then_error``,
 ``unexpected`` (a reason that is not such a line: "unexpected ...", several lines, no file) or
-``traceback`` (an exception out of the ingest). The last three must not happen."""
+``traceback`` (an exception out of the ingest). The last three must not happen.
+
+``make test`` runs every fourth variant (each kind of variant is among them); the soak (``make
+test-soak``) runs them all."""
 from __future__ import annotations
 
 import collections
@@ -157,7 +160,8 @@ def classify(report, before: dict, after: dict) -> str:
     return "refused" if one_line and named else "unexpected"
 
 
-def test_fuzzed_runs_are_ingested_or_refused_in_one_line(tmp_path, launcher):
+def _fuzz(tmp_path, launcher, every: int):
+    """Ingest every ``every``-th variant; the outcomes must be ingested or refused in one line."""
     sim = simulate_run(launcher, 300, np.random.default_rng(SEED), ScanConfig(n_frames=24, points_per_frame=600))
     base = tmp_path / "base" / "L01-000300-a"
     save_run(sim, base)
@@ -171,6 +175,7 @@ def test_fuzzed_runs_are_ingested_or_refused_in_one_line(tmp_path, launcher):
     rng = np.random.default_rng(SEED)
     cases = variants(base, rng)
     assert len(cases) >= 100
+    cases = cases[::every]
     outcome, examples = collections.Counter(), collections.defaultdict(list)
     for i, (name, mutate) in enumerate(cases):
         run = tmp_path / "v" / f"{i:03d}" / "L01-000300-a"
@@ -192,5 +197,14 @@ def test_fuzzed_runs_are_ingested_or_refused_in_one_line(tmp_path, launcher):
         Path(os.environ["BORE_FUZZ_LOG"]).write_text(json.dumps(examples, indent=1))
     for cls in ("stored_then_error", "unexpected", "traceback"):
         assert outcome[cls] == 0, f"{cls}: {examples[cls][:5]}"
-    assert outcome["refused"] >= len(cases) // 2 and outcome["ingested"] >= 5, dict(outcome)
+    assert outcome["refused"] >= len(cases) // 2 and outcome["ingested"] >= max(1, 5 // every), dict(outcome)
     assert [r for r in Catalog(store_root=store.root).runs() if r["run_id"] == "kept-run"] == kept_row
+
+
+def test_a_sample_of_fuzzed_runs_is_ingested_or_refused_in_one_line(tmp_path, launcher):
+    _fuzz(tmp_path, launcher, every=4)
+
+
+@pytest.mark.soak
+def test_fuzzed_runs_are_ingested_or_refused_in_one_line(tmp_path, launcher):
+    _fuzz(tmp_path, launcher, every=1)

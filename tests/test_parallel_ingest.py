@@ -40,6 +40,7 @@ def pg_url():
         yield url
 
 
+@pytest.mark.soak  # five Dagster run processes at once, each step its own process: `make test-soak`
 def test_five_runs_in_parallel_with_the_multiprocess_executor(tmp_path, monkeypatch, launcher, pg_url):
     inbox, store_dir = tmp_path / "inbox", tmp_path / "store"
     shots = [100 * (i + 1) for i in range(N_RUNS)]
