@@ -14,6 +14,7 @@ import json
 import os
 import shutil
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -113,8 +114,20 @@ def test_concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile):
     assert _stale_shown_as_current(store, load_limits(store_dir)) == []
 
 
+def _processing(store_dir: Path) -> set[str]:
+    """The runs whose latest attempt the catalog shows ``processing`` (read-only, no lock taken)."""
+    try:
+        con = sqlite3.connect(f"file:{store_dir / 'catalog.sqlite'}?mode=ro", uri=True, timeout=0.05)
+        try:
+            return {r[0] for r in con.execute("SELECT run_id FROM inspection_runs WHERE last_attempt_status = 'processing'")}
+        finally:
+            con.close()
+    except sqlite3.Error:  # locked by the writer at this instant: looked at again in a millisecond
+        return set()
+
+
 def _state(store_dir: Path) -> dict:
-    """What the store folder shows of a writer's progress: the catalog's files changed (an attempt
+    """What the store folder shows of a writer's progress: the runs being processed (an attempt
     begun), intents of writes in progress, the manifest's inode (replaced by each commit)."""
     def sig(p):
         try:
@@ -122,14 +135,14 @@ def _state(store_dir: Path) -> dict:
             return st.st_ino, st.st_mtime_ns, st.st_size
         except FileNotFoundError:
             return None
-    return {"catalog": tuple(sig(store_dir / f"catalog.sqlite{x}") for x in ("", "-wal", "-journal")),
+    return {"processing": _processing(store_dir),
             "intents": any((store_dir / ".staging").glob("*.intent")),
             "manifest": sig(store_dir / "manifest.json")}
 
 
 #: the phases of an ingest, and when the store shows one has begun (``seen``: the states so far)
 PHASES = {
-    "processing": lambda first, now, seen: now["catalog"] != first["catalog"],
+    "processing": lambda first, now, seen: bool(now["processing"]),
     "writing the run": lambda first, now, seen: now["intents"],
     "run committed": lambda first, now, seen: now["manifest"] != first["manifest"],
     "writing the fleet": lambda first, now, seen: now["intents"] and seen["committed"],
@@ -155,10 +168,9 @@ def _kill_at(p: subprocess.Popen, store_dir: Path, phase: str, first: dict, time
     return False
 
 
-def _store_with_runs(tmp_path, launcher, profile):
+def _store_with_runs(tmp_path, launcher, profile, scan: ScanConfig):
     """A store holding four runs of two launchers; the sources of those and of two more."""
     store_dir = tmp_path / "store"
-    scan = ScanConfig(n_frames=200, points_per_frame=1000)
     sources = {}
     for lid, model in (("L01", launcher), ("L02", LauncherModel.build("L02", profile, seed=12, bore_length_mm=2000.0))):
         for shots in (0, 300, 600):
@@ -217,8 +229,8 @@ class _Audit:
 
 def test_a_kill_9_in_each_phase_of_an_ingest(tmp_path, launcher, profile):
     """One ``kill -9`` in each phase of an ingest, new runs and re-ingests of stored ones by turns."""
-    store_dir, sources = _store_with_runs(tmp_path, launcher, profile)
-    assert _ingest_ok(sources["L01-000600-a"], store_dir)
+    # small runs: the phases do not depend on the run's size
+    store_dir, sources = _store_with_runs(tmp_path, launcher, profile, SMALL)
     audit = _Audit(store_dir)
     killed = []
     for k, phase in enumerate(PHASES):
@@ -237,16 +249,10 @@ def test_a_kill_9_in_each_phase_of_an_ingest(tmp_path, launcher, profile):
     audit.assert_clean()
 
 
-def _ingest_ok(src: Path, store_dir: Path) -> bool:
-    p = bore("ingest", src, "--store", store_dir)
-    assert p.wait(600) == 0, p.stderr.read()
-    return True
-
-
 @pytest.mark.soak
 def test_twenty_kill_9_during_ingests(tmp_path, launcher, profile):
     rng = np.random.default_rng(2026)
-    store_dir, sources = _store_with_runs(tmp_path, launcher, profile)
+    store_dir, sources = _store_with_runs(tmp_path, launcher, profile, ScanConfig(n_frames=200, points_per_frame=1000))
     # how long an uninterrupted ingest takes here (the kills are spread over it)
     t0 = time.perf_counter()
     p = bore("ingest", sources["L01-000600-a"], "--store", store_dir)
