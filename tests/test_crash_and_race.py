@@ -136,28 +136,31 @@ def _state(store_dir: Path) -> dict:
         except FileNotFoundError:
             return None
     return {"processing": _processing(store_dir),
-            "intents": any((store_dir / ".staging").glob("*.intent")),
+            "intents": {p.name for p in (store_dir / ".staging").glob("*.intent")},
             "manifest": sig(store_dir / "manifest.json")}
 
 
 #: the phases of an ingest, and when the store shows one has begun (``seen``: the states so far)
 PHASES = {
     "processing": lambda first, now, seen: bool(now["processing"]),
-    "writing the run": lambda first, now, seen: now["intents"],
+    "writing the run": lambda first, now, seen: bool(now["intents"]),
     "run committed": lambda first, now, seen: now["manifest"] != first["manifest"],
-    "writing the fleet": lambda first, now, seen: now["intents"] and seen["committed"],
+    # an intent of another write than the run's (whose intents go only after its commit)
+    "writing the fleet": lambda first, now, seen: bool(seen["committed"] and now["intents"] - seen["run_intents"]),
     "fleet committed": lambda first, now, seen: (seen["committed"] and now["manifest"] != seen["committed"]),
 }
 
 
 def _kill_at(p: subprocess.Popen, store_dir: Path, phase: str, first: dict, timeout_s: float = 300) -> bool:
     """``kill -9`` of ``p`` as soon as the store shows ``phase`` has begun; False if it exited before."""
-    seen = {"committed": None}
+    seen = {"committed": None, "run_intents": set()}
     deadline = time.monotonic() + timeout_s
     while p.poll() is None:
         now = _state(store_dir)
-        if seen["committed"] is None and now["manifest"] != first["manifest"]:
-            seen["committed"] = now["manifest"]
+        if seen["committed"] is None:
+            seen["run_intents"] |= now["intents"]
+            if now["manifest"] != first["manifest"]:
+                seen["committed"] = now["manifest"]
         if PHASES[phase](first, now, seen):
             os.kill(p.pid, signal.SIGKILL)
             p.communicate()
