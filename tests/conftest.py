@@ -66,3 +66,10 @@ def small_run(tmp_path_factory, launcher):
     d = tmp_path_factory.mktemp("runs") / "L01-000300-a"
     save_run(sim, d)
     return d
+
+
+def pytest_collection_modifyitems(config, items):
+    """The files holding slow tests first (each file's tests in their order): `make test`'s workers
+    (pytest-xdist, ``--dist loadfile``) then start the long files at once instead of ending on them."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
