@@ -232,6 +232,16 @@ def _view(store, name):
 
 @pytest.mark.slow
 def test_concurrent_ingests_on_s3_lose_nothing_and_equal_a_sequential_ingest(s3_env, tmp_path, profile):
+    """Four rounds: 2 runs of one launcher at once, one of each of 2 launchers, 3 of one, one of each of 3."""
+    _concurrent_ingests_on_s3(s3_env, tmp_path, profile, n_rounds=4)
+
+
+@pytest.mark.soak
+def test_ten_rounds_of_concurrent_ingests_on_s3(s3_env, tmp_path, profile):
+    _concurrent_ingests_on_s3(s3_env, tmp_path, profile, n_rounds=10)
+
+
+def _concurrent_ingests_on_s3(s3_env, tmp_path, profile, n_rounds: int):
     from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
 
     scan = ScanConfig(n_frames=60, points_per_frame=600)
@@ -239,7 +249,7 @@ def test_concurrent_ingests_on_s3_lose_nothing_and_equal_a_sequential_ingest(s3_
               for lid, s in (("L01", 11), ("L02", 12), ("L03", 13))}
     shots = dict.fromkeys(models, 0)
     rounds = []
-    for r in range(10):
+    for r in range(n_rounds):
         if r % 2 == 0:  # 2-3 runs of ONE launcher at once
             lid = list(models)[(r // 2) % 3]
             lids = [lid] * (2 if r % 4 == 0 else 3)
