@@ -26,7 +26,8 @@ test: install warm-kernels
 test-fast: install warm-kernels
 	$(BIN)/python -m pytest -q $(XDIST) -m "not slow and not soak and not postgres and not s3 and not dagster and not distributed"
 
-# the long soaks: 20 kill -9 during ingests, every fuzz variant, five Dagster runs at once
+# the long soaks: 20 kill -9 during ingests, every fuzz variant, five Dagster runs at once, ten rounds
+# of concurrent ingests on S3
 test-soak: install warm-kernels
 	$(BIN)/python -m pytest -q $(XDIST) -m soak
 
