@@ -91,6 +91,7 @@ def without_body(tmp_path_factory, model):
             for n in (20, 60, 120)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_frames", [20, 60, 120])
 @pytest.mark.parametrize("where", ["start", "middle", "end"])
 def test_a_foreign_body_on_a_short_run_is_an_event_not_a_limit(tmp_path, model, without_body, n_frames, where):
@@ -115,6 +116,7 @@ def test_a_foreign_body_on_a_short_run_is_an_event_not_a_limit(tmp_path, model, 
     assert max(diff.values()) < SUMMARY_TOL_UM, {k: v for k, v in diff.items() if v >= SUMMARY_TOL_UM}
 
 
+@pytest.mark.slow
 def test_the_demo_campaign_shows_the_body_as_one_event_and_no_limit(tmp_path):
     """The demo's own output (60 frames, as ``make demo`` ran it when the body became a min_um LIMIT
     alert): its alerts view has one event alert and no alert from the body's depth."""
