@@ -39,7 +39,9 @@ across the rail arc, ``ξ = x / half chord`` (a lean of the rails: one term for 
 with ``rail_tilt = "per_rail"``, which leaves the roll to the insulators), ``η = y / half height``
 along both insulators (one shape for both), ``P_k`` Legendre polynomials. Solved for all frames at
 once (normal matrices from one product per group of cells) by iteratively re-weighted least squares:
-least squares over the cells within ``GRID_GATE_UM``, then ``GRID_IRLS`` re-weightings by Tukey's
+least squares over the cells within ``GRID_GATE_UM`` of their surface's median level in the frame
+(a fine pose that took one rail's wear for an offset leaves that whole rail off: it is kept), then
+``GRID_IRLS`` re-weightings by Tukey's
 biweight of ``grid_tukey_k`` times the frame's robust residual scale (1.4826 x MAD, at least
 ``grid_min_scale_um``), so that deposits, gouges and foreign bodies get no weight while wear is
 explained, not rejected. Pass 2 (eq. G2): ``d_fj - Σ_k t̃_{f,k} (U_k - L_k)_j`` against the pose and
@@ -53,11 +55,16 @@ Uncertainty (eq. G3, per frame, 95 %): ``u95(q) = 1.96 sqrt(var_2(q) + 1.2533^2 
 for q in (roll, tx, ty): ``var_2`` the pose variance of pass 2 (``s^2 (A' W A)^-1``, s the weighted
 residual RMS), ``v_1`` the larger of pass 1's and of the scatter of pass 1 about pass 2 over the run
 (1.4826 MAD: the cells' errors are correlated, so the covariance alone understates pass 1's noise),
-``n_w`` the window (for a frame that kept its pass-1 pose, ``v_1`` alone); ``b`` the systematic bound: for ty ``|c| / min ny + |ty_K - ty_{K+2}|`` (the split
-bound: an edge level c can hide an offset up to c over the smallest rail normal's y component; plus
+``n_w`` the window (for a frame that kept its pass-1 pose, ``v_1`` alone); ``b`` the systematic
+bound: for ty ``|c| / min ny + |ty_K - ty_{K+2}|`` (the split bound: an edge level c can hide an offset up to c over the smallest rail normal's y component; plus
 the model-order term, the change of the estimate when the wear model gets two more terms), for tx
 and roll the model-order term alone. The systematic terms are smoothed like the wear (running
 median) and added linearly, not in quadrature, because they are correlated along the run.
+
+Before this stage, :func:`analytics.bore_registration.repair_mode_jumps` re-registers the frames whose
+fine pose jumps off their neighbours' (a profile turned upside down on a symmetric design). The
+defaults were chosen on the tuning split of :mod:`sensors.family` (docs/accuracy.md, "How the default
+was chosen").
 """
 from __future__ import annotations
 
