@@ -207,17 +207,42 @@ def _measure_campaign(sim: list[Path], inbox: Path, catalog, instance, gap_s: fl
             "stored_to_refreshed_s": round(min(r.end_time for r in fleet) - last_stored, 1)}
 
 
+def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0):
+    """``dagster dev -m pipelines.dagster.definitions`` on 127.0.0.1:``port`` (log ``root/dev.log``),
+    returned once its UI answers: ``(process, alive)``, ``alive`` the check for ``wait_until``; the
+    caller stops the process (``process.stop``). It is stopped here when it never comes up."""
+    import urllib.request
+
+    from pipelines.dagster.celery_local import BIN, Process
+
+    dev = Process("dagster-dev", [str(BIN / "dagster"), "dev", "-m", "pipelines.dagster.definitions", "-h", "127.0.0.1",
+                                  "-p", str(port)], env, root, root / "dev.log")
+    alive = lambda: None if dev.alive() else f"dagster dev died: {dev.tail()}"  # noqa: E731
+
+    def up():
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/server_info", timeout=2) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    try:
+        wait_until("dagster dev's UI", up, 300, poll_s=1.0, alive=alive)
+    except BaseException:
+        dev.stop(grace_s=grace_s)
+        raise
+    return dev, alive
+
+
 def measure_dev(n_workers: int, sim: list[Path], warm_run: Path, root: Path, gap_s: float, idle_s: float,
                 echo: Callable[[str], None]) -> dict:
     """``dagster dev`` as ``make dagster`` starts it (pipelines/dagster/dagster-dev.yaml, the warm run
     launcher with ``n_workers`` workers; SQLite instance, folder store, SQLite catalog). One warm-up
     run first (the workers start and load on the first launch; its latency is reported apart), then
     the campaign; then its idle CPU."""
-    import urllib.request
-
     import dagster as dg
 
-    from pipelines.dagster.celery_local import BIN, ROOT, Process, free_port
+    from pipelines.dagster.celery_local import ROOT, free_port
     from storage.catalog import Catalog
     from storage.store import Store
 
@@ -231,18 +256,8 @@ def measure_dev(n_workers: int, sim: list[Path], warm_run: Path, root: Path, gap
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")}, "DAGSTER_HOME": str(home),
            "BORE_STORE": str(store), "BORE_INBOX": str(inbox),
            "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
-    dev = Process("dagster-dev", [str(BIN / "dagster"), "dev", "-m", "pipelines.dagster.definitions", "-h", "127.0.0.1",
-                                  "-p", str(port)], env, root, root / "dev.log")
-    alive = lambda: None if dev.alive() else f"dagster dev died: {dev.tail()}"  # noqa: E731
+    dev, alive = start_dagster_dev(env, root, port)
     try:
-        def up():
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/server_info", timeout=2) as r:
-                    return r.status == 200
-            except OSError:
-                return False
-
-        wait_until("dagster dev's UI", up, 300, poll_s=1.0, alive=alive)
         instance = dg.DagsterInstance.from_config(str(home))
         cat = Catalog(None, store_root=store)
         wait_until("the daemon's sensors", lambda: _sensor_ticked(instance, "inbox_sensor"), 300, alive=alive)
@@ -318,9 +333,7 @@ def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 20.0, settle_s: 
     and inbox; ``instance_yaml``: its dagster.yaml, None: Dagster's defaults), left alone: seconds to
     the UI answering, then the CPU its process tree (webserver, daemon, code servers) uses over
     ``idle_s`` s after ``settle_s`` s, as % of one core."""
-    import urllib.request
-
-    from pipelines.dagster.celery_local import BIN, ROOT, Process, free_port
+    from pipelines.dagster.celery_local import ROOT, free_port
 
     root = Path(tempfile.mkdtemp(prefix="bore-dev-idle-"))
     try:
@@ -334,18 +347,8 @@ def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 20.0, settle_s: 
                "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
         env.pop("BORE_CATALOG_URL", None)
         t0 = time.monotonic()
-        p = Process("dagster-dev", [str(BIN / "dagster"), "dev", "-m", "pipelines.dagster.definitions",
-                                    "-h", "127.0.0.1", "-p", str(port)], env, root, root / "dev.log")
+        p, _ = start_dagster_dev(env, root, port, grace_s=15)
         try:
-            def up():
-                try:
-                    with urllib.request.urlopen(f"http://127.0.0.1:{port}/server_info", timeout=2) as r:
-                        return r.status == 200
-                except OSError:
-                    return False
-
-            wait_until("dagster dev's UI", up, 300, poll_s=1.0,
-                       alive=lambda: None if p.alive() else f"dagster dev died: {p.tail()}")
             start_s = time.monotonic() - t0
             echo(f"  dagster dev up in {start_s:.1f} s; settling {settle_s:g} s, then {idle_s:g} s idle")
             time.sleep(settle_s)
