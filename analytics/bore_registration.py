@@ -50,8 +50,7 @@ def repair_mode_jumps(frames, profile: BoreProfile, reg: RegistrationResult, con
     idx = np.flatnonzero(jump)
     if idx.size == 0:
         return reg, jump
-    sub = frames.subset(idx) if hasattr(frames, "subset") else frames.padded().subset(idx)
-    roll, t, rms, it, conv = fine_register(sub, profile, med[idx, 0], med[idx, 1:3], config)
+    roll, t, rms, it, conv = fine_register(frames.subset(idx), profile, med[idx, 0], med[idx, 1:3], config)
     # the new pose is taken when it stays with the neighbours and fits about as well: the RMS cannot
     # tell the modes apart (a profile turned upside down fits a symmetric design as well as the right
     # way up), the neighbours can
@@ -73,11 +72,13 @@ def correct_grid(grid, corr: GridRefinement):
     so the grid is computed once per run."""
     from dataclasses import replace as _replace
 
-    p, n = grid.bins.point_mm[grid.bin], grid.bins.normal[grid.bin]
+    from .uncertainty import pose_sensitivity
+
+    g = pose_sensitivity(grid.bins.point_mm, grid.bins.normal)[grid.bin]        # um per um, um, rad
     f = grid.frame_pos
-    th_mrad = 1e3 * np.nan_to_num(corr.d_roll_rad)[f]
-    dx_um, dy_um = 1e3 * np.nan_to_num(corr.d_tx_mm)[f], 1e3 * np.nan_to_num(corr.d_ty_mm)[f]
-    shift = (p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0]) * th_mrad + n[:, 0] * dx_um + n[:, 1] * dy_um
+    step = np.stack([1e3 * np.nan_to_num(corr.d_tx_mm), 1e3 * np.nan_to_num(corr.d_ty_mm),
+                     np.nan_to_num(corr.d_roll_rad)], axis=1)[f]
+    shift = np.einsum("kc,kc->k", g, step)
     return _replace(grid, deviation_um=grid.deviation_um + shift)
 
 

@@ -74,6 +74,7 @@ import numpy as np
 
 from .deviation import DeviationGrid
 from .profile import RAIL_REGIONS, BoreProfile
+from .uncertainty import pose_sensitivity
 
 __all__ = ["GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
            "running_median"]
@@ -150,8 +151,9 @@ def grid_design(grid_bins, profile: BoreProfile, rail_terms: int, insulator_term
         on_rail |= bins.segment == rail_seg[r]
     on_ins = np.array(["insulator" in str(n) for n in names]) & ~on_rail
     cells = np.flatnonzero(on_rail | on_ins)
-    p, n = bins.point_mm[cells], bins.normal[cells]
-    pose = np.stack([p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0], n[:, 0], n[:, 1]], axis=1)
+    p = bins.point_mm[cells]
+    # eq. G1's pose columns: um per mrad (r x n / 1000 of analytics.uncertainty's um per rad), tx, ty
+    pose = pose_sensitivity(p, bins.normal[cells])[:, [2, 0, 1]] * np.array([1e-3, 1.0, 1.0])
     is_rail = on_rail[cells]
     half_chord = max(profile.rails[r].half_chord_mm for r in RAIL_REGIONS)
     ins_y = p[~is_rail, 1]
