@@ -145,16 +145,18 @@ def default_stages(br: BenchRun, repeats: int = 3) -> list[dict]:
     timed from the previous stage's output (best of ``repeats``), beside the plain point-to-line fit
     (LS coarse + p2l, no refinement) timed in the same call; the last row is the default's total over
     the plain fit's (``default_over_plain_x``)."""
+    from analytics.bore_registration import correct_grid, grid_settings, repair_mode_jumps
     from analytics.deviation import DeviationConfig, deviation_grid
-    from analytics.bore_registration import correct_grid, grid_settings
+    from analytics.registration import register_frames
+    from analytics.registration_types import RegistrationResult
     from analytics.gridrefine import grid_refine
     from analytics.refine import refine_register
 
     frames, profile = br.frames, br.profile
     cfg = RegistrationConfig()
     warm = frames.subset(np.arange(min(16, frames.n_frames)))
-    co = coarse_register(warm, profile, cfg)                       # compile / load the kernels first
-    r, t, *_ = fine_register(warm, profile, co.roll_rad, np.c_[co.tx_mm, co.ty_mm], cfg)
+    dcfg = DeviationConfig()
+    deviation_grid(warm, register_frames(warm, profile, cfg), profile, dcfg)   # compile / load the kernels first
     rows = []
     tc, co = timed(lambda: coarse_register(frames, profile, cfg), repeats)
     r0, t0 = co.roll_rad, np.c_[co.tx_mm, co.ty_mm]
@@ -168,14 +170,12 @@ def default_stages(br: BenchRun, repeats: int = 3) -> list[dict]:
         rows.append({"stage": f"refine ({cfg.refine}, per frame)", "seconds": ts})
         total += ts
     if cfg.grid_refined:
-        from analytics.registration_types import RegistrationResult
         f = frames.n_frames
         reg = RegistrationResult(roll, t[:, 0], t[:, 1], rms, it, conv, r0, t0[:, 0], t0[:, 1],
                                  np.ones(f, bool), np.full(f, "ok", dtype=object))
-        dcfg = DeviationConfig()
-        deviation_grid(warm, RegistrationResult(*(getattr(reg, k)[:warm.n_frames] for k in (
-            "roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations", "converged", "coarse_roll_rad", "coarse_tx_mm",
-            "coarse_ty_mm", "coarse_ok", "status"))), profile, dcfg)
+        tj, (reg, _) = timed(lambda: repair_mode_jumps(frames, profile, reg, cfg), repeats)
+        rows.append({"stage": "frames jumping off their neighbours' pose, registered again", "seconds": tj})
+        total += tj
         tg, grid = timed(lambda: deviation_grid(frames, reg, profile, dcfg), repeats)
         tr, corr = timed(lambda: grid_refine(grid, profile, **grid_settings(cfg)), repeats)
         tk, _ = timed(lambda: correct_grid(grid, corr), repeats)
