@@ -9,6 +9,21 @@ and last profile centres (eq. 8)::
 
 and ``arch_um`` likewise with y; positive towards +x (side) and +y (arch). Frames without a spot
 or a pose are NaN, and the chord joins the first and last frames that have both.
+
+**The chord's ends** (eq. 8a). Eq. 8 reads the first and last profile centres ``c[1]``, ``c[N]`` off
+one frame each, so the noise of those two spots moves every frame's figure at once: at mid-bore by
+``(e_1 + e_N) / 2``, a shift shared by the whole run. With ``StraightnessConfig.end_frames = k > 1``
+each end centre is instead the least-squares line through the first (last) ``k`` valid frames,
+evaluated at ``z[1]`` (``z[N]``)::
+
+    c_hat[1] = sum_i w_i c[i],  w_i = 1/k + (z[1] - zbar)(z[i] - zbar) / sum_j (z[j] - zbar)^2
+
+which divides the ends' noise variance by ``k / 4`` or more (``(4k - 2) / (k (k + 1))`` of it for an
+even spacing) while the bore's own curvature over ``k`` frames stays far below a micrometre (a bow of
+0.4 mm over 3 m bends by 0.14 um over 50 mm). ``k = 1`` is eq. 8 exactly. The figure is still the
+deviation from the chord joining the first and last profile centres, with those two centres measured
+better. The chosen ``k = 11`` follows from that noise model; the family's figures with it are in
+``docs/accuracy.md``.
 """
 from __future__ import annotations
 
@@ -17,6 +32,62 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import DegenerateFitError
+
+
+@dataclass(frozen=True)
+class StraightnessConfig:
+    """Eq. 8a: ``end_frames`` valid frames at each end of the run whose least-squares line gives the
+    chord's end centre (1: eq. 8, the single first and last frames)."""
+
+    end_frames: int = 11
+
+    def __post_init__(self):
+        from .errors import ConfigError
+
+        k = self.end_frames
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 1000:
+            raise ConfigError(f"expected a whole number of frames 1-1000, got {k!r}", field="straightness.end_frames")
+
+
+@dataclass(frozen=True)
+class Chord:
+    """Where the chord of eq. 8a comes from, for ``F`` frames: ``a``, ``b`` the first and last valid
+    frames; ``ia``, ``ib`` (k,) the frames whose line gives each end and ``wa``, ``wb`` (k,) their
+    weights (``c_hat[a] = wa @ c[ia]``); ``lam`` (F,) = ``(z - z[a]) / (z[b] - z[a])``."""
+
+    a: int
+    b: int
+    ia: np.ndarray
+    wa: np.ndarray
+    ib: np.ndarray
+    wb: np.ndarray
+    lam: np.ndarray
+
+
+def _end_weights(z: np.ndarray, idx: np.ndarray, z0: float) -> np.ndarray:
+    """Weights (k,) of the least-squares line through ``(z[idx], c[idx])`` evaluated at ``z0``; the
+    mean's when the frames share one z."""
+    zi = z[idx]
+    d = zi - zi.mean()
+    ss = float((d ** 2).sum())
+    w = np.full(idx.size, 1.0 / idx.size)
+    return w + (z0 - zi.mean()) * d / ss if ss > 0 else w
+
+
+def chord(z_mm: np.ndarray, valid: np.ndarray, end_frames: int = 1) -> Chord:
+    """The chord of eq. 8a over the frames ``valid`` (F,) bool, ordered by z (F,) mm.
+
+    Raises DegenerateFitError when fewer than two frames are valid or the chord has no length."""
+    z = np.asarray(z_mm, dtype=float)
+    ok = np.flatnonzero(np.asarray(valid, bool))
+    if ok.size < 2:
+        raise DegenerateFitError(f"straightness needs at least 2 frames with a spot and a pose, got {ok.size}")
+    a, b = int(ok[0]), int(ok[-1])
+    if z[b] == z[a]:
+        raise DegenerateFitError("straightness chord has zero length: first and last valid frames share z")
+    k = max(1, min(int(end_frames), ok.size // 2))
+    ia, ib = ok[:k], ok[-k:]
+    return Chord(a, b, ia, _end_weights(z, ia, z[a]), ib, _end_weights(z, ib, z[b]), (z - z[a]) / (z[b] - z[a]))
 
 
 @dataclass(frozen=True)
@@ -45,21 +116,18 @@ def axial_z_mm(range_mm, range_offset_mm: float, reflector_to_laser_plane_mm: fl
     return np.asarray(range_mm, dtype=float) + range_offset_mm + reflector_to_laser_plane_mm
 
 
-def eq8_um(z_mm: np.ndarray, c_rp_mm: np.ndarray) -> np.ndarray:
-    """Eq. 8 for one axis: z (F,) mm and registered spot coordinate (F,) mm -> (F,) um.
+def eq8_um(z_mm: np.ndarray, c_rp_mm: np.ndarray, end_frames: int = 1) -> np.ndarray:
+    """Eq. 8 (``end_frames = 1``) or 8a for one axis: z (F,) mm and registered spot coordinate (F,) mm
+    -> (F,) um.
 
     Raises DegenerateFitError when fewer than two frames are valid or the chord has no length."""
     z = np.asarray(z_mm, dtype=float)
     c = np.asarray(c_rp_mm, dtype=float)
     if z.shape != c.shape or z.ndim != 1:
         raise ValueError(f"z_mm and c_rp_mm must both have shape (F,), got {z.shape} and {c.shape}")
-    ok = np.flatnonzero(np.isfinite(z) & np.isfinite(c))
-    if ok.size < 2:
-        raise DegenerateFitError(f"straightness needs at least 2 frames with a spot and a pose, got {ok.size}")
-    a, b = ok[0], ok[-1]
-    if z[b] == z[a]:
-        raise DegenerateFitError("straightness chord has zero length: first and last valid frames share z")
-    return 1000.0 * ((c[b] - c[a]) * (z - z[a]) / (z[b] - z[a]) - (c - c[a]))
+    ch = chord(z, np.isfinite(z) & np.isfinite(c), end_frames)
+    ca, cb = float(ch.wa @ c[ch.ia]), float(ch.wb @ c[ch.ib])
+    return 1000.0 * (ca + (cb - ca) * ch.lam - c)
 
 
 def chord_deviation_um(z_mm: np.ndarray, centre_mm: np.ndarray) -> np.ndarray:
@@ -70,9 +138,10 @@ def chord_deviation_um(z_mm: np.ndarray, centre_mm: np.ndarray) -> np.ndarray:
     return eq8_um(z_mm, -np.asarray(centre_mm, dtype=float))
 
 
-def straightness(z_mm, spot_xy_mm, roll_rad, t_mm, pose_uncertainty=None) -> Straightness:
-    """Straightness of a run (eq. 8) from z (F,), spots (F, 2) mm in the laser-plane frame, and the
-    frames' poses roll (F,), t (F, 2); ``pose_uncertainty`` (an
+def straightness(z_mm, spot_xy_mm, roll_rad, t_mm, pose_uncertainty=None,
+                 config: StraightnessConfig = StraightnessConfig()) -> Straightness:
+    """Straightness of a run (eq. 8a, ``config.end_frames`` at each end) from z (F,), spots (F, 2) mm
+    in the laser-plane frame, and the frames' poses roll (F,), t (F, 2); ``pose_uncertainty`` (an
     :class:`analytics.uncertainty.PoseUncertainty`, optional) gives ``side_u95_um``/``arch_u95_um``."""
     z = np.asarray(z_mm, dtype=float)
     spot = np.asarray(spot_xy_mm, dtype=float)
@@ -87,5 +156,6 @@ def straightness(z_mm, spot_xy_mm, roll_rad, t_mm, pose_uncertainty=None) -> Str
     y_rp = s * spot[:, 0] + c * spot[:, 1] + t[:, 1]
     from .uncertainty import straightness_u95
 
-    su, au = straightness_u95(z, spot, roll, t, pose_uncertainty)
-    return Straightness(z, x_rp, y_rp, eq8_um(z, x_rp), eq8_um(z, y_rp), su, au)
+    k = config.end_frames
+    su, au = straightness_u95(z, spot, roll, t, pose_uncertainty, k)
+    return Straightness(z, x_rp, y_rp, eq8_um(z, x_rp, k), eq8_um(z, y_rp, k), su, au)

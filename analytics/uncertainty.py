@@ -20,10 +20,11 @@ from uneven rail wear). Everything here propagates them (GUM, first order, cover
   of a frame is shared by that frame's cells (it adds coherently within a frame) and averages down
   over frames; the systematic part does not average down at all: ``|sum n_y b_f| / N``.
 - **Straightness** (eq. 8, ``side = lambda c_b + (1 - lambda) c_a - c_n`` of the registered spot):
-  random per-frame parts through the three frames' weights (the pose's, plus the spot's own noise:
-  the robust scatter of the registered reflector point about its 11-frame running median, which the
-  bore's bow does not reach); the systematic ty offset cancels in the
-  chord where ``b`` is the same along the bore, and what is left is ``|lambda b_b + (1 - lambda) b_a - b_n|``.
+  random per-frame parts through the weights of the frame and of the chord's end frames (eq. 8a:
+  the pose's, plus the spot's own noise, the second-difference scatter of the registered reflector
+  point along the run, which the bore's bow does not reach); the systematic ty offset cancels in the
+  chord where ``b`` is the same along the bore, and what is left is ``|lambda b_b + (1 - lambda) b_a - b_n|``
+  (``b_a``, ``b_b`` the ends' weighted bounds).
 
 Without a stated pose uncertainty the figures are NaN (unknown), never a noise-only figure dressed as
 the whole. Pure functions of arrays; no I/O.
@@ -34,11 +35,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import DegenerateFitError
 from .findings import MEDIAN_SE
 
 __all__ = ["K95", "PoseUncertainty", "CellUncertainty", "pose_sensitivity", "cell_uncertainty",
            "frame_point_sigma_um", "frame_noise_um", "with_uncertainty", "region_mean_u95", "straightness_u95",
-           "change_u95_um", "within_u95", "mad_bias_factor", "MAD_MEDIAN_BIAS"]
+           "change_u95_um", "within_u95", "second_difference_sigma", "mad_bias_factor", "MAD_MEDIAN_BIAS"]
 
 #: coverage factor of a 95 % interval of a normal distribution
 K95 = 1.959963984540054
@@ -193,16 +195,38 @@ def region_mean_u95(cu: CellUncertainty, select: np.ndarray) -> tuple[float, flo
     return float(np.sqrt(K95 ** 2 * (var_noise + var_pose) / m ** 2 + sys ** 2)), sys
 
 
-#: frames of the running median about which the spot's scatter is taken, and the factor that turns
-#: the scatter about an 11-frame median into the noise's sigma (the median itself carries ~1/sqrt(11
-#: x 2/pi) of it: sqrt(1 + pi / (2 x 11)) = 1.07)
-SCATTER_WINDOW = 11
-SCATTER_WINDOW_FACTOR = float(np.sqrt(1.0 + np.pi / (2 * SCATTER_WINDOW)))
+def second_difference_sigma(z_mm: np.ndarray, values: np.ndarray) -> float:
+    """Robust standard deviation of the frame-to-frame noise of ``values`` (F,) along z (F,) mm: each
+    valid value against the straight line through its two valid neighbours,
+    ``d_n = v_n - (w_n v_(n-1) + (1 - w_n) v_(n+1))``, ``w_n = (z_(n+1) - z_n) / (z_(n+1) - z_(n-1))``,
+    scaled by ``sqrt(1 + w_n^2 + (1 - w_n)^2)`` (so ``d`` has the noise's sigma for independent noise)
+    and taken as ``1.4826 median |d|``. A smooth trend (the bore's bow) drops out to its curvature over
+    two steps. Unlike the scatter about a running median, which holds the frame itself and so reads
+    10-40 % low, this is unbiased for normal noise. 0.0 with fewer than 3 valid frames."""
+    z = np.asarray(z_mm, float)
+    v = np.asarray(values, float)
+    ok = np.flatnonzero(np.isfinite(z) & np.isfinite(v))
+    if ok.size < 3:
+        return 0.0
+    ok = ok[np.argsort(z[ok], kind="stable")]
+    zz, vv = z[ok], v[ok]
+    span = zz[2:] - zz[:-2]
+    w = np.divide(zz[2:] - zz[1:-1], span, out=np.full(span.size, 0.5), where=span > 0)
+    d = (vv[1:-1] - (w * vv[:-2] + (1 - w) * vv[2:])) / np.sqrt(1 + w ** 2 + (1 - w) ** 2)
+    return float(1.482602218505602 * np.median(np.abs(d)))
 
 
-def straightness_u95(z_mm, spot_xy_mm, roll_rad, t_mm, pose: PoseUncertainty | None) -> tuple[np.ndarray, np.ndarray]:
-    """95 % uncertainty (um, (F,) each) of eq. 8's ``side_um`` and ``arch_um`` from the poses'
-    (module docstring); NaN where straightness is NaN or no uncertainty is stated."""
+def straightness_u95(z_mm, spot_xy_mm, roll_rad, t_mm, pose: PoseUncertainty | None,
+                     end_frames: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """95 % uncertainty (um, (F,) each) of eq. 8a's ``side_um`` and ``arch_um`` (``end_frames`` at each
+    end, :func:`analytics.straightness.chord`) from the poses' and the spot's (module docstring); NaN
+    where straightness is NaN or no uncertainty is stated.
+
+    Frame n's figure is ``e_n - (1 - lambda_n) wa @ e[ia] - lambda_n wb @ e[ib]`` of the per-frame errors
+    e, so its variance is ``sum_j C_nj^2 u_j^2`` with ``C = I - (1 - lambda) wa - lambda wb`` (the frame's
+    own error counted once where it is one of the ends' frames)."""
+    from .straightness import chord
+
     z = np.asarray(z_mm, float)
     spot = np.asarray(spot_xy_mm, float)
     roll = np.asarray(roll_rad, float)
@@ -214,36 +238,30 @@ def straightness_u95(z_mm, spot_xy_mm, roll_rad, t_mm, pose: PoseUncertainty | N
     c, s = np.cos(roll), np.sin(roll)
     dx_droll = -(s * spot[:, 0] + c * spot[:, 1]) * 1000.0  # um per rad
     dy_droll = (c * spot[:, 0] - s * spot[:, 1]) * 1000.0
-    # the spot's own noise (and whatever else scatters from frame to frame): the robust scatter of
-    # the registered reflector point about its running median along the run, which the bore's
-    # smooth bow does not reach
-    from .gridrefine import running_median
-
+    # the spot's own noise (and whatever else scatters from frame to frame): the second-difference
+    # scatter of the registered reflector point along the run, which the bore's smooth bow does not reach
     rp = np.c_[c * spot[:, 0] - s * spot[:, 1] + t[:, 0], s * spot[:, 0] + c * spot[:, 1] + t[:, 1]] * 1000.0
-    order = np.argsort(np.where(np.isfinite(z), z, np.inf), kind="stable")
-    hf = rp - running_median(rp, SCATTER_WINDOW, order)
-    with np.errstate(all="ignore"):
-        scatter = np.array([1.482602218505602 * np.nanmedian(np.abs(hf[:, k])) if np.isfinite(hf[:, k]).any()
-                            else 0.0 for k in range(2)]) * SCATTER_WINDOW_FACTOR
-    scatter = np.nan_to_num(scatter)
+    scatter = [second_difference_sigma(z, rp[:, k]) for k in range(2)]
     ux = np.sqrt(pose.tx_um ** 2 + (dx_droll * pose.roll_rad) ** 2 + scatter[0] ** 2)
     uy = np.sqrt(pose.ty_um ** 2 + (dy_droll * pose.roll_rad) ** 2 + scatter[1] ** 2)
     b = pose.split_u95_um
+    valid = np.isfinite(z) & np.isfinite(spot).all(axis=1) & np.isfinite(roll) & np.isfinite(t).all(axis=1)
+    try:
+        ch = chord(z, valid, end_frames)
+    except DegenerateFitError:  # no chord: straightness itself is NaN (processing.straightness_run)
+        return nan, nan.copy()
+    # C restricted to the ends' frames (F, m): minus the chord's weights, plus 1 where n is that frame
+    cols = np.unique(np.concatenate([ch.ia, ch.ib]))
+    cmat = np.zeros((f, cols.size))
+    cmat[:, np.searchsorted(cols, ch.ia)] -= np.outer(1 - ch.lam, ch.wa)
+    cmat[:, np.searchsorted(cols, ch.ib)] -= np.outer(ch.lam, ch.wb)
+    cmat[cols, np.arange(cols.size)] += 1.0
+    own = ~np.isin(np.arange(f), cols)
     out = []
     for u, sys_b in ((ux, np.zeros(f)), (uy, b)):
-        valid = np.isfinite(z) & np.isfinite(spot).all(axis=1) & np.isfinite(roll) & np.isfinite(t).all(axis=1)
-        ok = np.flatnonzero(valid)
-        res = nan.copy()
-        if ok.size >= 2 and z[ok[-1]] != z[ok[0]]:
-            a, e = ok[0], ok[-1]
-            lam = (z - z[a]) / (z[e] - z[a])
-            ca = (1 - lam) - (np.arange(f) == a)
-            ce = lam - (np.arange(f) == e)
-            own = ~np.isin(np.arange(f), (a, e))
-            var = (ca * u[a]) ** 2 + (ce * u[e]) ** 2 + np.where(own, u ** 2, 0.0)
-            sys = np.abs(lam * sys_b[e] + (1 - lam) * sys_b[a] - sys_b)
-            res = np.where(valid, np.sqrt(K95 ** 2 * var + sys ** 2), np.nan)
-        out.append(res)
+        var = (cmat ** 2) @ (u[cols] ** 2) + np.where(own, u ** 2, 0.0)
+        sys = np.abs((1 - ch.lam) * float(ch.wa @ sys_b[ch.ia]) + ch.lam * float(ch.wb @ sys_b[ch.ib]) - sys_b)
+        out.append(np.where(valid, np.sqrt(K95 ** 2 * var + sys ** 2), np.nan))
     return out[0], out[1]
 
 

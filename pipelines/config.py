@@ -17,6 +17,7 @@ from analytics.deviation import DeviationConfig
 from analytics.errors import BoreError, ConfigError
 from analytics.events import EventConfig
 from analytics.registration import RegistrationConfig
+from analytics.straightness import StraightnessConfig
 from sensors.runformat import MIN_POINTS_PER_FRAME
 
 
@@ -29,6 +30,7 @@ class PipelineConfig:
     min_points_per_frame: int = MIN_POINTS_PER_FRAME
     events: EventConfig = field(default_factory=EventConfig)
     size: SizeConfig = field(default_factory=SizeConfig)
+    straightness: StraightnessConfig = field(default_factory=StraightnessConfig)
 
     def __post_init__(self):
         n = self.min_points_per_frame
@@ -46,15 +48,16 @@ class PipelineConfig:
     def from_dict(cls, doc: dict) -> "PipelineConfig":
         if not isinstance(doc, dict):
             raise ConfigError(f"expected a JSON object of stage settings, got {type(doc).__name__}")
-        unknown = set(doc) - {"registration", "deviation", "min_points_per_frame", "events", "size"}
+        unknown = set(doc) - {"registration", "deviation", "min_points_per_frame", "events", "size",
+                            "straightness"}
         if unknown:
             raise ConfigError(f"unknown setting(s) {sorted(unknown)}; expected registration, deviation, "
-                              "min_points_per_frame, events, size")
+                              "min_points_per_frame, events, size, straightness")
         reg = {k: v for k, v in (doc.get("registration") or {}).items() if k != "step_rule_effective"}
         try:
             return cls(RegistrationConfig(**reg), DeviationConfig(**(doc.get("deviation") or {})),
                        doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME), EventConfig(**(doc.get("events") or {})),
-                       SizeConfig(**(doc.get("size") or {})))
+                       SizeConfig(**(doc.get("size") or {})), StraightnessConfig(**(doc.get("straightness") or {})))
         except (TypeError, AttributeError) as exc:
             raise ConfigError(f"unknown or malformed setting: {exc}") from None
 

@@ -61,12 +61,14 @@ def grid_run(run: Run, reg: RegistrationResult, config: PipelineConfig) -> Devia
     return with_uncertainty(flag_events(grid, config.events), reg)
 
 
-def straightness_run(run: Run, reg: RegistrationResult) -> tuple[Straightness, tuple[str, ...]]:
+def straightness_run(run: Run, reg: RegistrationResult,
+                     config: PipelineConfig = PipelineConfig()) -> tuple[Straightness, tuple[str, ...]]:
     """Straightness of a run; when it cannot be computed (fewer than two frames with a spot) the
     values are NaN and the reason is returned as a warning."""
     z = frame_z_mm(run)
     try:
-        return straightness(z, run.spot_xy_mm, reg.roll_rad, reg.t_mm, PoseUncertainty.from_registration(reg)), ()
+        return straightness(z, run.spot_xy_mm, reg.roll_rad, reg.t_mm, PoseUncertainty.from_registration(reg),
+                            config.straightness), ()
     except DegenerateFitError as exc:
         nan = np.full(run.n_frames, np.nan)
         return Straightness(z, nan, nan, nan, nan), (f"straightness not computed: {exc}",)
@@ -115,7 +117,7 @@ def process_run(run: Run, config: PipelineConfig = PipelineConfig(),
         gate(("registered_poses",), run=run, registration=reg)
     grid = grid_run(run, reg, config)
     t2 = time.perf_counter()
-    st, warnings = straightness_run(run, reg)
+    st, warnings = straightness_run(run, reg, config)
     if gate is not None:
         gate(("deviation_grid", "straightness"), run=run, registration=reg, grid=grid)
     summary = summarise_run(grid)

@@ -231,7 +231,7 @@ def worker_ingest(path: Path, store, catalog, config: PipelineConfig = PipelineC
     checked("registered_poses", run=run, registration=reg)
     grid = io(processing.grid_run(run, reg, config))
     checked("deviation_grid", grid=grid, run=run)
-    st, warnings = io(processing.straightness_run(run, reg))
+    st, warnings = io(processing.straightness_run(run, reg, config))
     checked("straightness", run=run)
     summary = io(processing.summarise_run(io(grid)))
     results = processing.finish_results(run, config, io(reg), io(grid), st, warnings, summary, {})
