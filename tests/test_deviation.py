@@ -132,3 +132,16 @@ def test_attitude_reproduces_table_1():
     """Eq. 14-15, the method's Table 1 calculation row: L = 150 mm, y_r = 40 mm."""
     dev = attitude_deviation_um([0, 3, 5], wheelbase_mm=150, y_r_mm=40)
     assert np.round(dev, 1).tolist() == [0.0, 8.0, 22.2]
+
+
+def test_eq8a_ends_from_a_line_of_frames():
+    """Eq. 8a: with ``end_frames = k`` the chord's ends come from the least-squares line of the first
+    (last) k valid frames; exact on a straight tilted line, within 0.05 um of eq. 8 on a bow (its
+    curvature over 11 frames), eq. 8 itself for k = 1, and k clipped to half the valid frames."""
+    z = np.linspace(100, 5000, 200)
+    assert np.abs(eq8_um(z, 0.3 + 1e-4 * z, 11)).max() < 1e-9
+    bow = 0.2 * np.sin(np.pi * (z - z[0]) / (z[-1] - z[0]))
+    assert np.abs(eq8_um(z, -bow, 11) - eq8_um(z, -bow)).max() < 0.05
+    noisy = -bow + np.r_[5e-3, np.zeros(198), -5e-3]  # two bad end spots: eq. 8 carries them whole
+    assert np.abs(eq8_um(z, noisy, 11) - eq8_um(z, -bow, 11))[50] < 0.6 * np.abs(eq8_um(z, noisy) - eq8_um(z, -bow))[50]
+    assert np.isfinite(eq8_um(z[:3], np.array([1.0, 2.0, 3.5]), 11)).all()

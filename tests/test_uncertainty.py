@@ -10,8 +10,9 @@ import pytest
 from analytics.deviation import DeviationConfig, deviation_grid_reference, region_summary
 from analytics.frames import pad_frames
 from analytics.registration_types import RegistrationResult
-from analytics.straightness import straightness
-from analytics.uncertainty import K95, PoseUncertainty, region_mean_u95, straightness_u95, with_uncertainty
+from analytics.straightness import StraightnessConfig, straightness
+from analytics.uncertainty import (K95, PoseUncertainty, region_mean_u95, second_difference_sigma, straightness_u95,
+                                   with_uncertainty)
 from analytics.wear import fit_trend
 from pipelines.checks import CheckThresholds, check_pose_determined
 
@@ -219,3 +220,77 @@ def test_report_shows_the_interval_and_significance():
     out = findings_table([dict(base, depth_u95_um=70.0, significant=False),
                           dict(base, depth_u95_um=20.0, significant=True), dict(base)], {})
     assert out.count("not significant") == 1 and "± 70: not significant" in out and "± 20<" in out
+
+
+def test_second_difference_sigma_reads_the_spot_noise_under_a_bow():
+    """The spot's scatter from second differences is unbiased for normal noise on a bowed centre line
+    (the running-median MAD it replaced read 2.5 um for 3 um on this input) and ignores a glint."""
+    z = 1000.0 + 5.0 * np.arange(300) + np.random.default_rng(0).uniform(-0.5, 0.5, 300)
+    bow_um = 300.0 * np.sin(np.pi * (z - z[0]) / (z[-1] - z[0]))
+    est = []
+    for seed in range(60):
+        v = bow_um + np.random.default_rng(seed).normal(0, 3.0, z.size)
+        v[[40, 41]] += 500.0  # a glint
+        v[100] = np.nan  # a lost spot
+        est.append(second_difference_sigma(z, v))
+    assert np.mean(est) == pytest.approx(3.0, rel=0.03)
+    assert second_difference_sigma(z[:2], bow_um[:2]) == 0.0
+
+
+def _eq8_matrix(z, end_frames):
+    """Eq. 8a is linear in the spot coordinate: its (F, F) matrix, column j the response to frame j."""
+    from analytics.straightness import eq8_um
+
+    return np.stack([eq8_um(z, np.eye(z.size)[j] * 1e-3 + 0.0, end_frames) for j in range(z.size)], 1)
+
+
+@pytest.mark.parametrize("f, k", [(40, 11), (15, 11), (6, 11), (40, 1)])
+def test_straightness_u95_is_the_chords_variance(f, k):
+    """The u95 of eq. 8a equals K95 sqrt(sum_j C_nj^2 u_j^2) with C eq. 8a's own matrix (found by
+    feeding it unit vectors), whatever the run's length: the ends' frames overlapping on a short run,
+    or eq. 8 itself (k = 1)."""
+    rng = np.random.default_rng(f)
+    z = np.sort(rng.uniform(0, 3000, f))
+    spot = np.tile([[0.0, 0.0]], (f, 1))
+    u_y = rng.uniform(1.0, 6.0, f)
+    pose = PoseUncertainty.from_u95(np.zeros(f), K95 * u_y, np.zeros(f), np.zeros(f))
+    _, arch_u = straightness_u95(z, spot, np.zeros(f), np.zeros((f, 2)), pose, k)
+    c = _eq8_matrix(z, k)
+    assert arch_u == pytest.approx(K95 * np.sqrt((c ** 2) @ (u_y ** 2)), rel=1e-9)
+
+
+def test_straightness_chord_ends_keep_coverage_within_a_run():
+    """Eq. 8 reads the chord off one frame at each end, so those two spots' noise shifts a whole
+    run's figures at once: its frames' coverage swings from run to run even with the right sigma.
+    Eq. 8a (11 frames at each end) keeps the mean coverage at 95 % and halves the runs whose frames
+    are covered less than 90 %. Pure spot noise (3 um) on a bowed bore, 300 frames, 200 runs."""
+    from analytics.straightness import eq8_um
+
+    f = 300
+    z = 1000.0 + 5.0 * np.arange(f)
+    bow = 0.3 * np.sin(np.pi * (z - z[0]) / (z[-1] - z[0]))
+    truth = eq8_um(z, -bow)
+    pose = PoseUncertainty(np.zeros(f), np.zeros(f), np.zeros(f), np.zeros(f))
+    low, mean_cov, rms = {}, {}, {}
+    for k in (1, 11):
+        cov, r = [], []
+        for seed in range(200):
+            spot = np.c_[np.zeros(f), -bow] + np.random.default_rng(seed).normal(0, 3e-3, (f, 2))
+            st = straightness(z, spot, np.zeros(f), np.zeros((f, 2)), pose, StraightnessConfig(end_frames=k))
+            cov.append(np.mean(np.abs(st.arch_um - truth) <= st.arch_u95_um))
+            r.append(np.sqrt(np.mean((st.arch_um - truth) ** 2)))
+        low[k], mean_cov[k], rms[k] = np.mean(np.array(cov) < 0.9), np.mean(cov), np.mean(r)
+    assert 0.93 <= mean_cov[11] <= 0.97 and 0.93 <= mean_cov[1] <= 0.97, mean_cov
+    assert low[11] <= 0.07 and low[11] <= 0.6 * low[1], low
+    assert rms[11] < 0.92 * rms[1], rms
+
+
+def test_straightness_config_is_checked():
+    from analytics.errors import ConfigError
+    from pipelines.config import PipelineConfig
+
+    assert PipelineConfig.from_dict({"straightness": {"end_frames": 5}}).straightness.end_frames == 5
+    with pytest.raises(ConfigError, match="end_frames"):
+        PipelineConfig.from_dict({"straightness": {"end_frames": 0}})
+    with pytest.raises(ConfigError):
+        PipelineConfig.from_dict({"straightness": {"ends": 5}})
