@@ -252,11 +252,10 @@ def test_every_stage_setting_and_variable_is_in_docs_settings():
         cells = [c.strip() for c in line.split("|")[1:-1]]
         stage = cells[0] or stage
         documented |= {(stage, name) for name in re.findall(r"`(\w+)`", cells[1])}
-    stages = {"registration": "registration", "deviation": "deviation", "events": "events", "size": "size"}
     expected = {("run reader", "min_points_per_frame")}
-    for f in fields(PipelineConfig):
-        if f.name in stages:
-            expected |= {(stages[f.name], g.name) for g in fields(f.default_factory())}
+    for f in fields(PipelineConfig):  # every stage section, whichever a later change adds
+        if f.name != "min_points_per_frame":
+            expected |= {(f.name, g.name) for g in fields(f.default_factory())}
     assert sorted(expected - documented) == [], "stage settings missing from docs/settings.md"
     assert sorted(documented - expected) == [], "docs/settings.md names settings the code does not have"
     variables = set(re.findall(r"BORE_[A-Z0-9_]+", settings_module.__doc__ or ""))
