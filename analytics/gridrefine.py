@@ -217,12 +217,12 @@ def running_median(values: np.ndarray, window: int, order: np.ndarray | None = N
 
 def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale_um: float,
           w0: np.ndarray | None = None, scale0: np.ndarray | None = None, n_iter: int = GRID_IRLS,
-          surface: np.ndarray | None = None):
+          surface: np.ndarray | None = None, pose_cov: bool = True):
     """Robust fit ``d ~ a x`` per frame: d (F, C) um (0 where not m), m (F, C) bool, a (C, P).
 
     The normal matrices of all frames are one product, ``w @ (a_c a_c')`` (F, C) x (C, P*P). Returns
-    x (F, P), weights (F, C), scale (F,), the inverse normal matrices (F, P, P), the weighted residual
-    variance s^2 (F,) and ok (F,) (enough cells to fit)."""
+    x (F, P), weights (F, C), scale (F,), the pose's diagonal of the inverse normal matrices (F, 3) (None
+    with ``pose_cov=False``), the weighted residual variance s^2 (F,) and ok (F,) (enough cells to fit)."""
     f, c = d.shape
     p = a.shape[1]
     # cells grouped by which columns they touch (a rail cell: the pose and its rail's terms; an
@@ -267,10 +267,15 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
             scale = np.maximum(np.nan_to_num(1.482602218505602 * mad, nan=min_scale_um), min_scale_um)
         z = res / (k_tukey * scale[:, None])
         w = np.where(m & (np.abs(z) < 1.0), (1.0 - z * z) ** 2, 0.0)
-    hinv = np.linalg.inv(h)
+    # the pose's diagonal of the inverse normal matrix, (F, 3): three right-hand sides, not the whole
+    # inverse (P = 19-25 columns; the inverse was a quarter of the stage)
+    hinv_pose = None
+    if pose_cov:
+        e3 = np.broadcast_to(np.eye(p)[:, :3], (f, p, 3))
+        hinv_pose = np.linalg.solve(h, e3)[:, np.arange(3), np.arange(3)]
     n_eff = (w > 0).sum(1)
     s2 = (w * res * res).sum(1) / np.maximum(w.sum(1) * (n_eff - p) / np.maximum(n_eff, 1), 1e-300)
-    return x, w, scale, hinv, s2, ok
+    return x, w, scale, hinv_pose, s2, ok
 
 
 def _split_shapes(des: GridDesign, wear_x: np.ndarray):
@@ -329,8 +334,8 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # the model-order term: the same pass 1 with two more wear terms per rail and on the insulators
     des2 = grid_design(grid.bins, profile, rail_terms + 2, insulator_terms + 2, rail_tilt)
     a2 = np.concatenate([-des2.pose, des2.wear], axis=1)
-    x2, *_ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1, n_iter=0)
-    var1 = s21[:, None] * np.einsum("fii->fi", hi1)[:, :3]
+    x2, *_ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1, n_iter=0, pose_cov=False)
+    var1 = s21[:, None] * hi1
 
     # pass 2: the difference between the rails' shapes held at its running median; the pose with
     # everything the two rails (and insulators) share free per frame
@@ -341,7 +346,7 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     x3, w3, sc3, hi3, s23, ok3 = _irls(d2, m, np.concatenate([-des.pose, sym], axis=1), tukey_k, min_scale_um,
                                        w0=w1, scale0=sc1, n_iter=GRID_IRLS - 1)
     x3 = x3[:, :3]
-    var2 = s23[:, None] * np.einsum("fii->fi", hi3)[:, :3]
+    var2 = s23[:, None] * hi3
     n1, n3 = (w1 > 0).sum(1), (w3 > 0).sum(1)
     held = ok1 & (~ok3 | (n1 - n3 > hold_drop_cells))
     pose = np.where(held[:, None], x1[:, :3], x3)
