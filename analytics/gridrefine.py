@@ -268,7 +268,7 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
         z = res / (k_tukey * scale[:, None])
         w = np.where(m & (np.abs(z) < 1.0), (1.0 - z * z) ** 2, 0.0)
     # the pose's diagonal of the inverse normal matrix, (F, 3): three right-hand sides, not the whole
-    # inverse (P = 19-25 columns; the inverse was a quarter of the stage)
+    # inverse (P = 19-25 columns; with the model-order pass's, the inverses were a third of the fit)
     hinv_pose = None
     if pose_cov:
         e3 = np.broadcast_to(np.eye(p)[:, :3], (f, p, 3))

@@ -20,7 +20,7 @@ evaluated at ``z[1]`` (``z[N]``)::
 
 which divides the ends' noise variance by ``k / 4`` or more (``(4k - 2) / (k (k + 1))`` of it for an
 even spacing) while the bore's own curvature over ``k`` frames stays far below a micrometre (a bow of
-0.4 mm over 3 m bends by 0.14 um over 50 mm). ``k = 1`` is eq. 8 exactly. The figure is still the
+0.4 mm over 3 m sags 0.14 um over 50 mm, and the line's end misses it by 0.09 um). ``k = 1`` is eq. 8 exactly. The figure is still the
 deviation from the chord joining the first and last profile centres, with those two centres measured
 better. The chosen ``k = 11`` follows from that noise model; the family's figures with it are in
 ``docs/accuracy.md``.
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import DegenerateFitError
+from .errors import ConfigError, DegenerateFitError
 
 
 @dataclass(frozen=True)
@@ -42,8 +42,6 @@ class StraightnessConfig:
     end_frames: int = 11
 
     def __post_init__(self):
-        from .errors import ConfigError
-
         k = self.end_frames
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 1000:
             raise ConfigError(f"expected a whole number of frames 1-1000, got {k!r}", field="straightness.end_frames")

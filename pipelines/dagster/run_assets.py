@@ -140,9 +140,8 @@ def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validate
     """Straightness of the bore (eq. 8): side and arch deviation from the chord, per frame; the
     warnings say why when it cannot be computed."""
     run_id, cat = context.partition_key, bore.catalog()
-    st, warnings = _guard(context, cat, run_id,
-                          lambda: processing.straightness_run(validated_run.run, registered_poses,
-                                                                       validated_run.config))
+    st, warnings = _guard(context, cat, run_id, lambda: processing.straightness_run(
+        validated_run.run, registered_poses, validated_run.config))
     finite = np.isfinite(st.side_um).any()
     yield dg.Output((st, warnings), metadata=metadata({
         "max_abs_side_um": _f(np.nanmax(np.abs(st.side_um))) if finite else float("nan"),
