@@ -180,7 +180,9 @@ def _same(a, b) -> bool:
 
 def test_rows_are_the_arrow_rows_and_print_the_same(small_store):
     sqls = [f"SELECT * FROM {name}" for name in VIEW_COLUMNS] + [
-        "SELECT * FROM fleet_status", "SELECT count(*) AS n, avg(rms_median_um) AS a FROM runs",
+        # the aggregate's input in a stated order: DuckDB sums floats in the order its threads scan
+        # the files, and two executions once differed in the last bit (9.265726198566382 / ...384)
+        "SELECT * FROM fleet_status", "SELECT count(*) AS n, avg(rms_median_um ORDER BY run_id) AS a FROM runs",
         "SELECT 1.5::DECIMAL(10, 2) AS d, DATE '2026-01-02' AS day, TIME '12:00:01' AS t, 'x'::BLOB AS b, "
         "3::UTINYINT AS u, 1.25::FLOAT AS f, TIMESTAMP '2026-01-02 03:04:05' AS ts, NULL AS nothing",
         "SELECT INTERVAL 3 DAY AS i, uuid() IS NOT NULL AS u, map([1], [2]) AS m, [1, 2] AS l, {'a': 1} AS s"]
