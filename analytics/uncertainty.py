@@ -37,6 +37,7 @@ import numpy as np
 
 from .errors import DegenerateFitError
 from .findings import MEDIAN_SE
+from .straightness import chord
 
 __all__ = ["K95", "PoseUncertainty", "CellUncertainty", "pose_sensitivity", "cell_uncertainty",
            "frame_point_sigma_um", "frame_noise_um", "with_uncertainty", "region_mean_u95", "straightness_u95",
@@ -225,8 +226,6 @@ def straightness_u95(z_mm, spot_xy_mm, roll_rad, t_mm, pose: PoseUncertainty | N
     Frame n's figure is ``e_n - (1 - lambda_n) wa @ e[ia] - lambda_n wb @ e[ib]`` of the per-frame errors
     e, so its variance is ``sum_j C_nj^2 u_j^2`` with ``C = I - (1 - lambda) wa - lambda wb`` (the frame's
     own error counted once where it is one of the ends' frames)."""
-    from .straightness import chord
-
     z = np.asarray(z_mm, float)
     spot = np.asarray(spot_xy_mm, float)
     roll = np.asarray(roll_rad, float)

@@ -241,7 +241,7 @@ def _eq8_matrix(z, end_frames):
     """Eq. 8a is linear in the spot coordinate: its (F, F) matrix, column j the response to frame j."""
     from analytics.straightness import eq8_um
 
-    return np.stack([eq8_um(z, np.eye(z.size)[j] * 1e-3 + 0.0, end_frames) for j in range(z.size)], 1)
+    return np.stack([eq8_um(z, np.eye(z.size)[j] * 1e-3, end_frames) for j in range(z.size)], 1)
 
 
 @pytest.mark.parametrize("f, k", [(40, 11), (15, 11), (6, 11), (40, 1)])
