@@ -5,12 +5,16 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_DIR ?= demo-output
-# pytest-xdist workers of `make test` and `make test-fast`: many tests wait (subprocesses, servers,
+# pytest-xdist workers of `make test` and `make test-soak`: many tests wait (subprocesses, servers,
 # timeouts) rather than compute, so a third worker fills the two cores of a small laptop. `--dist
 # loadfile` keeps each file in one worker (its module fixtures are built once). TEST_WORKERS=0 runs
 # in this process, one test at a time.
 TEST_WORKERS ?= 3
 XDIST = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+# `make test-fast` computes rather than waits: two workers for two cores (46 s against 51 s with three,
+# one quiet sitting, 2026-12-24)
+FAST_WORKERS ?= 2
+XDIST_FAST = $(if $(filter 0,$(FAST_WORKERS)),,-n $(FAST_WORKERS) --dist loadfile)
 
 .PHONY: demo test test-fast test-soak warm-kernels install system-deps clean dagster deploy-init
 
@@ -21,10 +25,11 @@ demo: install
 test: install warm-kernels
 	$(BIN)/python -m pytest -q $(XDIST) -m "not soak"
 
-# everything but the slow tests and those needing PostgreSQL, S3, Dagster or the loopback Celery
-# deployment (markers in pyproject.toml)
+# the edit loop: the numeric core, the sensors and the accuracy guard; without the end-to-end tests
+# (a store or the `bore` command), the slow ones and those needing PostgreSQL, S3, Dagster or the
+# loopback Celery deployment (markers in pyproject.toml)
 test-fast: install warm-kernels
-	$(BIN)/python -m pytest -q $(XDIST) -m "not slow and not soak and not postgres and not s3 and not dagster and not distributed"
+	$(BIN)/python -m pytest -q $(XDIST_FAST) -m "not e2e and not slow and not soak and not postgres and not s3 and not dagster and not distributed"
 
 # the long soaks: 20 kill -9 during ingests, every fuzz variant, five Dagster runs at once, ten rounds
 # of concurrent ingests on S3

@@ -1,11 +1,15 @@
 """Straightness and rate-of-change alerts end to end: simulated launchers, ingested, refreshed,
 alerts at the level the simulator's truth puts them at."""
 import numpy as np
+import pytest
 
 from analytics.limits import MaintenanceLimits
 from tests.helpers import ingest, ingest_ok
 from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
 from storage.store import Store
+
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
 
 SCAN = ScanConfig(n_frames=80, points_per_frame=800)
 BORE_MM = SCAN.z_start_mm + SCAN.step_mm * SCAN.n_frames + 10

@@ -71,6 +71,7 @@ def test_too_few_views_is_a_clear_error(views):
         calibrate([imgs[0], blank, blank], [plane], board, names=["a.png", "b.png", "c.png"])
 
 
+@pytest.mark.e2e  # the `bore` command end to end
 def test_calibrate_cli(tmp_path, views):
     import cv2
     from typer.testing import CliRunner

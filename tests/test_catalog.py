@@ -17,6 +17,9 @@ from storage.store import Store
 from .pg import fresh_database, local_server
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 @pytest.fixture(scope="session")
 def pg_server():
     with local_server() as (url, why):

@@ -21,6 +21,9 @@ from storage.lease import owner_alive, this_owner
 
 from .test_catalog import catalog_url, pg_server  # noqa: F401  (fixtures: SQLite, and PostgreSQL when reachable)
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

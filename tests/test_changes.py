@@ -7,6 +7,9 @@ from tests.helpers import ingest, ingest_ok
 from sensors.simulator import Pit, ScanConfig, save_run, simulate_run
 from storage.store import Store
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 # a pit of 0.3 mm x 5 mm x 10 mm (depth x contour width x axial length): a Gaussian pit whose
 # +-2 sigma extent is 5 mm in s and 10 mm in z
 PIT = dict(depth_mm=0.3, sigma_s_mm=1.25, sigma_z_mm=2.5, mature_shots=1)

@@ -3,11 +3,14 @@ import json
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
 from sensors.runformat import read_run
 from sensors.simulator import ScanConfig, simulate_run
+
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
 
 
 def cli(*args):

@@ -20,6 +20,9 @@ from storage.store import Store
 from tests.helpers import ingest_ok
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 def cli(*args, **kw):
     return CliRunner().invoke(app, [str(a) for a in args], **kw)
 

@@ -353,6 +353,7 @@ def test_redis_refuses_a_client_without_its_password(tmp_path):
         assert "requirepass" in entry and "$$REDIS_PASSWORD" in entry and "--requirepass" not in entry
 
 
+@pytest.mark.e2e  # the `bore` command end to end
 def test_deploy_catalog_refuses_without_what_it_needs(tmp_path):
     from typer.testing import CliRunner
 

@@ -13,6 +13,9 @@ from sensors.devices.protocol import (DeviceError, DeviceProtocolError, DeviceRe
 from sensors.devices.virtual import Faults, start_virtual_system
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 def test_line_protocol():
     line = encode("7 STEP")
     assert line == b"7 STEP*%02X\n" % checksum(b"7 STEP")

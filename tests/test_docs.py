@@ -178,6 +178,7 @@ def example(tmp_path_factory):
     return done, work
 
 
+@pytest.mark.e2e  # the README's commands in a fresh folder
 def test_the_readmes_runnable_blocks_run(example):
     done, _ = example
     assert len(done) >= 3, "the worked example's blocks are marked <!-- runnable -->"
@@ -214,6 +215,7 @@ def store_views(example):
     return views
 
 
+@pytest.mark.e2e  # the README's commands in a fresh folder
 def test_the_views_table_names_exactly_the_stores_views(store_views):
     table = _views_table()
     assert len(table) == len(set(table)), f"a view twice in docs/views.md: {table}"
@@ -222,6 +224,7 @@ def test_the_views_table_names_exactly_the_stores_views(store_views):
         f"in the store but not in docs/views.md: {sorted(set(store_views) - set(table))}")
 
 
+@pytest.mark.e2e  # the README's commands in a fresh folder
 def test_the_column_lists_are_the_stores(store_views):
     listed = _columns_list()
     assert sorted(listed) == sorted(store_views)
@@ -229,6 +232,7 @@ def test_the_column_lists_are_the_stores(store_views):
     assert not wrong, "docs/views.md columns differ from DESCRIBE (listed, real): " + repr(wrong)
 
 
+@pytest.mark.e2e  # the README's commands in a fresh folder
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_every_view_an_example_query_names_exists(page, store_views):
     named = _sql_views(page.read_text("utf-8"))

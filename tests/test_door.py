@@ -21,6 +21,9 @@ from storage.store import Store
 from tests.helpers import ingest, ingest_ok, scale_profile
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 @pytest.fixture(scope="module")
 def base_run(tmp_path_factory, launcher):
     sim = simulate_run(launcher, 300, np.random.default_rng(7), ScanConfig(n_frames=40, points_per_frame=600))

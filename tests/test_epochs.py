@@ -23,6 +23,9 @@ from sensors.profiles import rail_insulator_profile
 from sensors.simulator import LauncherModel, ScanConfig, save_run, simulate_run
 from storage.store import Store
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 SMALL = ScanConfig(n_frames=60, points_per_frame=600)
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,6 +8,9 @@ from sensors.simulator import LauncherModel, ScanConfig, default_foreign_body, s
 from storage.store import Store
 from tests.helpers import ingest_ok
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 SHOTS = (0, 500, 1000, 1500, 2000)
 FB_SHOT = 1000
 DEPTH_TOL_UM = 50.0

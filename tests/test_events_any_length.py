@@ -57,6 +57,7 @@ def test_a_body_is_one_event_whatever_the_run_length(profile, n_frames, where):
     assert len(events) == 1 and events[0].kind == "deposit" and abs(events[0].depth_um + 5000) < 50
 
 
+@pytest.mark.e2e  # a store end to end
 def test_the_level_of_a_normal_run_is_its_block_medians(profile):
     """The contour check replaces no level of a run without a feature (a worn rail's level across
     the rail stays its own): the general level equals the plain block medians."""

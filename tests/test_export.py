@@ -19,6 +19,9 @@ from sensors.simulator import ScanConfig, default_foreign_body, save_run, simula
 from storage.store import Store
 from tests.helpers import ingest_ok
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 o3d = pytest.importorskip("open3d")
 RUN = "L01-000300-a"
 UM = 1e-3  # mm

@@ -32,6 +32,9 @@ from storage.store import Store
 from tests.helpers import ingest_ok
 from tests.tools import CHROMIUM_ARGS, chromium, cloudcompare, npm_modules
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 RUN = "L01-000300-a"
 HERE = Path(__file__).resolve().parent / "viewers"
 NPM = ("three@~0.187.0", "gltf-validator@2.0.0-dev.3.10", "playwright-core@^1.49.0")

@@ -132,6 +132,7 @@ def test_raw_run_format(rendered, tmp_path):
         read_raw_run(bad)
 
 
+@pytest.mark.e2e  # a store end to end
 def test_ingest_accepts_a_raw_run(rendered, tmp_path):
     from tests.helpers import ingest, ingest_ok
     from storage.store import Store
@@ -144,6 +145,7 @@ def test_ingest_accepts_a_raw_run(rendered, tmp_path):
     assert n > 0.8 * SCAN6.n_frames * 200
 
 
+@pytest.mark.e2e  # the `bore` command end to end
 def test_extract_cli_and_ingest_cli(rendered, tmp_path):
     from typer.testing import CliRunner
 

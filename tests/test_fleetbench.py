@@ -5,6 +5,7 @@ queries, the storage, a new run's refresh against the runs stored)."""
 from __future__ import annotations
 
 import pyarrow.parquet as pq
+import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
@@ -12,6 +13,8 @@ from pipelines.bench.fleet import FleetSpec, synthesise
 from pipelines.fleet import refresh_launcher
 from storage.store import Store
 from storage.tables import SCHEMAS
+
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
 
 
 def test_synthetic_fleet_has_the_real_schemas_and_layout(tmp_path):

@@ -201,6 +201,7 @@ def _fuzz(tmp_path, launcher, every: int):
     assert [r for r in Catalog(store_root=store.root).runs() if r["run_id"] == "kept-run"] == kept_row
 
 
+@pytest.mark.e2e  # a store end to end
 def test_a_sample_of_fuzzed_runs_is_ingested_or_refused_in_one_line(tmp_path, launcher):
     _fuzz(tmp_path, launcher, every=4)
 

@@ -22,6 +22,9 @@ from storage.fleet import FLEET_SCHEMAS, RUNS_FINGERPRINT_SQL
 from storage.store import Store
 from tests.helpers import scale_profile
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 SPEC = FleetSpec(launchers=1, inspections=9, frames=90, shots_per_inspection=1000, maintained_at=6, events_from=3,
                  pit_um_per_shot=(0.1, 0.3))
 

@@ -13,6 +13,9 @@ from typer.testing import CliRunner
 from pipelines.cli import app
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 def cli(*args):
     return CliRunner().invoke(app, [str(a) for a in args])
 

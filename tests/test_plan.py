@@ -19,6 +19,9 @@ from sensors.simulator import ScanConfig, save_run, simulate_run
 from storage.catalog import Catalog
 from storage.store import Store
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 SHOTS = (0, 300, 600, 900)
 SCAN = ScanConfig(n_frames=60, points_per_frame=800)
 

@@ -10,6 +10,9 @@ from pipelines.cli import app
 from sensors.simulator import ScanConfig, default_foreign_body, save_run, simulate_run
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 @pytest.fixture(scope="module")
 def small_store(tmp_path_factory, launcher):
     scan = ScanConfig(n_frames=60, points_per_frame=800)

@@ -25,6 +25,9 @@ from storage.store import Store
 from storage.views import VIEW_COLUMNS
 from tests.helpers import ingest_ok
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: libraries that a command which does not use them must not load

@@ -14,6 +14,9 @@ from storage import open_store
 from storage.base import BoreStore, sql_string
 from storage.store import Store
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 CONTRACT = {
     "runs": ["run_id", "launcher_id", "shot_count", "started_at", "n_frames", "profile_name"],
     "poses": ["run_id", "frame", "z_mm", "roll_rad", "tx_mm", "ty_mm", "rms_um", "iterations"],

@@ -14,6 +14,9 @@ import pytest
 from pipelines.bench.fleet import FleetSpec, _bins, synth_run_tables
 from storage.store import Store
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 RUN = "L01-000200-a"
 
 

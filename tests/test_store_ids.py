@@ -15,6 +15,9 @@ from storage.store import Store
 from storage.tables import DATASETS
 from tests.helpers import ingest, ingest_ok, store_tree
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 VIEWS = ("runs", "poses", "deviation", "straightness", "region_summary", "wear_trends", "alerts", "findings",
          "wear_rate_map")
 

@@ -19,6 +19,9 @@ from storage.manifest import LEGACY_FLEET
 from storage.store import Store
 from tests.test_incremental_refresh import bit_equal
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 SPEC = FleetSpec(launchers=2, inspections=3, frames=30)
 
 

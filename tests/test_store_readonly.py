@@ -15,6 +15,9 @@ from storage.store import Store
 from tests.helpers import ingest_ok, store_tree
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 @pytest.fixture()
 def stored(tmp_path, small_run):
     store = Store(tmp_path / "s")

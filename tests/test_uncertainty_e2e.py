@@ -17,6 +17,9 @@ from storage.open import open_store
 TY_U95, SPLIT = 14.0, 9.0
 
 
+pytestmark = pytest.mark.e2e  # a store or the `bore` command end to end: `make test`, not `make test-fast`
+
+
 def _stating(register):
     def run(run, config):
         reg = register(run, config)

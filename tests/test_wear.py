@@ -59,6 +59,7 @@ def truth_line(campaign, rail):
     return np.polyfit(SHOTS, y, 1)
 
 
+@pytest.mark.e2e  # a store end to end
 def test_p99_rate_of_the_rails_matches_the_truth(campaign):
     rates, truths = [], []
     for rail in RAIL_REGIONS:
@@ -76,6 +77,7 @@ def test_p99_rate_of_the_rails_matches_the_truth(campaign):
     assert abs(np.mean(rates) / np.mean(truths) - 1) < RATE_TOL
 
 
+@pytest.mark.e2e  # a store end to end
 @pytest.mark.parametrize("rail", RAIL_REGIONS)
 def test_forecast_of_500um_within_10pct_and_covered_by_the_90pct_interval(campaign, rail):
     slope, icpt = truth_line(campaign, rail)
@@ -111,6 +113,7 @@ def test_flat_noisy_metric_is_not_significant():
     assert tr.p_value > 0.05 or abs(tr.rate_um_per_shot) < 0.01
 
 
+@pytest.mark.e2e  # a store end to end
 def test_alerts_escalate_at_the_right_level_and_clear_after_maintenance(campaign):
     # expected level after each inspection, from the TRUE p99 of the upper rail
     lv = campaign["limits"].levels_for("upper_rail", "p99_um")
@@ -127,12 +130,14 @@ def test_alerts_escalate_at_the_right_level_and_clear_after_maintenance(campaign
     assert "LIMIT" in a["message"] and "cleared" in a["message"] and "upper rail" in a["message"]
 
 
+@pytest.mark.e2e  # a store end to end
 def test_trends_restart_after_maintenance(campaign):
     t = campaign["store"].query("SELECT * FROM wear_trends WHERE region = 'upper_rail' AND metric = 'p99_um'").to_pylist()[0]
     assert t["since_maintenance_shot_count"] == AFTER_SHOT and t["n_runs"] == 1
     assert "too little data" in t["status"]
 
 
+@pytest.mark.e2e  # a store end to end
 def test_wear_rate_map_restarts_after_maintenance(campaign):
     n = campaign["store"].query("SELECT count(rate_um_per_shot) AS n, max(n_runs) AS m FROM wear_rate_map").to_pylist()[0]
     assert n["n"] == 0 and n["m"] == 1  # one run since the maintenance: no rates yet
@@ -182,6 +187,7 @@ fleet = { watch = 2.0, warning = 3.0, limit = 5.0 }
     assert ("p99_um", "R0") not in alerts  # the level limits are never reached
 
 
+@pytest.mark.e2e  # a store end to end
 def test_steady_wear_with_glints_gives_no_findings_and_no_events(campaign):
     """Issue 12: 9 inspections, 0 to 2,000 shots, 0.8 % specular points, no local change beyond the
     general wear: nothing to report (the old grid gave 49 findings)."""
