@@ -85,18 +85,27 @@ def size_run(run: Run, reg: RegistrationResult, grid: DeviationGrid, config: Pip
     return flag_size_events(bore_size(run.points, reg, run.profile, config.size), run.profile, grid)
 
 
+def timed_size_run(run: Run, reg: RegistrationResult, grid: DeviationGrid,
+                   config: PipelineConfig) -> tuple[BoreSize, float]:
+    """:func:`size_run` and the seconds it took (a run's ``size_s``)."""
+    t0 = time.perf_counter()
+    size = size_run(run, reg, grid, config)
+    return size, time.perf_counter() - t0
+
+
 def finish_results(run: Run, config: PipelineConfig, reg: RegistrationResult, grid: DeviationGrid,
                    st: Straightness, st_warnings: tuple[str, ...], summary: RegionSummary,
-                   timings_s: dict) -> RunResults:
-    """Collect the stages' outputs into ``RunResults`` (with the run's warnings); the bore's size is
-    computed here, from the poses and the grid (every front end comes through here)."""
+                   timings_s: dict, size: tuple[BoreSize, float] | None = None) -> RunResults:
+    """Collect the stages' outputs into ``RunResults`` (with the run's warnings). The bore's size is
+    computed here from the poses and the grid (:func:`timed_size_run`) unless ``size`` brings it
+    (Dagster computes it in its ``region_summary`` step, outside the store write): every front end
+    comes through here."""
     warnings = tuple(st_warnings)
     n_bad = int((~reg.converged).sum())
     if n_bad:
         warnings += (f"{n_bad} frame(s) did not converge or could not be registered",)
-    t0 = time.perf_counter()
-    size = size_run(run, reg, grid, config)
-    timings_s = dict(timings_s, size_s=time.perf_counter() - t0)
+    size, size_s = size if size is not None else timed_size_run(run, reg, grid, config)
+    timings_s = dict(timings_s, size_s=size_s)
     return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s),
                       registration_quality(grid), size, size_summary(size))
 

@@ -2,8 +2,11 @@
 
     validated_run -> registered_poses -> deviation_grid -> straightness -> region_summary -> stored_run
 
+(``region_summary`` also computes the bore's size, which needs the points, the poses and the grid:
+``stored_run`` only writes, in the pool that serialises the store's writers.)
+
 Each loads its inputs, calls ONE stage function of the service (``service.begin`` + ``validate``,
-``processing.register_run`` / ``grid_run`` / ``straightness_run`` / ``summarise_run``,
+``processing.register_run`` / ``grid_run`` / ``straightness_run`` / ``summarise_run`` + ``timed_size_run``,
 ``service.store_run``: the stages ``service.ingest_run`` runs in order), applies that stage's checks
 (``pipelines.checks.run_checks`` -> ``service.apply_checks``, which records the verdicts in the
 catalog and, on a blocking failure, marks the run failed) and returns metadata. A blocking check that
@@ -15,7 +18,7 @@ filesystem IO manager; only ``stored_run`` writes to the store (pool ``bore_stor
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import dagster as dg
 import numpy as np
@@ -150,14 +153,29 @@ def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validate
     yield from _checked(bore, cat, run_id, "straightness", run=validated_run.run)
 
 
+class Summaries(NamedTuple):
+    """``region_summary``'s output: the region summary and the bore's size (with its seconds)."""
+
+    summary: object  # analytics.deviation.RegionSummary
+    size: tuple  # (analytics.boresize.BoreSize, size_s)
+
+
 @_asset()
-def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, deviation_grid):
-    """Per contour region: mean, 1st/99th percentile, min and max deviation (um)."""
-    s = _guard(context, bore.catalog(), context.partition_key, lambda: processing.summarise_run(deviation_grid))
+def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, validated_run: ValidatedRun,
+                   registered_poses, deviation_grid):
+    """Per contour region: mean, 1st/99th percentile, min and max deviation (um); and the bore's height
+    and width per frame (``processing.timed_size_run``)."""
+    def work() -> Summaries:
+        return Summaries(processing.summarise_run(deviation_grid), processing.timed_size_run(
+            validated_run.run, registered_poses, deviation_grid, validated_run.config))
+
+    out = _guard(context, bore.catalog(), context.partition_key, work)
+    s = out.summary
     table = "\n".join(["| region | mean_um | p99_um | min_um |", "|---|---|---|---|"] +
                       [f"| {r} | {m:.1f} | {p:.1f} | {lo:.1f} |"
                        for r, m, p, lo in zip(s.region, s.mean_um, s.p99_um, s.min_um)])
-    return dg.Output(s, metadata={"regions": len(s.region), "summary": dg.MetadataValue.md(table)})
+    return dg.Output(out, metadata={"regions": len(s.region), "summary": dg.MetadataValue.md(table),
+                                    "size_s": float(out.size[1])})
 
 
 @_asset(pool="bore_store")
@@ -171,7 +189,7 @@ def stored_run(context: dg.AssetExecutionContext, bore: BoreResource, validated_
     run, config = validated_run.run, validated_run.config
     st, st_warnings = straightness
     results = processing.finish_results(run, config, registered_poses, deviation_grid, st, st_warnings,
-                                        region_summary, {})
+                                        region_summary.summary, {}, size=region_summary.size)
     # the verdicts are in the catalog already (service.apply_checks, stage by stage)
     rep = _guard(context, cat, run_id, lambda: service.store_run(store, cat, results, validated_run.source, t0))
     return dg.MaterializeResult(metadata=metadata({
