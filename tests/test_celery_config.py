@@ -49,6 +49,33 @@ def test_the_workers_app_and_the_executor_agree(monkeypatch):
     assert app.conf.task_acks_late is True and app.conf.task_reject_on_worker_lost is True
     assert app.conf.broker_transport_options["visibility_timeout"] == 42.0
     assert "execute_plan" in app.tasks  # the task the executor submits (dagster_celery.tasks)
+    # ours, which keeps one instance per worker process (pipelines/dagster/celery_app.py), not upstream's
+    assert app.tasks["execute_plan"].run.__module__ == "pipelines.dagster.celery_app"
+
+
+def test_a_worker_process_builds_one_instance_per_ref_with_pooled_connections(tmp_path, monkeypatch):
+    """Steps of a worker reuse the instance of their ref, pooled once (the upstream task built one per
+    step, each PostgreSQL query on a new connection); another ref gets its own."""
+    from pipelines.dagster import celery_app
+
+    pooled = []
+    monkeypatch.setattr(dg.DagsterInstance, "optimize_for_webserver",
+                        lambda self, *args: pooled.append((self, args)))
+    monkeypatch.setattr(celery_app, "_instances", {})
+    for h in ("a", "b"):
+        (tmp_path / h).mkdir()
+    refs = [dg.DagsterInstance.local_temp(str(tmp_path / h)).get_ref() for h in ("a", "b")]
+    try:
+        a = celery_app._instance(refs[0])
+        assert celery_app._instance(refs[0]) is a
+        b = celery_app._instance(refs[1])
+        assert b is not a and celery_app._instance(refs[1]) is b
+        pool = celery_app.POOL
+        assert pooled == [(a, (pool["statement_timeout"], pool["pool_recycle"], pool["max_overflow"])),
+                          (b, (pool["statement_timeout"], pool["pool_recycle"], pool["max_overflow"]))]
+    finally:
+        for inst in celery_app._instances.values():
+            inst.dispose()
 
 
 def test_jobs_keep_their_names_and_run_on_celery():
