@@ -17,6 +17,8 @@ storage:
 run_coordinator:
   module: dagster.core.run_coordinator
   class: QueuedRunCoordinator
+  config:
+    dequeue_interval_seconds: 2   # Dagster's default, 5 s, is added to every run's latency
 
 run_launcher:
   module: dagster.core.launcher

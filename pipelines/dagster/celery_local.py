@@ -211,9 +211,10 @@ def create_database(server_url: str, name: str) -> str:
 def instance_yaml(dagster_pg_url: str, max_concurrent_runs: Optional[int] = None) -> str:
     """The Dagster instance of the cluster: PostgreSQL storage, pool ``bore_store`` limited to one step;
     with ``max_concurrent_runs``, the run queue of deploy/dagster.yaml (``QueuedRunCoordinator``, that
-    many runs at once), which the daemon drains."""
+    many runs at once, looked at every 2 s), which the daemon drains."""
     queue = ("" if max_concurrent_runs is None else
-             "run_coordinator:\n  module: dagster._core.run_coordinator\n  class: QueuedRunCoordinator\n")
+             "run_coordinator:\n  module: dagster._core.run_coordinator\n  class: QueuedRunCoordinator\n"
+             "  config:\n    dequeue_interval_seconds: 2\n")
     runs = "" if max_concurrent_runs is None else f"  runs:\n    max_concurrent_runs: {int(max_concurrent_runs)}\n"
     return (f"storage:\n  postgres:\n    postgres_url: {dagster_pg_url}\n"
             "concurrency:\n  pools:\n    default_limit: 1\n" + runs + queue +
