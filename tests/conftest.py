@@ -68,8 +68,23 @@ def small_run(tmp_path_factory, launcher):
     return d
 
 
+#: the order in which files start, heaviest kind first (longest-processing-time-first scheduling): a
+#: file's kind is that of its heaviest test. `make test` measured 2026-12-24: the slow and distributed
+#: files take 50-140 s each, the Dagster / S3 / PostgreSQL ones 35-80 s, the end-to-end ones up to 50 s
+KIND_ORDER = (("slow", "soak", "distributed"), ("dagster", "s3", "postgres"), ("e2e",))
+
+
+def _kind(item) -> int:
+    return next((k for k, names in enumerate(KIND_ORDER) if any(item.get_closest_marker(n) for n in names)),
+                len(KIND_ORDER))
+
+
 def pytest_collection_modifyitems(config, items):
-    """The files holding slow tests first (each file's tests in their order): `make test`'s workers
-    (pytest-xdist, ``--dist loadfile``) then start the long files at once instead of ending on them."""
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)
+    """The heaviest files first (each file's tests in their order, files of one kind by name): `make
+    test`'s workers (pytest-xdist, ``--dist loadfile --no-loadscope-reorder``: xdist would otherwise
+    reorder the files by their number of tests) then start the long files at once instead of ending on
+    them."""
+    kind: dict = {}
+    for item in items:
+        kind[item.path] = min(kind.get(item.path, len(KIND_ORDER)), _kind(item))
+    items.sort(key=lambda item: kind[item.path])
