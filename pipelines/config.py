@@ -53,11 +53,21 @@ class PipelineConfig:
         if unknown:
             raise ConfigError(f"unknown setting(s) {sorted(unknown)}; expected registration, deviation, "
                               "min_points_per_frame, events, size, straightness")
-        reg = {k: v for k, v in (doc.get("registration") or {}).items() if k != "step_rule_effective"}
+        def section(name: str) -> dict:
+            # absent or null: the stage's defaults; anything else must be an object of settings
+            value = doc.get(name)
+            if value is None:
+                return {}
+            if not isinstance(value, dict):
+                raise ConfigError(f"expected an object of {name} settings, got {type(value).__name__} {value!r:.40}",
+                                  field=name)
+            return value
+
+        reg = {k: v for k, v in section("registration").items() if k != "step_rule_effective"}
         try:
-            return cls(RegistrationConfig(**reg), DeviationConfig(**(doc.get("deviation") or {})),
-                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME), EventConfig(**(doc.get("events") or {})),
-                       SizeConfig(**(doc.get("size") or {})), StraightnessConfig(**(doc.get("straightness") or {})))
+            return cls(RegistrationConfig(**reg), DeviationConfig(**section("deviation")),
+                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME), EventConfig(**section("events")),
+                       SizeConfig(**section("size")), StraightnessConfig(**section("straightness")))
         except (TypeError, AttributeError) as exc:
             raise ConfigError(f"unknown or malformed setting: {exc}") from None
 

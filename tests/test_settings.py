@@ -52,3 +52,27 @@ def test_bore_limits_is_honoured_by_every_door(tmp_path, monkeypatch):
     monkeypatch.setenv("BORE_LIMITS", str(mine))
     assert load_limits(tmp_path).source == str(mine)  # ingest, refresh, report and the demo call this
     assert load_limits(tmp_path, EXAMPLE_LIMITS).source == str(EXAMPLE_LIMITS)  # an option beats the setting
+
+
+def test_a_stage_section_that_is_not_an_object_is_refused_naming_the_file_and_section(tmp_path):
+    """A section given as a list, a number, a string or false was read as the stage's defaults (an
+    empty one) or failed with Python's words; it is refused naming the file and the section. Absent or
+    null still means the defaults."""
+    import json
+
+    import pytest
+
+    from analytics.errors import ConfigError
+    from pipelines.config import PipelineConfig, load_pipeline_config
+
+    f = tmp_path / "settings.json"
+    for section in ("registration", "deviation", "events", "size", "straightness"):
+        for bad in ([], [1], 0, 3, "grid", False, True):
+            f.write_text(json.dumps({section: bad}))
+            with pytest.raises(ConfigError) as err:
+                load_pipeline_config(f)
+            msg = str(err.value)
+            assert str(f) in msg and f"field '{section}'" in msg and "expected an object" in msg, msg
+        f.write_text(json.dumps({section: None}))
+        assert load_pipeline_config(f) == PipelineConfig()
+    assert load_pipeline_config(None) == PipelineConfig.from_dict({})
