@@ -12,11 +12,12 @@ DEMO_DIR ?= demo-output
 TEST_WORKERS ?= 3
 # --no-loadscope-reorder: the files in the order tests/conftest.py gives (the heaviest first), not
 # xdist's (the most tests first, which left the long Celery and Dagster files to the end)
-XDIST = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder)
+xdist = $(if $(filter 0,$(1)),,-n $(1) --dist loadfile --no-loadscope-reorder)
+XDIST = $(call xdist,$(TEST_WORKERS))
 # `make test-fast` computes rather than waits: two workers for two cores (46 s against 51 s with three,
 # one quiet sitting, 2026-12-24)
 FAST_WORKERS ?= 2
-XDIST_FAST = $(if $(filter 0,$(FAST_WORKERS)),,-n $(FAST_WORKERS) --dist loadfile --no-loadscope-reorder)
+XDIST_FAST = $(call xdist,$(FAST_WORKERS))
 
 .PHONY: demo test test-fast test-soak warm-kernels install system-deps clean dagster deploy-init
 

@@ -105,8 +105,7 @@ def finish_results(run: Run, config: PipelineConfig, reg: RegistrationResult, gr
     if n_bad:
         warnings += (f"{n_bad} frame(s) did not converge or could not be registered",)
     size, size_s = size if size is not None else timed_size_run(run, reg, grid, config)
-    timings_s = dict(timings_s, size_s=size_s)
-    return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s),
+    return RunResults(run, config, frame_z_mm(run), reg, grid, st, summary, warnings, dict(timings_s, size_s=size_s),
                       registration_quality(grid), size, size_summary(size))
 
 
