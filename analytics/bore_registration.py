@@ -104,7 +104,7 @@ def grid_settings(config: RegistrationConfig) -> dict:
     return dict(rail_terms=config.grid_wear_terms, smooth_frames=config.grid_smooth_frames,
               insulator_terms=config.grid_insulator_terms, tukey_k=config.grid_tukey_k,
               min_scale_um=config.grid_min_scale_um, hold_drop_cells=config.grid_hold_drop_cells,
-              rail_tilt=config.grid_rail_tilt)
+              rail_tilt=config.grid_rail_tilt, difference_terms=config.grid_difference_terms)
 
 
 def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,

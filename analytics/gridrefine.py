@@ -257,22 +257,24 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
         g = (w * d) @ a
         ok = (w > 0).sum(1) > p + 2
         h[~ok] = np.eye(p)
-        x = np.linalg.solve(h, g[..., None])[..., 0]
+        last = it == n_iter
+        rhs = g[..., None]
+        if last and pose_cov:
+            # the pose's diagonal of the inverse normal matrix, (F, 3): three more right-hand sides of
+            # the same factorisation, not the whole inverse (P = 19-29 columns)
+            rhs = np.concatenate([rhs, np.broadcast_to(np.eye(p)[:, :3], (f, p, 3))], axis=2)
+        sol = np.linalg.solve(h, rhs)
+        x = sol[..., 0]
         x[~ok] = 0.0
         res = d - x @ a.T
-        if it == n_iter:
+        if last:
             break
         if scale is None or it > 0:
             mad = masked_median(np.abs(res), m & (w > 0))
             scale = np.maximum(np.nan_to_num(1.482602218505602 * mad, nan=min_scale_um), min_scale_um)
         z = res / (k_tukey * scale[:, None])
         w = np.where(m & (np.abs(z) < 1.0), (1.0 - z * z) ** 2, 0.0)
-    # the pose's diagonal of the inverse normal matrix, (F, 3): three right-hand sides, not the whole
-    # inverse (P = 19-25 columns; with the model-order pass's, the inverses were a third of the fit)
-    hinv_pose = None
-    if pose_cov:
-        e3 = np.broadcast_to(np.eye(p)[:, :3], (f, p, 3))
-        hinv_pose = np.linalg.solve(h, e3)[:, np.arange(3), np.arange(3)]
+    hinv_pose = sol[:, np.arange(3), 1 + np.arange(3)] if pose_cov else None
     n_eff = (w > 0).sum(1)
     s2 = (w * res * res).sum(1) / np.maximum(w.sum(1) * (n_eff - p) / np.maximum(n_eff, 1), 1e-300)
     return x, w, scale, hinv_pose, s2, ok
@@ -303,7 +305,7 @@ def grid_refine(grid: DeviationGrid, profile: BoreProfile, **kw) -> GridRefineme
 
 def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 5, insulator_terms: int = 4,
                 smooth_frames: int = 11, tukey_k: float = 4.685, min_scale_um: float = 2.0,
-                hold_drop_cells: int = 16, rail_tilt: str = "common",
+                hold_drop_cells: int = 16, rail_tilt: str = "common", difference_terms: int = 0,
                 order: np.ndarray | None = None) -> GridRefinement:
     """Refine the poses of a run from its deviation grid at the fine poses (eq. G1-G3).
 
@@ -331,15 +333,26 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
         on = grid.bins.segment[des.cells] == seg
         both &= ((w1 > 0) & on[None, :]).sum(1) >= rail_terms + MIN_RAIL_CELLS_EXTRA
     ok1 &= both
-    # the model-order term: the same pass 1 with two more wear terms per rail and on the insulators
-    des2 = grid_design(grid.bins, profile, rail_terms + 2, insulator_terms + 2, rail_tilt)
+    # pass 1b, one solve with pass 1's weights and more terms: ``difference_terms`` per rail (or, when
+    # that is not above K, K + 2) and two more on the insulators. The change of its pose from pass 1's
+    # is the model-order term of eq. G3; with ``difference_terms`` > K it also gives the difference
+    # between the rails' shapes that pass 2 holds: the part of a narrow, unequal wear peak that K
+    # terms misfit differs between the rails and reaches ty, and the extra terms' noise is what the
+    # running median takes out
+    fine_rails = difference_terms > rail_terms
+    des2 = grid_design(grid.bins, profile, difference_terms if fine_rails else rail_terms + 2, insulator_terms + 2,
+                       rail_tilt)
     a2 = np.concatenate([-des2.pose, des2.wear], axis=1)
-    x2, *_ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1, n_iter=0, pose_cov=False)
+    x2, _, _, hi2, s22, _ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1, n_iter=0, pose_cov=fine_rails)
     var1 = s21[:, None] * hi1
 
     # pass 2: the difference between the rails' shapes held at its running median; the pose with
     # everything the two rails (and insulators) share free per frame
     sym, anti, a_anti = _split_shapes(des, x1[:, 3:])
+    x_d, var_d = x1, var1
+    if fine_rails:
+        x_d, var_d = x2, s22[:, None] * hi2
+        _, anti, a_anti = _split_shapes(des2, x2[:, 3:])
     held_s = running_median(a_anti, smooth_frames, order, ok1)
     held_s = np.where(np.isfinite(held_s), held_s, a_anti)
     d2 = np.where(m, d - held_s @ anti.T, 0.0)
@@ -353,11 +366,15 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # what the held wear carries of pass 1's noise: the fit's own variance, or, when larger, the
     # scatter of pass 1 about pass 2 measured over the run (cells' errors are correlated, the
     # covariance alone understates it); a median of n_w frames keeps 1.2533^2 / n_w of it
-    diff = (x1[:, :3] - x3)[ok1 & ok3]
-    emp = (1.482602218505602 * np.median(np.abs(diff - np.median(diff, 0)), 0)) ** 2 if diff.shape[0] >= 5 \
-        else np.zeros(3)
-    lf = np.maximum(var1, emp[None, :]) * (1.2533 ** 2 / max(smooth_frames, 1))
-    var = np.where(held[:, None], np.maximum(var1, emp[None, :]), var2 + lf)
+    # (the difference's own pass: K terms, or ``difference_terms``); a frame that keeps its pass-1
+    # pose carries pass 1's noise whole
+    def scatter(x):
+        diff = (x[:, :3] - x3)[ok1 & ok3]
+        return (1.482602218505602 * np.median(np.abs(diff - np.median(diff, 0)), 0)) ** 2 if diff.shape[0] >= 5 \
+            else np.zeros(3)
+
+    lf = np.maximum(var_d, scatter(x_d)[None, :]) * (1.2533 ** 2 / max(smooth_frames, 1))
+    var = np.where(held[:, None], np.maximum(var1, scatter(x1)[None, :]), var2 + lf)
 
     order_term = running_median(np.abs(x2[:, :3] - x1[:, :3]), smooth_frames, order, ok1)
     order_term = np.nan_to_num(order_term, nan=0.0)

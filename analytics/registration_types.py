@@ -50,9 +50,11 @@ class RegistrationConfig:
       on both rails at their edges (what a profile cannot tell from an offset), then the pose alone
       with the wear held at its running median over ``grid_smooth_frames`` frames; each pose gets its
       95 % uncertainty, including the bound of what the data cannot separate. ``grid_wear_terms``
-      (K, shape terms per rail), ``grid_insulator_terms``, ``grid_tukey_k`` (biweight constant over
-      the frame's robust scale, at least ``grid_min_scale_um``), ``grid_hold_drop_cells``. Chosen on
-      the tuning split of :mod:`sensors.family` (docs/accuracy.md).
+      (K, shape terms per rail), ``grid_difference_terms`` (terms per rail of the held difference
+      between the two rails' shapes, default 7; at most K: K), ``grid_insulator_terms``,
+      ``grid_tukey_k`` (biweight constant over the frame's robust scale, at least
+      ``grid_min_scale_um``), ``grid_hold_drop_cells``. Chosen on the tuning split of
+      :mod:`sensors.family` (docs/accuracy.md).
     * ``"wear"``: a robust point-to-line fit (Tukey biweight of scale ``refine_scale_um``,
       default 40 um, four times the point noise) of the pose together with each rail's wear,
       ``(1 - u^2)`` times a polynomial of ``wear_terms`` (default 3) terms across the rail, so that the
@@ -90,6 +92,7 @@ class RegistrationConfig:
     grid_wear_terms: int = 5
     grid_insulator_terms: int = 4
     grid_smooth_frames: int = 11
+    grid_difference_terms: int = 7
     grid_tukey_k: float = 4.685
     grid_min_scale_um: float = 2.0
     grid_hold_drop_cells: int = 16
@@ -108,6 +111,9 @@ class RegistrationConfig:
         if not 1 <= self.grid_wear_terms <= 8 or not 1 <= self.grid_insulator_terms <= 8:
             raise ConfigError(f"expected 1 <= grid_wear_terms, grid_insulator_terms <= 8, got "
                               f"{self.grid_wear_terms}, {self.grid_insulator_terms}", field="registration.grid_wear_terms")
+        if not 0 <= self.grid_difference_terms <= 10:
+            raise ConfigError(f"expected 0 <= grid_difference_terms <= 10, got {self.grid_difference_terms}",
+                              field="registration.grid_difference_terms")
         if self.grid_smooth_frames < 1 or self.grid_hold_drop_cells < 0:
             raise ConfigError(f"expected grid_smooth_frames >= 1 and grid_hold_drop_cells >= 0, got "
                               f"{self.grid_smooth_frames}, {self.grid_hold_drop_cells}",
