@@ -51,7 +51,7 @@ class RegistrationConfig:
       with the wear held at its running median over ``grid_smooth_frames`` frames; each pose gets its
       95 % uncertainty, including the bound of what the data cannot separate. ``grid_wear_terms``
       (K, shape terms per rail), ``grid_difference_terms`` (terms per rail of the held difference
-      between the two rails' shapes, default 7; at most K: K), ``grid_insulator_terms``,
+      between the two rails' shapes; default 0, and any value up to K: K terms, pass 1's own), ``grid_insulator_terms``,
       ``grid_tukey_k`` (biweight constant over the frame's robust scale, at least
       ``grid_min_scale_um``), ``grid_hold_drop_cells``. Chosen on the tuning split of
       :mod:`sensors.family` (docs/accuracy.md).
@@ -92,7 +92,7 @@ class RegistrationConfig:
     grid_wear_terms: int = 5
     grid_insulator_terms: int = 4
     grid_smooth_frames: int = 11
-    grid_difference_terms: int = 7
+    grid_difference_terms: int = 0
     grid_tukey_k: float = 4.685
     grid_min_scale_um: float = 2.0
     grid_hold_drop_cells: int = 16
