@@ -88,6 +88,9 @@ GRID_IRLS = 3
 K95 = 1.959963984540054
 #: a frame is refined when each rail keeps at least ``rail_terms`` + this many cells in pass 1
 MIN_RAIL_CELLS_EXTRA = 6
+#: eq. G2b: a frame holds the rails' difference with ``difference_terms`` terms where pass 1's offset
+#: moves, with the model's two more terms, by more than this many standard errors along the run
+DIFFERENCE_Z = 3.0
 #: how the rails' lean (a wear term linear across the rail, not zero at its edges) is modelled
 RAIL_TILTS = ("common", "per_rail")
 
@@ -336,9 +339,7 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # pass 1b, one solve with pass 1's weights and more terms: ``difference_terms`` per rail (or, when
     # that is not above K, K + 2) and two more on the insulators. The change of its pose from pass 1's
     # is the model-order term of eq. G3; with ``difference_terms`` > K it also gives the difference
-    # between the rails' shapes that pass 2 holds: the part of a narrow, unequal wear peak that K
-    # terms misfit differs between the rails and reaches ty, and the extra terms' noise is what the
-    # running median takes out
+    # between the rails' shapes for the frames where K terms misfit (eq. G2b, below)
     fine_rails = difference_terms > rail_terms
     des2 = grid_design(grid.bins, profile, difference_terms if fine_rails else rail_terms + 2, insulator_terms + 2,
                        rail_tilt)
@@ -349,13 +350,32 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # pass 2: the difference between the rails' shapes held at its running median; the pose with
     # everything the two rails (and insulators) share free per frame
     sym, anti, a_anti = _split_shapes(des, x1[:, 3:])
-    x_d, var_d = x1, var1
-    if fine_rails:
-        x_d, var_d = x2, s22[:, None] * hi2
-        _, anti, a_anti = _split_shapes(des2, x2[:, 3:])
     held_s = running_median(a_anti, smooth_frames, order, ok1)
-    held_s = np.where(np.isfinite(held_s), held_s, a_anti)
-    d2 = np.where(m, d - held_s @ anti.T, 0.0)
+    held_cells = np.where(np.isfinite(held_s), held_s, a_anti) @ anti.T
+    fine = np.zeros(f, dtype=bool)
+    if fine_rails:
+        # eq. G2b: where K terms misfit the rails, the offset of pass 1 moves when the model gets
+        # more terms, the same way over many frames (a narrow, unequal wear peak: 7-11 um at 1,500-
+        # 3,000 shots); where they do not, it moves only by noise, which on sparse profiles is
+        # large and which the more-terms difference would add to every pose. So a run holds the
+        # difference of pass 1b where the running median of that move of ty is significant over
+        # the run, its median magnitude more than DIFFERENCE_Z standard errors (1.2533 sigma /
+        # sqrt(n_w), sigma the run's robust scatter of the move about its running median), and
+        # pass 1's otherwise. Per run, not per frame: a frame's window passes the test by chance
+        # often enough on sparse profiles, and there the more-terms difference is at its worst
+        move = np.where(ok1, x2[:, 2] - x1[:, 2], np.nan)
+        sys_move = running_median(move, smooth_frames, order, ok1)
+        resid = (move - sys_move)[ok1 & np.isfinite(sys_move)]
+        if resid.size >= 5:
+            se = 1.2533 * 1.482602218505602 * np.median(np.abs(resid - np.median(resid))) / np.sqrt(max(smooth_frames, 1))
+            typical = float(np.median(np.abs(sys_move[ok1 & np.isfinite(sys_move)])))
+            fine = ok1 if typical > DIFFERENCE_Z * se else fine
+        if fine.any():
+            _, anti_d, a_anti_d = _split_shapes(des2, x2[:, 3:])
+            held_d = running_median(a_anti_d, smooth_frames, order, ok1)
+            held_cells = np.where(fine[:, None], np.where(np.isfinite(held_d), held_d, a_anti_d) @ anti_d.T,
+                                  held_cells)
+    d2 = np.where(m, d - held_cells, 0.0)
     x3, w3, sc3, hi3, s23, ok3 = _irls(d2, m, np.concatenate([-des.pose, sym], axis=1), tukey_k, min_scale_um,
                                        w0=w1, scale0=sc1, n_iter=GRID_IRLS - 1)
     x3 = x3[:, :3]
@@ -366,15 +386,16 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # what the held wear carries of pass 1's noise: the fit's own variance, or, when larger, the
     # scatter of pass 1 about pass 2 measured over the run (cells' errors are correlated, the
     # covariance alone understates it); a median of n_w frames keeps 1.2533^2 / n_w of it
-    # (the difference's own pass: K terms, or ``difference_terms``); a frame that keeps its pass-1
-    # pose carries pass 1's noise whole
+    # (the difference's own pass: pass 1, or pass 1b on the frames of eq. G2b); a frame that keeps
+    # its pass-1 pose carries pass 1's noise whole
     def scatter(x):
         diff = (x[:, :3] - x3)[ok1 & ok3]
         return (1.482602218505602 * np.median(np.abs(diff - np.median(diff, 0)), 0)) ** 2 if diff.shape[0] >= 5 \
             else np.zeros(3)
 
-    lf = np.maximum(var_d, scatter(x_d)[None, :]) * (1.2533 ** 2 / max(smooth_frames, 1))
-    var = np.where(held[:, None], np.maximum(var1, scatter(x1)[None, :]), var2 + lf)
+    v1 = np.maximum(var1, scatter(x1)[None, :])
+    vd = np.where(fine[:, None], np.maximum(s22[:, None] * hi2, scatter(x2)[None, :]), v1) if fine.any() else v1
+    var = np.where(held[:, None], v1, var2 + vd * (1.2533 ** 2 / max(smooth_frames, 1)))
 
     order_term = running_median(np.abs(x2[:, :3] - x1[:, :3]), smooth_frames, order, ok1)
     order_term = np.nan_to_num(order_term, nan=0.0)

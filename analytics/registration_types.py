@@ -92,7 +92,7 @@ class RegistrationConfig:
     grid_wear_terms: int = 5
     grid_insulator_terms: int = 4
     grid_smooth_frames: int = 11
-    grid_difference_terms: int = 0
+    grid_difference_terms: int = 7
     grid_tukey_k: float = 4.685
     grid_min_scale_um: float = 2.0
     grid_hold_drop_cells: int = 16
