@@ -51,6 +51,16 @@ within the window: a band's edge, a gouge) keeps its pass-1 pose. A frame with f
 ``rail_terms + MIN_RAIL_CELLS_EXTRA`` cells on either rail is not refined (no gauge): it keeps its
 fine pose and states no uncertainty.
 
+Eq. G2b, where K terms misfit. Only the rails' shape *difference* reaches ty, and K terms misfit a
+narrow, unequal wear peak (a contact band half the rail's width, worn 480 / 270 um). Pass 1b (the
+model-order pass below: pass 1's weights, ``difference_terms`` rail terms, one solve) follows it
+better, and where it does, pass 1's ty moves with the order the same way over many frames. So a run
+holds pass 1b's difference instead of pass 1's when the running median of that move (ty of pass 1b
+minus ty of pass 1) has a median magnitude over the run above ``DIFFERENCE_Z`` standard errors
+(1.2533 sigma / sqrt(n_w), sigma its robust scatter about the running median). Elsewhere the move is
+noise, and holding more terms would only add it: on sparse profiles (600 points a frame) it doubled
+the ty error.
+
 Uncertainty (eq. G3, per frame, 95 %): ``u95(q) = 1.96 sqrt(var_2(q) + 1.2533^2 v_1(q) / n_w) + b(q)``
 for q in (roll, tx, ty): ``var_2`` the pose variance of pass 2 (``s^2 (A' W A)^-1``, s the weighted
 residual RMS), ``v_1`` the larger of pass 1's and of the scatter of pass 1 about pass 2 over the run
@@ -88,8 +98,8 @@ GRID_IRLS = 3
 K95 = 1.959963984540054
 #: a frame is refined when each rail keeps at least ``rail_terms`` + this many cells in pass 1
 MIN_RAIL_CELLS_EXTRA = 6
-#: eq. G2b: a frame holds the rails' difference with ``difference_terms`` terms where pass 1's offset
-#: moves, with the model's two more terms, by more than this many standard errors along the run
+#: eq. G2b: a run holds the rails' difference with ``difference_terms`` terms where pass 1's offset
+#: moves, when the model gets more terms, by more than this many standard errors over the run
 DIFFERENCE_Z = 3.0
 #: how the rails' lean (a wear term linear across the rail, not zero at its edges) is modelled
 RAIL_TILTS = ("common", "per_rail")
@@ -367,7 +377,8 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
         sys_move = running_median(move, smooth_frames, order, ok1)
         resid = (move - sys_move)[ok1 & np.isfinite(sys_move)]
         if resid.size >= 5:
-            se = 1.2533 * 1.482602218505602 * np.median(np.abs(resid - np.median(resid))) / np.sqrt(max(smooth_frames, 1))
+            sigma = 1.482602218505602 * np.median(np.abs(resid - np.median(resid)))
+            se = 1.2533 * sigma / np.sqrt(max(smooth_frames, 1))
             typical = float(np.median(np.abs(sys_move[ok1 & np.isfinite(sys_move)])))
             fine = ok1 if typical > DIFFERENCE_Z * se else fine
         if fine.any():

@@ -50,8 +50,9 @@ class RegistrationConfig:
       on both rails at their edges (what a profile cannot tell from an offset), then the pose alone
       with the wear held at its running median over ``grid_smooth_frames`` frames; each pose gets its
       95 % uncertainty, including the bound of what the data cannot separate. ``grid_wear_terms``
-      (K, shape terms per rail), ``grid_difference_terms`` (terms per rail of the held difference
-      between the two rails' shapes; default 0, and any value up to K: K terms, pass 1's own), ``grid_insulator_terms``,
+      (K, shape terms per rail), ``grid_difference_terms`` (default 7: terms per rail of the difference
+      between the two rails' shapes that a run holds where K terms misfit, eq. G2b; 0 or at most K:
+      always pass 1's own K), ``grid_insulator_terms``,
       ``grid_tukey_k`` (biweight constant over the frame's robust scale, at least
       ``grid_min_scale_um``), ``grid_hold_drop_cells``. Chosen on the tuning split of
       :mod:`sensors.family` (docs/accuracy.md).

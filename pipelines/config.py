@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from analytics.boresize import SizeConfig
@@ -53,21 +53,34 @@ class PipelineConfig:
         if unknown:
             raise ConfigError(f"unknown setting(s) {sorted(unknown)}; expected registration, deviation, "
                               "min_points_per_frame, events, size, straightness")
-        def section(name: str) -> dict:
-            # absent or null: the stage's defaults; anything else must be an object of settings
+        def section(name: str, stage) -> dict:
+            # absent or null: the stage's defaults; anything else must be an object of settings, each
+            # of the type of its default (a whole number where the default is one, never a bool for a
+            # number, a number for a float, text for text)
             value = doc.get(name)
             if value is None:
                 return {}
             if not isinstance(value, dict):
                 raise ConfigError(f"expected an object of {name} settings, got {type(value).__name__} {value!r:.40}",
                                   field=name)
+            defaults = {f.name: f.default for f in fields(stage) if f.default is not MISSING}
+            for key, v in value.items():
+                want = type(defaults.get(key))
+                ok = {bool: lambda: isinstance(v, bool),
+                      int: lambda: isinstance(v, int) and not isinstance(v, bool),
+                      float: lambda: isinstance(v, (int, float)) and not isinstance(v, bool),
+                      str: lambda: isinstance(v, str)}.get(want, lambda: True)()
+                if not ok:
+                    kind = {bool: "true or false", int: "a whole number", float: "a number", str: "text"}[want]
+                    raise ConfigError(f"expected {kind}, got {type(v).__name__} {v!r:.40}", field=f"{name}.{key}")
             return value
 
-        reg = {k: v for k, v in section("registration").items() if k != "step_rule_effective"}
+        reg = {k: v for k, v in section("registration", RegistrationConfig).items() if k != "step_rule_effective"}
         try:
-            return cls(RegistrationConfig(**reg), DeviationConfig(**section("deviation")),
-                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME), EventConfig(**section("events")),
-                       SizeConfig(**section("size")), StraightnessConfig(**section("straightness")))
+            return cls(RegistrationConfig(**reg), DeviationConfig(**section("deviation", DeviationConfig)),
+                       doc.get("min_points_per_frame", MIN_POINTS_PER_FRAME),
+                       EventConfig(**section("events", EventConfig)), SizeConfig(**section("size", SizeConfig)),
+                       StraightnessConfig(**section("straightness", StraightnessConfig)))
         except (TypeError, AttributeError) as exc:
             raise ConfigError(f"unknown or malformed setting: {exc}") from None
 

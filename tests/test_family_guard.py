@@ -18,12 +18,8 @@ MEMBERS = {m.name: m for m in TUNING}
 N_FRAMES = 100
 #: (member, shots): clean rail edges with unequal narrow wear; junction erosion with even wear to the
 #: edges; an armature's lean; current crowding with ablation bands; the simulator's bore with a body
-GUARD = [pytest.param("narrow-unequal-R45", 3000, marks=pytest.mark.xfail(
-             strict=True, reason="known shortfall of issue 18: pose p99 12.4 um against 10 (150 frames): the rails' Legendre "
-                                 "wear model misfits a narrow, unequal wear peak, and the misfit reaches the offset (its "
-                                 "stated u95, ~70 um, covers it); grid_difference_terms = 7 meets it but doubles the ty "
-                                 "error on sparse profiles, so it is not the default (docs/accuracy.md, round 5)")),
-         ("old-even-R80", 3000), ("lean-R80", 3000), ("crowding-bands-R60", 3000), ("sim-model-fb", 600)]
+GUARD = [("narrow-unequal-R45", 3000), ("old-even-R80", 3000), ("lean-R80", 3000), ("crowding-bands-R60", 3000),
+         ("sim-model-fb", 600)]
 
 
 @pytest.mark.parametrize("name,shots", GUARD)
@@ -46,12 +42,12 @@ def test_the_guard_fails_for_the_former_default_on_junction_erosion():
     assert np.isnan(row["ty_coverage"])     # and it states no uncertainty to cover its error
 
 
-def test_seven_difference_terms_meet_the_pose_target_on_narrow_unequal_wear():
-    """``grid_difference_terms = 7`` (not the default: docs/accuracy.md, round 5) holds the rails'
-    shape difference with seven terms, and the narrow, unequal peak's misfit no longer reaches the
-    offset: pose p99 8.6 um here (100 frames) against 12.3 with the default."""
-    config = PipelineConfig(registration=RegistrationConfig(grid_difference_terms=7))
+def test_the_guard_fails_with_the_rails_difference_held_at_five_terms():
+    """With the rails' shape difference held at pass 1's own five terms (``grid_difference_terms =
+    0``, the default until 2026-12-25), the misfit of a narrow, unequal wear peak reaches the offset:
+    pose p99 12.3 um here (100 frames; 13.8 um at 300) against 10 on clean rail edges, and the guard
+    says so."""
+    config = PipelineConfig(registration=RegistrationConfig(grid_difference_terms=0))
     row = family_run(MEMBERS["narrow-unequal-R45"], 3000, 0, N_FRAMES, config=config)
     fails, _ = fails_of(row, has_fb=False)
-    assert fails == "", row
-    assert row["pose_p99_um"] <= 10.0
+    assert "pose" in fails.split(","), row

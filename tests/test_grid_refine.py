@@ -218,3 +218,22 @@ def test_a_frame_turned_upside_down_is_brought_back_by_its_neighbours(profile):
     assert jumped[12] and jumped.sum() == 1
     assert abs(fixed.roll_rad[12] - sim.truth.roll_rad[12]) < 1e-3
     assert abs(fixed.ty_mm[12] - sim.truth.ty_mm[12]) < 0.02
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_more_difference_terms_are_not_used_where_five_fit(profile, seed):
+    """Sparse profiles (600 points a frame: half the rail cells empty) of the simulator's bore, whose
+    wear five terms fit: pass 1's offset moves with the model's order only by noise, so the default
+    holds pass 1's own difference: the poses equal those of ``difference_terms = 0`` to the bit, the
+    u95 to rounding (seven terms held there doubled the offset's error p99, docs/accuracy.md round
+    5). Where five terms misfit, the guard's ``narrow-unequal-R45`` shows the other side
+    (tests/test_family_guard.py)."""
+    launcher = LauncherModel.build("L01", profile, seed=seed)
+    sim = simulate_run(launcher, 600, np.random.default_rng([seed, 5]), ScanConfig(n_frames=80, points_per_frame=600))
+    frames = sim.padded()
+    reg = register_frames(frames, profile, RegistrationConfig(refine="none"))
+    grid = deviation_grid(frames, reg, profile)
+    a = grid_refine(grid, profile, difference_terms=0)
+    b = grid_refine(grid, profile, difference_terms=7)
+    np.testing.assert_array_equal(a.d_ty_mm, b.d_ty_mm)
+    np.testing.assert_allclose(b.ty_u95_um, a.ty_u95_um, rtol=1e-9, atol=0)

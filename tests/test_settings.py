@@ -76,3 +76,36 @@ def test_a_stage_section_that_is_not_an_object_is_refused_naming_the_file_and_se
         f.write_text(json.dumps({section: None}))
         assert load_pipeline_config(f) == PipelineConfig()
     assert load_pipeline_config(None) == PipelineConfig.from_dict({})
+
+
+def test_a_setting_of_the_wrong_type_is_refused_naming_the_file_and_the_field(tmp_path):
+    """A whole number given as 7.5, "7" or true, a number as true or "0.75", text as a number: each
+    was passed on to the stage (7.5 terms, a bool overlap) or failed with Python's words; it is
+    refused naming the file and the field, while a whole number where a float is expected stays
+    valid."""
+    import json
+
+    import pytest
+
+    from analytics.errors import ConfigError
+    from pipelines.config import load_pipeline_config
+
+    f = tmp_path / "settings.json"
+    bad = [("registration", "grid_difference_terms", 7.5, "a whole number"),
+           ("registration", "grid_wear_terms", "5", "a whole number"),
+           ("registration", "refine_iterations", True, "a whole number"),
+           ("registration", "overlap", True, "a number"),
+           ("registration", "overlap", "0.75", "a number"),
+           ("registration", "method", 3, "text"),
+           ("deviation", "bin_mm", [1.0], "a number"),
+           ("deviation", "min_points_per_bin", 2.5, "a whole number"),
+           ("straightness", "end_frames", 11.0, "a whole number")]
+    for section, key, value, kind in bad:
+        f.write_text(json.dumps({section: {key: value}}))
+        with pytest.raises(ConfigError) as err:
+            load_pipeline_config(f)
+        msg = str(err.value)
+        assert str(f) in msg and f"field '{section}.{key}'" in msg and f"expected {kind}" in msg, msg
+    f.write_text(json.dumps({"registration": {"overlap": 1, "grid_difference_terms": 0}, "deviation": {"bin_mm": 2}}))
+    cfg = load_pipeline_config(f)
+    assert cfg.registration.overlap == 1 and cfg.deviation.bin_mm == 2
