@@ -34,7 +34,7 @@ def repair_mode_jumps(frames, profile: BoreProfile, reg: RegistrationResult, con
     with the neighbours and its trimmed RMS is at most twice the old (or 20 um more). Returns the
     result and the frames that jumped (bool (F,))."""
     from .fine import fine_register
-    from .gridrefine import running_median
+    from .running import running_median
 
     ok = reg.registered
     if ok.sum() < 3:

@@ -84,9 +84,10 @@ import numpy as np
 
 from .deviation import DeviationGrid
 from .profile import RAIL_REGIONS, BoreProfile
+from .running import masked_median, running_median
 from .uncertainty import pose_sensitivity
 
-__all__ = ["GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
+__all__ = ["DIFFERENCE_Z", "GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
            "running_median"]
 
 #: cells farther than this from their surface's median level in the frame (a rail arc, an insulator
@@ -191,41 +192,6 @@ def grid_design(grid_bins, profile: BoreProfile, rail_terms: int, insulator_term
     cols.extend(np.where(~is_rail, leg[:, k], 0.0) for k in range(insulator_terms))
     rail_pairs = tuple(np.asarray(pairs[r], dtype=np.int64) for r in RAIL_REGIONS)
     return GridDesign(cells, pose, np.stack(cols, axis=1), rail_terms, is_rail, rail_pairs)
-
-
-def masked_median(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Median over the last axis of ``values`` where ``valid`` (NaN where none is): one sort."""
-    n = valid.sum(-1)
-    srt = np.sort(np.where(valid, values, np.inf), axis=-1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None], -1)[..., 0]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
-
-
-def running_median(values: np.ndarray, window: int, order: np.ndarray | None = None,
-                   valid: np.ndarray | None = None) -> np.ndarray:
-    """Running median of ``values`` (F,) or (F, P) over ``window`` frames (centred) in ``order``
-    (default frame order); frames not ``valid`` (or NaN) take no part but get a value; the window
-    shrinks at the run's ends; NaN where a window holds no valid frame."""
-    v = np.asarray(values, dtype=float)
-    squeeze = v.ndim == 1
-    v = v.reshape(v.shape[0], -1)
-    f = v.shape[0]
-    order = np.arange(f) if order is None else np.asarray(order)
-    vs = v[order]
-    ok = np.isfinite(vs)
-    if valid is not None:
-        ok &= np.asarray(valid)[order][:, None]
-    half = max(int(window) // 2, 0)
-    pad = np.zeros((half, vs.shape[1]))
-    vp = np.concatenate([pad, np.where(ok, vs, 0.0), pad])
-    okp = np.concatenate([pad.astype(bool), ok, pad.astype(bool)])
-    win = np.lib.stride_tricks.sliding_window_view(vp, 2 * half + 1, axis=0)      # (F, P, w)
-    wok = np.lib.stride_tricks.sliding_window_view(okp, 2 * half + 1, axis=0)
-    med = masked_median(win, wok)
-    out = np.empty_like(med)
-    out[order] = med
-    return out[:, 0] if squeeze else out
 
 
 def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale_um: float,

@@ -9,7 +9,8 @@ from analytics.bins import ContourBins
 from analytics.bore_registration import apply_correction, correct_grid, register_bore
 from analytics.deviation import DeviationGrid, deviation_grid
 from analytics.errors import ConfigError
-from analytics.gridrefine import grid_refine, masked_median, running_median
+from analytics.gridrefine import grid_refine
+from analytics.running import masked_median, running_median
 from analytics.metrics import pose_errors
 from analytics.profile import RAIL_REGIONS
 from analytics.registration import RegistrationConfig, register_frames
