@@ -51,6 +51,16 @@ within the window: a band's edge, a gouge) keeps its pass-1 pose. A frame with f
 ``rail_terms + MIN_RAIL_CELLS_EXTRA`` cells on either rail is not refined (no gauge): it keeps its
 fine pose and states no uncertainty.
 
+Eq. G2b, where K terms misfit. Only the rails' shape *difference* reaches ty, and K terms misfit a
+narrow, unequal wear peak (a contact band half the rail's width, worn 480 / 270 um). Pass 1b (the
+model-order pass below: pass 1's weights, ``difference_terms`` rail terms, one solve) follows it
+better, and where it does, pass 1's ty moves with the order the same way over many frames. So a run
+holds pass 1b's difference instead of pass 1's when the running median of that move (ty of pass 1b
+minus ty of pass 1) has a median magnitude over the run above ``DIFFERENCE_Z`` standard errors
+(1.2533 sigma / sqrt(n_w), sigma its robust scatter about the running median). Elsewhere the move is
+noise, and holding more terms would only add it: on sparse profiles (600 points a frame) it doubled
+the ty error.
+
 Uncertainty (eq. G3, per frame, 95 %): ``u95(q) = 1.96 sqrt(var_2(q) + 1.2533^2 v_1(q) / n_w) + b(q)``
 for q in (roll, tx, ty): ``var_2`` the pose variance of pass 2 (``s^2 (A' W A)^-1``, s the weighted
 residual RMS), ``v_1`` the larger of pass 1's and of the scatter of pass 1 about pass 2 over the run
@@ -74,9 +84,10 @@ import numpy as np
 
 from .deviation import DeviationGrid
 from .profile import RAIL_REGIONS, BoreProfile
+from .running import masked_median, running_median
 from .uncertainty import pose_sensitivity
 
-__all__ = ["GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
+__all__ = ["DIFFERENCE_Z", "GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
            "running_median"]
 
 #: cells farther than this from their surface's median level in the frame (a rail arc, an insulator
@@ -88,6 +99,9 @@ GRID_IRLS = 3
 K95 = 1.959963984540054
 #: a frame is refined when each rail keeps at least ``rail_terms`` + this many cells in pass 1
 MIN_RAIL_CELLS_EXTRA = 6
+#: eq. G2b: a run holds the rails' difference with ``difference_terms`` terms where pass 1's offset
+#: moves, when the model gets more terms, by more than this many standard errors over the run
+DIFFERENCE_Z = 3.0
 #: how the rails' lean (a wear term linear across the rail, not zero at its edges) is modelled
 RAIL_TILTS = ("common", "per_rail")
 
@@ -180,41 +194,6 @@ def grid_design(grid_bins, profile: BoreProfile, rail_terms: int, insulator_term
     return GridDesign(cells, pose, np.stack(cols, axis=1), rail_terms, is_rail, rail_pairs)
 
 
-def masked_median(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Median over the last axis of ``values`` where ``valid`` (NaN where none is): one sort."""
-    n = valid.sum(-1)
-    srt = np.sort(np.where(valid, values, np.inf), axis=-1)
-    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None], -1)[..., 0]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
-
-
-def running_median(values: np.ndarray, window: int, order: np.ndarray | None = None,
-                   valid: np.ndarray | None = None) -> np.ndarray:
-    """Running median of ``values`` (F,) or (F, P) over ``window`` frames (centred) in ``order``
-    (default frame order); frames not ``valid`` (or NaN) take no part but get a value; the window
-    shrinks at the run's ends; NaN where a window holds no valid frame."""
-    v = np.asarray(values, dtype=float)
-    squeeze = v.ndim == 1
-    v = v.reshape(v.shape[0], -1)
-    f = v.shape[0]
-    order = np.arange(f) if order is None else np.asarray(order)
-    vs = v[order]
-    ok = np.isfinite(vs)
-    if valid is not None:
-        ok &= np.asarray(valid)[order][:, None]
-    half = max(int(window) // 2, 0)
-    pad = np.zeros((half, vs.shape[1]))
-    vp = np.concatenate([pad, np.where(ok, vs, 0.0), pad])
-    okp = np.concatenate([pad.astype(bool), ok, pad.astype(bool)])
-    win = np.lib.stride_tricks.sliding_window_view(vp, 2 * half + 1, axis=0)      # (F, P, w)
-    wok = np.lib.stride_tricks.sliding_window_view(okp, 2 * half + 1, axis=0)
-    med = masked_median(win, wok)
-    out = np.empty_like(med)
-    out[order] = med
-    return out[:, 0] if squeeze else out
-
-
 def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale_um: float,
           w0: np.ndarray | None = None, scale0: np.ndarray | None = None, n_iter: int = GRID_IRLS,
           surface: np.ndarray | None = None, pose_cov: bool = True):
@@ -257,22 +236,24 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
         g = (w * d) @ a
         ok = (w > 0).sum(1) > p + 2
         h[~ok] = np.eye(p)
-        x = np.linalg.solve(h, g[..., None])[..., 0]
+        last = it == n_iter
+        rhs = g[..., None]
+        if last and pose_cov:
+            # the pose's diagonal of the inverse normal matrix, (F, 3): three more right-hand sides of
+            # the same factorisation, not the whole inverse (P = 19-29 columns)
+            rhs = np.concatenate([rhs, np.broadcast_to(np.eye(p)[:, :3], (f, p, 3))], axis=2)
+        sol = np.linalg.solve(h, rhs)
+        x = sol[..., 0]
         x[~ok] = 0.0
         res = d - x @ a.T
-        if it == n_iter:
+        if last:
             break
         if scale is None or it > 0:
             mad = masked_median(np.abs(res), m & (w > 0))
             scale = np.maximum(np.nan_to_num(1.482602218505602 * mad, nan=min_scale_um), min_scale_um)
         z = res / (k_tukey * scale[:, None])
         w = np.where(m & (np.abs(z) < 1.0), (1.0 - z * z) ** 2, 0.0)
-    # the pose's diagonal of the inverse normal matrix, (F, 3): three right-hand sides, not the whole
-    # inverse (P = 19-25 columns; with the model-order pass's, the inverses were a third of the fit)
-    hinv_pose = None
-    if pose_cov:
-        e3 = np.broadcast_to(np.eye(p)[:, :3], (f, p, 3))
-        hinv_pose = np.linalg.solve(h, e3)[:, np.arange(3), np.arange(3)]
+    hinv_pose = sol[:, np.arange(3), 1 + np.arange(3)] if pose_cov else None
     n_eff = (w > 0).sum(1)
     s2 = (w * res * res).sum(1) / np.maximum(w.sum(1) * (n_eff - p) / np.maximum(n_eff, 1), 1e-300)
     return x, w, scale, hinv_pose, s2, ok
@@ -303,7 +284,7 @@ def grid_refine(grid: DeviationGrid, profile: BoreProfile, **kw) -> GridRefineme
 
 def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 5, insulator_terms: int = 4,
                 smooth_frames: int = 11, tukey_k: float = 4.685, min_scale_um: float = 2.0,
-                hold_drop_cells: int = 16, rail_tilt: str = "common",
+                hold_drop_cells: int = 16, rail_tilt: str = "common", difference_terms: int = 0,
                 order: np.ndarray | None = None) -> GridRefinement:
     """Refine the poses of a run from its deviation grid at the fine poses (eq. G1-G3).
 
@@ -331,18 +312,47 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
         on = grid.bins.segment[des.cells] == seg
         both &= ((w1 > 0) & on[None, :]).sum(1) >= rail_terms + MIN_RAIL_CELLS_EXTRA
     ok1 &= both
-    # the model-order term: the same pass 1 with two more wear terms per rail and on the insulators
-    des2 = grid_design(grid.bins, profile, rail_terms + 2, insulator_terms + 2, rail_tilt)
+    # pass 1b, one solve with pass 1's weights and more terms: ``difference_terms`` per rail (or, when
+    # that is not above K, K + 2) and two more on the insulators. The change of its pose from pass 1's
+    # is the model-order term of eq. G3; with ``difference_terms`` > K it also gives the difference
+    # between the rails' shapes for the frames where K terms misfit (eq. G2b, below)
+    fine_rails = difference_terms > rail_terms
+    des2 = grid_design(grid.bins, profile, difference_terms if fine_rails else rail_terms + 2, insulator_terms + 2,
+                       rail_tilt)
     a2 = np.concatenate([-des2.pose, des2.wear], axis=1)
-    x2, *_ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1, n_iter=0, pose_cov=False)
+    x2, _, _, hi2, s22, _ = _irls(d, m, a2, tukey_k, min_scale_um, w0=w1, scale0=sc1, n_iter=0, pose_cov=fine_rails)
     var1 = s21[:, None] * hi1
 
     # pass 2: the difference between the rails' shapes held at its running median; the pose with
     # everything the two rails (and insulators) share free per frame
     sym, anti, a_anti = _split_shapes(des, x1[:, 3:])
     held_s = running_median(a_anti, smooth_frames, order, ok1)
-    held_s = np.where(np.isfinite(held_s), held_s, a_anti)
-    d2 = np.where(m, d - held_s @ anti.T, 0.0)
+    held_cells = np.where(np.isfinite(held_s), held_s, a_anti) @ anti.T
+    fine = np.zeros(f, dtype=bool)
+    if fine_rails:
+        # eq. G2b: where K terms misfit the rails, the offset of pass 1 moves when the model gets
+        # more terms, the same way over many frames (a narrow, unequal wear peak: 7-11 um at 1,500-
+        # 3,000 shots); where they do not, it moves only by noise, which on sparse profiles is
+        # large and which the more-terms difference would add to every pose. So a run holds the
+        # difference of pass 1b where the running median of that move of ty is significant over
+        # the run, its median magnitude more than DIFFERENCE_Z standard errors (1.2533 sigma /
+        # sqrt(n_w), sigma the run's robust scatter of the move about its running median), and
+        # pass 1's otherwise. Per run, not per frame: a frame's window passes the test by chance
+        # often enough on sparse profiles, and there the more-terms difference is at its worst
+        move = np.where(ok1, x2[:, 2] - x1[:, 2], np.nan)
+        sys_move = running_median(move, smooth_frames, order, ok1)
+        resid = (move - sys_move)[ok1 & np.isfinite(sys_move)]
+        if resid.size >= 5:
+            sigma = 1.482602218505602 * np.median(np.abs(resid - np.median(resid)))
+            se = 1.2533 * sigma / np.sqrt(max(smooth_frames, 1))
+            typical = float(np.median(np.abs(sys_move[ok1 & np.isfinite(sys_move)])))
+            fine = ok1 if typical > DIFFERENCE_Z * se else fine
+        if fine.any():
+            _, anti_d, a_anti_d = _split_shapes(des2, x2[:, 3:])
+            held_d = running_median(a_anti_d, smooth_frames, order, ok1)
+            held_cells = np.where(fine[:, None], np.where(np.isfinite(held_d), held_d, a_anti_d) @ anti_d.T,
+                                  held_cells)
+    d2 = np.where(m, d - held_cells, 0.0)
     x3, w3, sc3, hi3, s23, ok3 = _irls(d2, m, np.concatenate([-des.pose, sym], axis=1), tukey_k, min_scale_um,
                                        w0=w1, scale0=sc1, n_iter=GRID_IRLS - 1)
     x3 = x3[:, :3]
@@ -353,11 +363,16 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # what the held wear carries of pass 1's noise: the fit's own variance, or, when larger, the
     # scatter of pass 1 about pass 2 measured over the run (cells' errors are correlated, the
     # covariance alone understates it); a median of n_w frames keeps 1.2533^2 / n_w of it
-    diff = (x1[:, :3] - x3)[ok1 & ok3]
-    emp = (1.482602218505602 * np.median(np.abs(diff - np.median(diff, 0)), 0)) ** 2 if diff.shape[0] >= 5 \
-        else np.zeros(3)
-    lf = np.maximum(var1, emp[None, :]) * (1.2533 ** 2 / max(smooth_frames, 1))
-    var = np.where(held[:, None], np.maximum(var1, emp[None, :]), var2 + lf)
+    # (the difference's own pass: pass 1, or pass 1b on the frames of eq. G2b); a frame that keeps
+    # its pass-1 pose carries pass 1's noise whole
+    def scatter(x):
+        diff = (x[:, :3] - x3)[ok1 & ok3]
+        return (1.482602218505602 * np.median(np.abs(diff - np.median(diff, 0)), 0)) ** 2 if diff.shape[0] >= 5 \
+            else np.zeros(3)
+
+    v1 = np.maximum(var1, scatter(x1)[None, :])
+    vd = np.where(fine[:, None], np.maximum(s22[:, None] * hi2, scatter(x2)[None, :]), v1) if fine.any() else v1
+    var = np.where(held[:, None], v1, var2 + vd * (1.2533 ** 2 / max(smooth_frames, 1)))
 
     order_term = running_median(np.abs(x2[:, :3] - x1[:, :3]), smooth_frames, order, ok1)
     order_term = np.nan_to_num(order_term, nan=0.0)
