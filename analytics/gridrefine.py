@@ -284,7 +284,7 @@ def grid_refine(grid: DeviationGrid, profile: BoreProfile, **kw) -> GridRefineme
 
 def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_terms: int = 5, insulator_terms: int = 4,
                 smooth_frames: int = 11, tukey_k: float = 4.685, min_scale_um: float = 2.0,
-                hold_drop_cells: int = 16, rail_tilt: str = "common", difference_terms: int = 0,
+                hold_drop_cells: int = 16, rail_tilt: str = "common", difference_terms: int = 7,
                 order: np.ndarray | None = None) -> GridRefinement:
     """Refine the poses of a run from its deviation grid at the fine poses (eq. G1-G3).
 
