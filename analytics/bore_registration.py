@@ -15,8 +15,10 @@ from .gridrefine import GridRefinement, grid_refine
 from .profile import BoreProfile
 from .registration import register_frames
 from .registration_types import RegistrationConfig, RegistrationResult
+from .tolerances import REGRID_SLIDE_UM
 
-__all__ = ["register_bore", "apply_correction", "correct_grid", "repair_mode_jumps", "JUMP_ROLL_RAD", "JUMP_OFFSET_MM"]
+__all__ = ["register_bore", "apply_correction", "correct_grid", "correction_slide_um", "repair_mode_jumps",
+           "JUMP_ROLL_RAD", "JUMP_OFFSET_MM"]
 
 #: a frame whose fine pose is this far from the running median of its neighbours' (11 frames) is
 #: registered again from that median: the trolley's roll jitters by ~0.2 mrad and its offset by
@@ -69,7 +71,9 @@ def correct_grid(grid, corr: GridRefinement):
     normal component of the rigid correction at the bin's design point (eq. G1's pose columns),
     ``d' = d + r dθ + nx dtx + ny dty``. Exact to first order in the correction (a few um and tens of
     urad: the points' tangential slide and the change of the normal across a bin are below 0.1 um),
-    so the grid is computed once per run."""
+    so the grid is computed once per run. Not for corrections that slide a point by more than
+    ``REGRID_SLIDE_UM`` (:func:`register_bore` computes the grid again then): the slide along the
+    contour times a steep deviation gradient is left out."""
     from dataclasses import replace as _replace
 
     from .uncertainty import pose_sensitivity
@@ -114,9 +118,10 @@ def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
     """Register every frame of a run; with ``config.refine = "grid"`` refine the poses over the run.
 
     ``z_mm`` (F,) orders the frames along the bore for the running medians (default: frame order);
-    ``deviation`` is the grid the refinement works on (the run's own deviation settings); the grid,
-    moved to the refined poses (:func:`correct_grid`), is returned with the result (``grid``) so that
-    the deviation stage does not compute it again."""
+    ``deviation`` is the grid the refinement works on (the run's own deviation settings); the grid at
+    the refined poses (moved to them by :func:`correct_grid`, or computed again when the correction
+    slides a point by more than ``REGRID_SLIDE_UM``) is returned with the result (``grid``) so that the
+    deviation stage does not compute it again."""
     reg = register_frames(frames, profile, config, rng)
     if not config.grid_refined or reg.n_frames == 0:
         return reg
@@ -124,4 +129,23 @@ def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
     reg, _ = repair_mode_jumps(frames, profile, reg, config, order)
     grid = deviation_grid(frames, reg, profile, deviation)
     corr = grid_refine(grid, profile, **grid_settings(config), order=order)
-    return replace(apply_correction(reg, corr), grid=correct_grid(grid, corr), grid_config=deviation)
+    refined = apply_correction(reg, corr)
+    if correction_slide_um(corr, profile) > REGRID_SLIDE_UM:
+        # a fine pose that took a rail's wear for an offset is corrected by hundreds of um: the
+        # points slide along the insulators by as much, and the first-order move of the grid would
+        # leave the junction bins' erosion gradient times that slide in their values (measured: a
+        # worn-to-the-edge bore at 3,000 shots, insulator p99 36.2 -> 10.1 um when computed again)
+        return replace(refined, grid=deviation_grid(frames, refined, profile, deviation), grid_config=deviation)
+    return replace(refined, grid=correct_grid(grid, corr), grid_config=deviation)
+
+
+def correction_slide_um(corr: GridRefinement, profile: BoreProfile) -> float:
+    """The largest displacement (um) that the rigid corrections ``corr`` give any contour point of any
+    frame: ``|d_t| + |d_roll| r_max``, r_max the contour's farthest point from the origin."""
+    from .fine import r_max_mm
+
+    if corr.d_tx_mm.size == 0:
+        return 0.0
+    disp = 1e3 * (np.hypot(np.nan_to_num(corr.d_tx_mm), np.nan_to_num(corr.d_ty_mm))
+                  + np.abs(np.nan_to_num(corr.d_roll_rad)) * r_max_mm(profile))
+    return float(np.max(disp))

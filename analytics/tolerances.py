@@ -18,3 +18,10 @@ MIN_FIT_POINTS = 8
 
 #: Condition number above which a batched least-squares normal matrix is treated as singular.
 MAX_CONDITION = 1e12
+
+#: The grid refinement moves each frame's points by a rigid correction; below this displacement of
+#: any contour point (um) the deviation grid is moved to the refined poses to first order (the normal
+#: component), above it the grid is computed again at them: the first-order move leaves out the
+#: points' slide along the contour, which times a steep deviation gradient (junction erosion,
+#: ~160 um/mm at 3,000 shots) is then an error of its own (slide x gradient <= 1.6 um here).
+REGRID_SLIDE_UM = 10.0

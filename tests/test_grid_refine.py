@@ -238,3 +238,38 @@ def test_more_difference_terms_are_not_used_where_five_fit(profile, seed):
     b = grid_refine(grid, profile, difference_terms=7)
     np.testing.assert_array_equal(a.d_ty_mm, b.d_ty_mm)
     np.testing.assert_allclose(b.ty_u95_um, a.ty_u95_um, rtol=1e-9, atol=0)
+
+
+def test_the_grid_is_computed_again_when_the_correction_slides_points_along_the_insulators():
+    """A bore worn evenly to its rail edges (equal rails: the offset is determined) with eroded
+    junctions, 3,000 shots. The fine pose takes the rails' wear for an offset, ~0.35 mm; the grid
+    refinement corrects it. Moving the grid to the corrected pose to first order (the normal
+    component) leaves out the points' slide along the insulators, which times the erosion gradient at
+    the junctions read p99 51 um in those bins; the grid computed again at the refined pose reads
+    the truth there (a bore outside the family's splits: docs/accuracy.md)."""
+    from analytics.bore_registration import correct_grid, correction_slide_um
+    from analytics.tolerances import REGRID_SLIDE_UM
+    from sensors.damage import JunctionDamage, RailWear
+    from sensors.family import Member, _scan, design_profile, simulate_member
+
+    member = Member("regrid-check", "concave-R60-w50",
+                    (RailWear((0.13, 0.13), "even"), JunctionDamage(0.08, deposit_um_per_shot=0.03)), _scan(10.0, 8.0, 4.0))
+    sim = simulate_member(member, 3000, 7, 80)
+    profile = design_profile(member.design)
+    frames = sim.padded()
+    reg = register_bore(frames, profile, RegistrationConfig())
+    g = reg.grid
+    truth = sim.truth_grid_um(g.bins.centres_mm, g.bins.width_mm)
+
+    def insulator_p99(grid):
+        names = np.asarray(grid.bins.regions, dtype=object)[grid.bins.region[grid.bin]]
+        ins = grid.trusted & np.array(["insulator" in n for n in names])
+        return np.percentile(np.abs(grid.deviation_um - truth[grid.frame_pos, grid.bin])[ins], 99)
+
+    # the refinement's correction here is hundreds of um, far beyond the first-order move's reach
+    fine = register_frames(frames, profile, RegistrationConfig())
+    first = deviation_grid(frames, fine, profile)
+    corr = grid_refine(first, profile)
+    assert correction_slide_um(corr, profile) > 20 * REGRID_SLIDE_UM
+    assert insulator_p99(correct_grid(first, corr)) > 25.0       # the first-order move: the error
+    assert insulator_p99(g) < 15.0                               # computed again: the truth
