@@ -17,7 +17,8 @@ from .registration import register_frames
 from .registration_types import RegistrationConfig, RegistrationResult
 from .tolerances import REGRID_SLIDE_UM
 
-__all__ = ["register_bore", "apply_correction", "correct_grid", "correction_slide_um", "repair_mode_jumps",
+__all__ = ["register_bore", "apply_correction", "correct_grid", "correction_slide_um", "grid_at_refined_poses",
+           "repair_mode_jumps",
            "JUMP_ROLL_RAD", "JUMP_OFFSET_MM"]
 
 #: a frame whose fine pose is this far from the running median of its neighbours' (11 frames) is
@@ -130,13 +131,22 @@ def register_bore(frames: PaddedFrames | RaggedFrames, profile: BoreProfile,
     grid = deviation_grid(frames, reg, profile, deviation)
     corr = grid_refine(grid, profile, **grid_settings(config), order=order)
     refined = apply_correction(reg, corr)
+    moved, _ = grid_at_refined_poses(frames, profile, grid, corr, refined, deviation)
+    return replace(refined, grid=moved, grid_config=deviation)
+
+
+def grid_at_refined_poses(frames, profile: BoreProfile, grid, corr: GridRefinement, refined: RegistrationResult,
+                          deviation: DeviationConfig):
+    """The deviation grid ``grid`` (at the fine poses) at the refined poses ``refined``, and whether it
+    was computed again: moved to first order (:func:`correct_grid`) unless the correction slides a
+    contour point by more than ``REGRID_SLIDE_UM``. A fine pose that took a rail's wear for an offset
+    is corrected by hundreds of um: the points slide along the insulators by as much, and the
+    first-order move would leave the junction bins' erosion gradient times that slide in their values
+    (measured: a worn-to-the-edge bore at 3,000 shots, insulator p99 36.2 -> 10.1 um when computed
+    again)."""
     if correction_slide_um(corr, profile) > REGRID_SLIDE_UM:
-        # a fine pose that took a rail's wear for an offset is corrected by hundreds of um: the
-        # points slide along the insulators by as much, and the first-order move of the grid would
-        # leave the junction bins' erosion gradient times that slide in their values (measured: a
-        # worn-to-the-edge bore at 3,000 shots, insulator p99 36.2 -> 10.1 um when computed again)
-        return replace(refined, grid=deviation_grid(frames, refined, profile, deviation), grid_config=deviation)
-    return replace(refined, grid=correct_grid(grid, corr), grid_config=deviation)
+        return deviation_grid(frames, refined, profile, deviation), True
+    return correct_grid(grid, corr), False
 
 
 def correction_slide_um(corr: GridRefinement, profile: BoreProfile) -> float:

@@ -259,6 +259,11 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
     return x, w, scale, hinv_pose, s2, ok
 
 
+def _robust_sd(x: np.ndarray) -> np.ndarray:
+    """1.4826 x the median absolute deviation about the median, along axis 0."""
+    return 1.482602218505602 * np.median(np.abs(x - np.median(x, 0)), 0)
+
+
 def _split_shapes(des: GridDesign, wear_x: np.ndarray):
     """Columns shared by both rails and the insulators ``sym`` (C, S), the columns of the rails' shape
     *difference* ``anti`` (C, K) and its coefficients (F, K) from pass 1's wear ``wear_x`` (F, W):
@@ -326,8 +331,12 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # pass 2: the difference between the rails' shapes held at its running median; the pose with
     # everything the two rails (and insulators) share free per frame
     sym, anti, a_anti = _split_shapes(des, x1[:, 3:])
-    held_s = running_median(a_anti, smooth_frames, order, ok1)
-    held_cells = np.where(np.isfinite(held_s), held_s, a_anti) @ anti.T
+    def held_shape(coef, cols):
+        """The rails' difference held at its running median (a frame's own where no window has one), (F, C)."""
+        med = running_median(coef, smooth_frames, order, ok1)
+        return np.where(np.isfinite(med), med, coef) @ cols.T
+
+    held_cells = held_shape(a_anti, anti)
     fine = np.zeros(f, dtype=bool)
     if fine_rails:
         # eq. G2b: where K terms misfit the rails, the offset of pass 1 moves when the model gets
@@ -341,17 +350,13 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
         # often enough on sparse profiles, and there the more-terms difference is at its worst
         move = np.where(ok1, x2[:, 2] - x1[:, 2], np.nan)
         sys_move = running_median(move, smooth_frames, order, ok1)
-        resid = (move - sys_move)[ok1 & np.isfinite(sys_move)]
-        if resid.size >= 5:
-            sigma = 1.482602218505602 * np.median(np.abs(resid - np.median(resid)))
-            se = 1.2533 * sigma / np.sqrt(max(smooth_frames, 1))
-            typical = float(np.median(np.abs(sys_move[ok1 & np.isfinite(sys_move)])))
-            fine = ok1 if typical > DIFFERENCE_Z * se else fine
+        have = ok1 & np.isfinite(sys_move)
+        if have.sum() >= 5:
+            se = 1.2533 * _robust_sd(move[have] - sys_move[have]) / np.sqrt(max(smooth_frames, 1))
+            fine = ok1 if float(np.median(np.abs(sys_move[have]))) > DIFFERENCE_Z * se else fine
         if fine.any():
             _, anti_d, a_anti_d = _split_shapes(des2, x2[:, 3:])
-            held_d = running_median(a_anti_d, smooth_frames, order, ok1)
-            held_cells = np.where(fine[:, None], np.where(np.isfinite(held_d), held_d, a_anti_d) @ anti_d.T,
-                                  held_cells)
+            held_cells = np.where(fine[:, None], held_shape(a_anti_d, anti_d), held_cells)
     d2 = np.where(m, d - held_cells, 0.0)
     x3, w3, sc3, hi3, s23, ok3 = _irls(d2, m, np.concatenate([-des.pose, sym], axis=1), tukey_k, min_scale_um,
                                        w0=w1, scale0=sc1, n_iter=GRID_IRLS - 1)
@@ -367,8 +372,7 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # its pass-1 pose carries pass 1's noise whole
     def scatter(x):
         diff = (x[:, :3] - x3)[ok1 & ok3]
-        return (1.482602218505602 * np.median(np.abs(diff - np.median(diff, 0)), 0)) ** 2 if diff.shape[0] >= 5 \
-            else np.zeros(3)
+        return _robust_sd(diff) ** 2 if diff.shape[0] >= 5 else np.zeros(3)
 
     v1 = np.maximum(var1, scatter(x1)[None, :])
     vd = np.where(fine[:, None], np.maximum(s22[:, None] * hi2, scatter(x2)[None, :]), v1) if fine.any() else v1

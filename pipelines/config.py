@@ -21,6 +21,14 @@ from analytics.straightness import StraightnessConfig
 from sensors.runformat import MIN_POINTS_PER_FRAME
 
 
+#: a setting's default type -> (what to say, what it accepts): never a bool for a number, a whole
+#: number where a float is expected
+_SETTING_TYPES = {bool: ("true or false", lambda v: isinstance(v, bool)),
+                  int: ("a whole number", lambda v: isinstance(v, int) and not isinstance(v, bool)),
+                  float: ("a number", lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)),
+                  str: ("text", lambda v: isinstance(v, str))}
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Effective configuration of every stage; stored with each run's results."""
@@ -65,13 +73,8 @@ class PipelineConfig:
                                   field=name)
             defaults = {f.name: f.default for f in fields(stage) if f.default is not MISSING}
             for key, v in value.items():
-                want = type(defaults.get(key))
-                ok = {bool: lambda: isinstance(v, bool),
-                      int: lambda: isinstance(v, int) and not isinstance(v, bool),
-                      float: lambda: isinstance(v, (int, float)) and not isinstance(v, bool),
-                      str: lambda: isinstance(v, str)}.get(want, lambda: True)()
-                if not ok:
-                    kind = {bool: "true or false", int: "a whole number", float: "a number", str: "text"}[want]
+                kind, accepts = _SETTING_TYPES.get(type(defaults.get(key)), (None, None))
+                if accepts is not None and not accepts(v):
                     raise ConfigError(f"expected {kind}, got {type(v).__name__} {v!r:.40}", field=f"{name}.{key}")
             return value
 

@@ -145,9 +145,7 @@ def default_stages(br: BenchRun, repeats: int = 3) -> list[dict]:
     timed from the previous stage's output (best of ``repeats``), beside the plain point-to-line fit
     (LS coarse + p2l, no refinement) timed in the same call; the last row is the default's total over
     the plain fit's (``default_over_plain_x``)."""
-    from analytics.bore_registration import (apply_correction, correct_grid, correction_slide_um, grid_settings,
-                                             repair_mode_jumps)
-    from analytics.tolerances import REGRID_SLIDE_UM
+    from analytics.bore_registration import apply_correction, grid_at_refined_poses, grid_settings, repair_mode_jumps
     from analytics.deviation import DeviationConfig, deviation_grid
     from analytics.registration import register_frames
     from analytics.registration_types import RegistrationResult
@@ -180,13 +178,10 @@ def default_stages(br: BenchRun, repeats: int = 3) -> list[dict]:
         total += tj
         tg, grid = timed(lambda: deviation_grid(frames, reg, profile, dcfg), repeats)
         tr, corr = timed(lambda: grid_refine(grid, profile, **grid_settings(cfg)), repeats)
-        if correction_slide_um(corr, profile) > REGRID_SLIDE_UM:   # as register_bore does
-            refined = apply_correction(reg, corr)
-            tk, _ = timed(lambda: deviation_grid(frames, refined, profile, dcfg), repeats)
-            moved = "grid refine: the grid computed again at the refined poses (a correction over REGRID_SLIDE_UM)"
-        else:
-            tk, _ = timed(lambda: correct_grid(grid, corr), repeats)
-            moved = "grid refine: the grid moved to the refined poses"
+        refined = apply_correction(reg, corr)
+        tk, (_, again) = timed(lambda: grid_at_refined_poses(frames, profile, grid, corr, refined, dcfg), repeats)
+        moved = ("grid refine: the grid computed again at the refined poses (a correction over REGRID_SLIDE_UM)"
+                 if again else "grid refine: the grid moved to the refined poses")
         rows.append({"stage": "(the deviation grid at the fine poses: the deviation stage's own work, done once "
                               "here instead of after; not counted)", "seconds": tg})
         rows.append({"stage": "grid refine: the fit (eq. G1-G3)", "seconds": tr})
