@@ -45,7 +45,8 @@ warm-kernels: install
 	$(BIN)/python -m tests.warm_kernels
 
 # The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox. The home's
-# dagster.yaml (when it has none): warm run workers, the run queue, no unused daemons (docs/deployment.md).
+# dagster.yaml (when it has none): warm run workers that are the run queue, no unused daemons
+# (docs/deployment.md; pipelines/bench/live.py's DAGSTER_DEV_ARGS is this line).
 dagster: install
 	mkdir -p dagster-local/inbox dagster-local/home
 	test -f dagster-local/home/dagster.yaml || cp pipelines/dagster/dagster-dev.yaml dagster-local/home/dagster.yaml

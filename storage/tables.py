@@ -13,8 +13,10 @@ SCHEMAS: dict[str, pa.Schema] = {name: arrow_schema(cols) for name, cols in DATA
 
 
 def _keys(n: int, run_id: str, launcher_id: str, shots: int) -> dict:
-    return {"run_id": pa.array([run_id] * n, pa.string()),
-            "launcher_id": pa.array([launcher_id] * n, pa.string()),
+    # pa.repeat, not pa.array([run_id] * n): a list of n str objects was 9 ms per column for a run's
+    # 200,000 deviation cells (0.7 ms)
+    return {"run_id": pa.repeat(pa.scalar(run_id, pa.string()), n),
+            "launcher_id": pa.repeat(pa.scalar(launcher_id, pa.string()), n),
             "shot_count": pa.array(np.full(n, shots, dtype=np.int64))}
 
 

@@ -242,6 +242,67 @@ def test_dagster_yaml_passes_dagsters_validation(tmp_path, monkeypatch):
         dagster_instance_config(str(tmp_path))
 
 
+def test_make_dagster_is_dagster_dev_as_the_live_bench_measures_it(tmp_path):
+    """``make dagster`` and ``bore bench live`` start the same ``dagster dev`` (``DAGSTER_DEV_ARGS``), and
+    its dagster.yaml is valid to Dagster: the warm run launcher, whose queue folder is the run queue,
+    behind Dagster's DefaultRunCoordinator (no dequeue poll)."""
+    import shlex
+
+    from dagster._core.instance.config import dagster_instance_config
+
+    from pipelines.bench.live import DAGSTER_DEV_ARGS
+
+    recipe = re.search(r"^dagster:.*\n((?:\t.*\n)+)", (ROOT / "Makefile").read_text(), flags=re.M).group(1)
+    line = next(ln for ln in recipe.splitlines() if "$(BIN)/dagster dev" in ln)
+    assert tuple(shlex.split(line.split("$(BIN)/dagster", 1)[1])[:len(DAGSTER_DEV_ARGS)]) == DAGSTER_DEV_ARGS
+    shutil.copy(ROOT / "pipelines" / "dagster" / "dagster-dev.yaml", tmp_path / "dagster.yaml")
+    config, _ = dagster_instance_config(str(tmp_path))
+    assert config["run_coordinator"]["class"] == "DefaultRunCoordinator"
+    assert config["run_launcher"]["module"] == "pipelines.dagster.warm"
+
+
+def test_two_launches_at_once_start_one_warm_worker(tmp_path, monkeypatch):
+    """The daemon and the webserver both launch runs (DefaultRunCoordinator): two ``ensure_workers`` at
+    once, each finding no worker, must start one worker between them, not two (the lock)."""
+    import threading
+    import time
+
+    from pipelines.dagster import warm
+
+    started = []
+    real_popen = subprocess.Popen
+
+    def slow_popen(cmd, **kw):  # a stand-in worker (its command line names the module, as _alive checks)
+        time.sleep(0.3)  # the window in which a second launch, unlocked, would start another
+        p = real_popen([sys.executable, "-c", "import time; time.sleep(30)", "pipelines.dagster.warm"],
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        started.append(p)
+        return p
+
+    monkeypatch.setattr(warm.subprocess, "Popen", slow_popen)
+    launchers = [warm.WarmRunLauncher(workers=1, queue_dir=str(tmp_path / "warm")) for _ in range(2)]
+    for la in launchers:
+        monkeypatch.setattr(type(la), "_instance", property(lambda self: type("I", (), {"root_directory": str(tmp_path)})()))
+    got, gate = [], threading.Barrier(2)
+
+    def launch(la):
+        gate.wait()
+        got.append(tuple(la.ensure_workers()))
+
+    threads = [threading.Thread(target=launch, args=(la,)) for la in launchers]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(20)
+        assert len(started) == 1, f"{len(started)} workers started"
+        assert got[0] == got[1] == (started[0].pid,)
+    finally:
+        for p in started:
+            p.kill()
+            p.wait()
+
+
 @pytest.mark.postgres
 def test_dagster_instance_opens_from_dagster_yaml_on_postgres(tmp_path, monkeypatch, pg_server):
     """The deployment's instance, built by Dagster from deploy/dagster.yaml, on a real PostgreSQL."""

@@ -1,6 +1,6 @@
 """The warm run launcher (pipelines/dagster/warm.py) under the real daemon, as ``make dagster`` runs
 it: ``dagster-daemon run -m pipelines.dagster.definitions`` over a Dagster home holding
-``pipelines/dagster/dagster-dev.yaml`` (SQLite instance, the queued run coordinator), a folder store,
+``pipelines/dagster/dagster-dev.yaml`` (SQLite instance, no run queue but the workers'), a folder store,
 SQLite catalog. Two runs dropped into the inbox must both be executed by the same long-lived warm
 worker process (one process, one load of the libraries and kernels, no per-run process), the fleet
 sensor's refresh too, and the store must equal a plain sequential ``bore ingest``."""

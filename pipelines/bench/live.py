@@ -102,7 +102,7 @@ def _name(pid: int) -> str:
     return " ".join(words[:4])
 
 
-def idle_cpu_percent(pid: int, idle_s: float = 20.0, per_process: dict | None = None) -> float:
+def idle_cpu_percent(pid: int, idle_s: float = 60.0, per_process: dict | None = None) -> float:
     """CPU of ``pid``'s process tree over ``idle_s`` seconds, % of one core (processes that exist at
     both ends; none is expected to come or go while idle). ``per_process``: filled with each
     process's share (its command line's first words -> %)."""
@@ -207,16 +207,24 @@ def _measure_campaign(sim: list[Path], inbox: Path, catalog, instance, gap_s: fl
             "stored_to_refreshed_s": round(min(r.end_time for r in fleet) - last_stored, 1)}
 
 
+#: ``dagster dev``'s arguments as ``make dagster`` gives them (the Makefile's ``dagster`` recipe; a test
+#: holds the two equal). Not ``--use-legacy-code-server-behavior`` (a code server of their own for the
+#: daemon and the webserver, without the proxy's one-second polls): the daemon then starts its code
+#: server afresh every 60 s (``RELOAD_WORKSPACE_INTERVAL``), a process's imports each minute, which
+#: cost more idle CPU than the polls save (docs/deployment.md#dagster-dev-warm-runs-and-idle-cost).
+DAGSTER_DEV_ARGS = ("dev", "-m", "pipelines.dagster.definitions")
+
+
 def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0):
-    """``dagster dev -m pipelines.dagster.definitions`` on 127.0.0.1:``port`` (log ``root/dev.log``),
+    """``dagster dev`` (:data:`DAGSTER_DEV_ARGS`) on 127.0.0.1:``port`` (log ``root/dev.log``),
     returned once its UI answers: ``(process, alive)``, ``alive`` the check for ``wait_until``; the
     caller stops the process (``process.stop``). It is stopped here when it never comes up."""
     import urllib.request
 
     from pipelines.dagster.celery_local import BIN, Process
 
-    dev = Process("dagster-dev", [str(BIN / "dagster"), "dev", "-m", "pipelines.dagster.definitions", "-h", "127.0.0.1",
-                                  "-p", str(port)], env, root, root / "dev.log")
+    dev = Process("dagster-dev", [str(BIN / "dagster"), *DAGSTER_DEV_ARGS, "-h", "127.0.0.1", "-p", str(port)],
+                  env, root, root / "dev.log")
     alive = lambda: None if dev.alive() else f"dagster dev died: {dev.tail()}"  # noqa: E731
 
     def up():
@@ -313,8 +321,8 @@ def run_live_bench(deployments: list[str], workers: list[int], runs: int, frames
         print_table(rows)
         echo(f"plain `bore ingest` per run: {', '.join(f'{s:.1f}' for s in plain)} s (median {cli:.1f} s, "
              f"{60.0 / cli:.2f} runs/min one after another). DONE-to-queryable includes the inbox sensor's "
-             f"interval ({_inbox_interval_s()} s, so {_inbox_interval_s() / 2:g} s on average) and the run queue's "
-             f"dequeue interval. Target: <= 1.3x plain + the sensor interval; idle <= 5 % of a core. "
+             f"interval ({_inbox_interval_s()} s, so {_inbox_interval_s() / 2:g} s on average) and, with Celery, the run "
+             f"queue's dequeue interval (dagster dev has no run queue but its warm workers'). Target: <= 1.3x plain + the sensor interval; idle <= 5 % of a core. "
              f"The bench took {(time.monotonic() - t_start) / 60:.1f} min.")
         return rows
     finally:
@@ -327,7 +335,7 @@ def _inbox_interval_s() -> int:
     return int(inbox_sensor.minimum_interval_seconds or 30)
 
 
-def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 20.0, settle_s: float = 30.0,
+def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 60.0, settle_s: float = 30.0,
                      echo: Callable[[str], None] = lambda m: None) -> dict:
     """``dagster dev -m pipelines.dagster.definitions`` as ``make dagster`` starts it (fresh home, store
     and inbox; ``instance_yaml``: its dagster.yaml, None: Dagster's defaults), left alone: seconds to

@@ -68,7 +68,7 @@ BENCH_TARGETS = _targets(
     Target("celery_worker_s_over_plain_x", "<=", 1.3, "x"),          # worker s per run / a plain `bore ingest`
     Target("celery_store_write_over_in_process_x", "<=", 1.5, "x"),  # stored_run step / service.store_run in-process
     Target("live_done_to_queryable_over_plain_x", "<=", 1.3, "x"),   # after the inbox sensor's interval is taken off
-    Target("dagster_dev_idle_cpu_pct", "<=", 5.0, "% of a core"),    # dagster dev left alone, 20 s
+    Target("dagster_dev_idle_cpu_pct", "<=", 5.0, "% of a core"),    # dagster dev left alone, 60 s
 )
 
 

@@ -261,7 +261,8 @@ def live(
     points: int = typer.Option(2000, min=100, help="Points per frame."),
     gap_s: float = typer.Option(2.0, "--gap-s", min=0.0, help="Seconds between two runs' DONE (the trolley's pace)."),
     concurrent_runs: int = typer.Option(4, min=1, help="The run queue's max_concurrent_runs (celery)."),
-    idle_s: float = typer.Option(20.0, "--idle-s", min=1.0, help="Seconds of idle CPU measured after each campaign."),
+    idle_s: float = typer.Option(60.0, "--idle-s", min=1.0, help="Seconds of idle CPU measured after each "
+                                  "campaign (60: a whole number of the inbox's and the fleet sensor's 10- and 30-s ticks)."),
 ):
     """The deployment on loopback, driven only by its sensors: a campaign dropped into the inbox (files
     first, DONE last); per deployment and worker count, DONE to queryable per run (median, max), runs

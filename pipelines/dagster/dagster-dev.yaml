@@ -8,11 +8,12 @@ run_launcher:
   class: WarmRunLauncher
   config:
     workers: 1
+# a requested run is handed to the warm workers at once: their queue folder is the run queue (one
+# worker takes one run at a time), so Dagster's QueuedRunCoordinator would only add its dequeue poll,
+# to every run's latency (up to dequeue_interval_seconds) and to the idle CPU (a daemon loop)
 run_coordinator:
   module: dagster._core.run_coordinator
-  class: QueuedRunCoordinator
-  config:
-    dequeue_interval_seconds: 2    # Dagster's default, 5 s, is added to every run's latency
+  class: DefaultRunCoordinator
 # nothing here is automated by Dagster's own conditions or freshness policies: their daemons only cost CPU
 auto_materialize:
   enabled: false

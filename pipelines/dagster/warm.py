@@ -27,10 +27,16 @@ exit when the process that started them (the daemon, or the webserver) is gone. 
 queue is a folder, and the workers run on the launcher's machine (the Celery deployment is the
 multi-host one). ``terminate`` cancels a queued run, or kills the worker that runs it (the launcher
 starts another on the next launch).
+
+The queue folder is the run queue: ``dagster-dev.yaml`` pairs this launcher with Dagster's
+``DefaultRunCoordinator``, so a run is launched where it is requested, a sensor's in the daemon and
+one from the UI in the webserver, and both processes hand their runs to the same workers (found by
+their pid files, started under a lock).
 """
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import logging
 import os
@@ -116,8 +122,15 @@ class WarmRunLauncher(RunLauncher, ConfigurableClass):
         self._instance.report_engine_event(f"Handed to a warm run worker ({self.root}).", run, cls=self.__class__)
 
     def ensure_workers(self) -> list[int]:
-        """Start the workers that are not running (pid files ``w<i>.pid``); their pids."""
+        """Start the workers that are not running (pid files ``w<i>.pid``); their pids. Under a lock
+        (``workers.lock``): the daemon (a sensor's run) and the webserver (a run launched in the UI)
+        both launch, and two launches at once must not both start a worker ``w1``."""
         self._dirs()
+        with open(self.root / "workers.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            return self._start_missing()
+
+    def _start_missing(self) -> list[int]:
         pids = []
         for i in range(self.workers):
             name, pidfile = f"w{i + 1}", self.root / f"w{i + 1}.pid"
