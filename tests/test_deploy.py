@@ -261,6 +261,25 @@ def test_make_dagster_is_dagster_dev_as_the_live_bench_measures_it(tmp_path):
     assert config["run_launcher"]["module"] == "pipelines.dagster.warm"
 
 
+def test_each_sensor_ticks_on_a_wake_up_of_the_sensor_daemon():
+    """The sensor daemon wakes every 5 s and ticks a sensor whose minimum interval has passed since
+    its last tick began: a minimum of exactly 10 s ticked every 10-15 s. Each sensor's minimum is a
+    second under a multiple of that loop, so it ticks when it says (a Dagster whose loop changed
+    fails here, not as slower runs)."""
+    from dagster._daemon.sensor import MIN_INTERVAL_LOOP_TIME
+
+    from pipelines.dagster import sensors
+
+    assert MIN_INTERVAL_LOOP_TIME == 5
+    ticks = {"inbox_sensor": sensors.INBOX_TICK_S, "fleet_sensor": sensors.FLEET_TICK_S,
+             "config_change_sensor": sensors.CONFIG_TICK_S}
+    assert {s.name for s in sensors.SENSORS} == set(ticks)
+    for s in sensors.SENSORS:
+        assert ticks[s.name] % MIN_INTERVAL_LOOP_TIME == 0
+        assert ticks[s.name] - MIN_INTERVAL_LOOP_TIME < s.minimum_interval_seconds < ticks[s.name], s.name
+    assert sensors.INBOX_TICK_S == 10
+
+
 def test_two_launches_at_once_start_one_warm_worker(tmp_path, monkeypatch):
     """The daemon and the webserver both launch runs (DefaultRunCoordinator): two ``ensure_workers`` at
     once, each finding no worker, must start one worker between them, not two (the lock)."""

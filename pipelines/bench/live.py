@@ -317,22 +317,27 @@ def run_live_bench(deployments: list[str], workers: list[int], runs: int, frames
         for r in rows:
             r["plain_ingest_median_s"] = round(cli, 1)
             r["done_to_queryable_over_plain_x"] = round(r["done_to_queryable_median_s"] / cli, 2)
+            # issue 22's target for DONE to queryable: 1.3x the plain ingest plus the inbox sensor's interval
+            r["allowance_s"] = round(1.3 * cli + _inbox_interval_s(), 1)
             r["runs_per_min_over_plain_x"] = round(r["runs_per_min"] / (60.0 / cli), 2)
         print_table(rows)
         echo(f"plain `bore ingest` per run: {', '.join(f'{s:.1f}' for s in plain)} s (median {cli:.1f} s, "
              f"{60.0 / cli:.2f} runs/min one after another). DONE-to-queryable includes the inbox sensor's "
-             f"interval ({_inbox_interval_s()} s, so {_inbox_interval_s() / 2:g} s on average) and, with Celery, the run "
-             f"queue's dequeue interval (dagster dev has no run queue but its warm workers'). Target: <= 1.3x plain + the sensor interval; idle <= 5 % of a core. "
-             f"The bench took {(time.monotonic() - t_start) / 60:.1f} min.")
+             f"interval ({_inbox_interval_s()} s, so {_inbox_interval_s() / 2:g} s on average) and, with Celery, "
+             f"the run queue's dequeue interval (dagster dev has no run queue but its warm workers'). "
+             f"Target: <= 1.3x plain + the sensor interval (allowance_s), median and max; idle <= 5 % of a "
+             f"core. The bench took {(time.monotonic() - t_start) / 60:.1f} min.")
         return rows
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
 
 def _inbox_interval_s() -> int:
-    from pipelines.dagster.sensors import inbox_sensor
+    """How often the inbox sensor looks (``sensors.INBOX_TICK_S``: its minimum interval is a second
+    less, for the sensor daemon's 5-s loop)."""
+    from pipelines.dagster.sensors import INBOX_TICK_S
 
-    return int(inbox_sensor.minimum_interval_seconds or 30)
+    return INBOX_TICK_S
 
 
 def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 60.0, settle_s: float = 30.0,

@@ -18,6 +18,18 @@ STORED_RUN = dg.AssetKey("stored_run")
 IN_PROGRESS = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
                dg.DagsterRunStatus.STARTED]
 MAX_EVENTS_PER_TICK = 1000
+#: How often each sensor looks (s). Dagster's sensor daemon wakes every 5 s
+#: (``dagster._daemon.sensor.MIN_INTERVAL_LOOP_TIME``) and ticks a sensor once its minimum interval has
+#: passed since its last tick began. A tick begins a little after its wake-up, so a minimum of exactly
+#: 10 s has not quite passed at the second wake-up after it, and the sensor ticked every 10-15 s (13 s
+#: on average, measured), not 10. A minimum one second short of each of these makes the spacing what
+#: it says: every second wake-up for the inbox.
+INBOX_TICK_S, FLEET_TICK_S, CONFIG_TICK_S = 10, 30, 300
+
+
+def _every(seconds: int) -> int:
+    """``minimum_interval_seconds`` of a sensor that should tick every ``seconds`` (a multiple of 5)."""
+    return seconds - 1
 
 
 def complete_runs(inbox: Path) -> list[tuple[str, Path, dict]]:
@@ -48,7 +60,7 @@ def _read_cursor(cursor: str | None) -> tuple[dict[str, float], set[str]]:
     return {k: float(v) for k, v in doc.get("done", {}).items()}, set(doc.get("seen", []))
 
 
-@dg.sensor(job=ingest_job, minimum_interval_seconds=10, default_status=dg.DefaultSensorStatus.RUNNING)
+@dg.sensor(job=ingest_job, minimum_interval_seconds=_every(INBOX_TICK_S), default_status=dg.DefaultSensorStatus.RUNNING)
 def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
     """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
     ingestion once per delivery. The cursor holds, per run id, the modification time of the DONE it
@@ -105,7 +117,7 @@ def _launcher_of(record) -> str | None:
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", dg.SupersessionWarning)
 
-    @dg.multi_asset_sensor(monitored_assets=[STORED_RUN], job=fleet_job, minimum_interval_seconds=30,
+    @dg.multi_asset_sensor(monitored_assets=[STORED_RUN], job=fleet_job, minimum_interval_seconds=_every(FLEET_TICK_S),
                            default_status=dg.DefaultSensorStatus.RUNNING)
     def fleet_sensor(context: dg.MultiAssetSensorEvaluationContext):
         """After runs are stored, refresh the wear trends and maintenance alerts of their launchers: reads
@@ -133,7 +145,8 @@ def _fleet_tick(context: dg.MultiAssetSensorEvaluationContext):
                          tags={"bore/launchers": ",".join(launchers) or "*"})
 
 
-@dg.sensor(job=reprocess_job, minimum_interval_seconds=300, default_status=dg.DefaultSensorStatus.RUNNING)
+@dg.sensor(job=reprocess_job, minimum_interval_seconds=_every(CONFIG_TICK_S),
+           default_status=dg.DefaultSensorStatus.RUNNING)
 def config_change_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
     """When the effective configuration changes (BORE_CONFIG), re-process every ingested run whose stored
     config hash differs, launcher by launcher (run_key reprocess:<run_id>:<hash>, so once per change)."""
