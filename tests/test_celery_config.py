@@ -78,6 +78,19 @@ def test_a_worker_process_builds_one_instance_per_ref_with_pooled_connections(tm
             inst.dispose()
 
 
+def test_the_orchestrator_looks_for_step_results_ten_times_a_second():
+    """dagster_celery's execution loop sleeps its module's TICK_SECONDS between looks (1 s of its own);
+    importing the code location's jobs sets it to RESULT_POLL_S. A dagster_celery without that
+    constant, or whose loop no longer sleeps on it, fails here rather than as slower runs."""
+    import inspect
+
+    from dagster_celery import core_execution_loop
+
+    assert celery_jobs.RESULT_POLL_S == 0.1
+    assert core_execution_loop.TICK_SECONDS == celery_jobs.RESULT_POLL_S
+    assert "time.sleep(TICK_SECONDS)" in inspect.getsource(core_execution_loop.core_celery_execution_loop)
+
+
 def test_jobs_keep_their_names_and_run_on_celery():
     from pipelines.dagster.celery_definitions import build_celery_definitions
 

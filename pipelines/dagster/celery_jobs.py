@@ -38,6 +38,7 @@ from typing import Optional
 import dagster as dg
 import pyarrow.fs as pafs
 from dagster_celery import celery_executor
+from dagster_celery import core_execution_loop as _celery_loop
 from dagster_celery.defaults import broker_transport_options as _DAGSTER_TRANSPORT_OPTIONS
 
 from pipelines.settings import Settings
@@ -49,6 +50,14 @@ from .run_assets import PER_RUN
 
 EXECUTOR_NAME = "bore_celery"
 QUEUE = "dagster"  # dagster_celery's queue: what `dagster-celery worker start` listens on
+#: How often a run's orchestrator asks the result backend whether its steps are done (s). dagster_celery
+#: asks every second (``core_execution_loop.TICK_SECONDS``, a module constant read at each sleep), so
+#: each of a run's six steps waited 0.5 s on average, up to 1 s, after it finished before the next was
+#: sent: ~2.5 s of every run's DONE-to-queryable. Set here, on import: the orchestrating process
+#: (``dagster api execute_run``) imports this code location before it executes a run. Each look is a
+#: result-backend read per running step (redis: well under a millisecond).
+RESULT_POLL_S = 0.1
+_celery_loop.TICK_SECONDS = RESULT_POLL_S
 
 
 def celery_app_config(settings: Settings) -> dict:
