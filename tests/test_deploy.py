@@ -300,8 +300,8 @@ def test_two_launches_at_once_start_one_warm_worker(tmp_path, monkeypatch):
 
     monkeypatch.setattr(warm.subprocess, "Popen", slow_popen)
     launchers = [warm.WarmRunLauncher(workers=1, queue_dir=str(tmp_path / "warm")) for _ in range(2)]
-    for la in launchers:
-        monkeypatch.setattr(type(la), "_instance", property(lambda self: type("I", (), {"root_directory": str(tmp_path)})()))
+    home = type("Instance", (), {"root_directory": str(tmp_path)})()  # what ensure_workers reads of it
+    monkeypatch.setattr(warm.WarmRunLauncher, "_instance", property(lambda self: home))
     got, gate = [], threading.Barrier(2)
 
     def launch(la):

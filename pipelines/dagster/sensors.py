@@ -60,7 +60,8 @@ def _read_cursor(cursor: str | None) -> tuple[dict[str, float], set[str]]:
     return {k: float(v) for k, v in doc.get("done", {}).items()}, set(doc.get("seen", []))
 
 
-@dg.sensor(job=ingest_job, minimum_interval_seconds=_every(INBOX_TICK_S), default_status=dg.DefaultSensorStatus.RUNNING)
+@dg.sensor(job=ingest_job, minimum_interval_seconds=_every(INBOX_TICK_S),
+           default_status=dg.DefaultSensorStatus.RUNNING)
 def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
     """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
     ingestion once per delivery. The cursor holds, per run id, the modification time of the DONE it
@@ -117,7 +118,8 @@ def _launcher_of(record) -> str | None:
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", dg.SupersessionWarning)
 
-    @dg.multi_asset_sensor(monitored_assets=[STORED_RUN], job=fleet_job, minimum_interval_seconds=_every(FLEET_TICK_S),
+    @dg.multi_asset_sensor(monitored_assets=[STORED_RUN], job=fleet_job,
+                           minimum_interval_seconds=_every(FLEET_TICK_S),
                            default_status=dg.DefaultSensorStatus.RUNNING)
     def fleet_sensor(context: dg.MultiAssetSensorEvaluationContext):
         """After runs are stored, refresh the wear trends and maintenance alerts of their launchers: reads
