@@ -18,8 +18,7 @@ from .registration_types import RegistrationConfig, RegistrationResult
 from .tolerances import REGRID_SLIDE_UM
 
 __all__ = ["register_bore", "apply_correction", "correct_grid", "correction_slide_um", "grid_at_refined_poses",
-           "repair_mode_jumps",
-           "JUMP_ROLL_RAD", "JUMP_OFFSET_MM"]
+           "repair_mode_jumps", "JUMP_ROLL_RAD", "JUMP_OFFSET_MM"]
 
 #: a frame whose fine pose is this far from the running median of its neighbours' (11 frames) is
 #: registered again from that median: the trolley's roll jitters by ~0.2 mrad and its offset by

@@ -84,7 +84,7 @@ import numpy as np
 
 from .deviation import DeviationGrid
 from .profile import RAIL_REGIONS, BoreProfile
-from .running import masked_median, running_median
+from .running import MAD_TO_SIGMA, masked_median, robust_sd, running_median
 from .uncertainty import pose_sensitivity
 
 __all__ = ["DIFFERENCE_Z", "GRID_GATE_UM", "RAIL_TILTS", "GridDesign", "GridRefinement", "grid_design", "grid_refine", "masked_median",
@@ -250,18 +250,13 @@ def _irls(d: np.ndarray, m: np.ndarray, a: np.ndarray, k_tukey: float, min_scale
             break
         if scale is None or it > 0:
             mad = masked_median(np.abs(res), m & (w > 0))
-            scale = np.maximum(np.nan_to_num(1.482602218505602 * mad, nan=min_scale_um), min_scale_um)
+            scale = np.maximum(np.nan_to_num(MAD_TO_SIGMA * mad, nan=min_scale_um), min_scale_um)
         z = res / (k_tukey * scale[:, None])
         w = np.where(m & (np.abs(z) < 1.0), (1.0 - z * z) ** 2, 0.0)
     hinv_pose = sol[:, np.arange(3), 1 + np.arange(3)] if pose_cov else None
     n_eff = (w > 0).sum(1)
     s2 = (w * res * res).sum(1) / np.maximum(w.sum(1) * (n_eff - p) / np.maximum(n_eff, 1), 1e-300)
     return x, w, scale, hinv_pose, s2, ok
-
-
-def _robust_sd(x: np.ndarray) -> np.ndarray:
-    """1.4826 x the median absolute deviation about the median, along axis 0."""
-    return 1.482602218505602 * np.median(np.abs(x - np.median(x, 0)), 0)
 
 
 def _split_shapes(des: GridDesign, wear_x: np.ndarray):
@@ -352,7 +347,7 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
         sys_move = running_median(move, smooth_frames, order, ok1)
         have = ok1 & np.isfinite(sys_move)
         if have.sum() >= 5:
-            se = 1.2533 * _robust_sd(move[have] - sys_move[have]) / np.sqrt(max(smooth_frames, 1))
+            se = 1.2533 * robust_sd(move[have] - sys_move[have]) / np.sqrt(max(smooth_frames, 1))
             fine = ok1 if float(np.median(np.abs(sys_move[have]))) > DIFFERENCE_Z * se else fine
         if fine.any():
             _, anti_d, a_anti_d = _split_shapes(des2, x2[:, 3:])
@@ -372,7 +367,7 @@ def grid_refine_unlimited(grid: DeviationGrid, profile: BoreProfile, *, rail_ter
     # its pass-1 pose carries pass 1's noise whole
     def scatter(x):
         diff = (x[:, :3] - x3)[ok1 & ok3]
-        return _robust_sd(diff) ** 2 if diff.shape[0] >= 5 else np.zeros(3)
+        return robust_sd(diff) ** 2 if diff.shape[0] >= 5 else np.zeros(3)
 
     v1 = np.maximum(var1, scatter(x1)[None, :])
     vd = np.where(fine[:, None], np.maximum(s22[:, None] * hi2, scatter(x2)[None, :]), v1) if fine.any() else v1

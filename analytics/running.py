@@ -1,10 +1,15 @@
-"""Medians over frames: a masked median along an axis, and the running median of a run's frames in
-axial order (the grid refinement's smoothing along z, :mod:`analytics.gridrefine`)."""
+"""Medians over frames: a masked median along an axis, the running median of a run's frames in
+axial order (the grid refinement's smoothing along z, :mod:`analytics.gridrefine`), and the robust
+spread they give."""
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["masked_median", "running_median"]
+__all__ = ["MAD_TO_SIGMA", "masked_median", "robust_sd", "running_median"]
+
+#: 1 / Phi^-1(3/4): the median absolute deviation of a normal sample -> its sigma (the compiled
+#: kernels keep their own copy, ``analytics._kernels.grid.MAD_TO_SIGMA``)
+MAD_TO_SIGMA = 1.482602218505602
 
 
 def masked_median(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -40,3 +45,8 @@ def running_median(values: np.ndarray, window: int, order: np.ndarray | None = N
     out = np.empty_like(med)
     out[order] = med
     return out[:, 0] if squeeze else out
+
+
+def robust_sd(x: np.ndarray) -> np.ndarray:
+    """``MAD_TO_SIGMA`` x the median absolute deviation about the median, along axis 0."""
+    return MAD_TO_SIGMA * np.median(np.abs(x - np.median(x, 0)), 0)

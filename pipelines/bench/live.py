@@ -35,6 +35,7 @@ from typing import Callable, Iterable
 from sensors.simulator import ScanConfig
 
 from .campaign import _campaign
+from .targets import BENCH_TARGETS
 
 
 def deliver(run_dir: Path, inbox: Path) -> Path:
@@ -314,16 +315,17 @@ def run_live_bench(deployments: list[str], workers: list[int], runs: int, frames
         echo("  the same runs, one plain `bore ingest` process each, in order (same sitting)")
         plain = _plain_ingest_s(sim, root, dict(os.environ))
         cli = statistics.median(plain)
+        tick = _inbox_interval_s()
         for r in rows:
             r["plain_ingest_median_s"] = round(cli, 1)
             r["done_to_queryable_over_plain_x"] = round(r["done_to_queryable_median_s"] / cli, 2)
-            # issue 22's target for DONE to queryable: 1.3x the plain ingest plus the inbox sensor's interval
-            r["allowance_s"] = round(1.3 * cli + _inbox_interval_s(), 1)
+            # issue 22's target for DONE to queryable: its ratio to the plain ingest, plus the inbox's interval
+            r["allowance_s"] = round(BENCH_TARGETS["live_done_to_queryable_over_plain_x"].limit * cli + tick, 1)
             r["runs_per_min_over_plain_x"] = round(r["runs_per_min"] / (60.0 / cli), 2)
         print_table(rows)
         echo(f"plain `bore ingest` per run: {', '.join(f'{s:.1f}' for s in plain)} s (median {cli:.1f} s, "
              f"{60.0 / cli:.2f} runs/min one after another). DONE-to-queryable includes the inbox sensor's "
-             f"interval ({_inbox_interval_s()} s, so {_inbox_interval_s() / 2:g} s on average) and, with Celery, "
+             f"interval ({tick} s, so {tick / 2:g} s on average) and, with Celery, "
              f"the run queue's dequeue interval (dagster dev has no run queue but its warm workers'). "
              f"Target: <= 1.3x plain + the sensor interval (allowance_s), median and max; idle <= 5 % of a "
              f"core. The bench took {(time.monotonic() - t_start) / 60:.1f} min.")
