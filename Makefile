@@ -35,7 +35,8 @@ test-fast: install warm-kernels
 	$(BIN)/python -m pytest -q $(XDIST_FAST) -m "not e2e and not slow and not soak and not postgres and not s3 and not dagster and not distributed"
 
 # the long soaks: 20 kill -9 during ingests, every fuzz variant, five Dagster runs at once, ten rounds
-# of concurrent ingests on S3
+# of concurrent ingests on S3, ten rounds of concurrent ingests of one new run, 400 reads during
+# replace-writes
 test-soak: install warm-kernels
 	$(BIN)/python -m pytest -q $(XDIST) -m soak
 
@@ -44,14 +45,16 @@ test-soak: install warm-kernels
 warm-kernels: install
 	$(BIN)/python -m tests.warm_kernels
 
-# The Dagster UI and daemon over ./dagster-local/{inbox,store,home}: drop runs into the inbox. The home's
-# dagster.yaml (when it has none): warm run workers that are the run queue, no unused daemons
-# (docs/deployment.md; pipelines/bench/live.py's DAGSTER_DEV_ARGS is this line).
+# The Dagster UI, daemon and code server over ./dagster-local/{inbox,store,home}: drop runs into the
+# inbox. Three processes without `dagster dev`'s code-server proxy (pipelines/dagster/local.py; for
+# editing the code, `dagster dev -m pipelines.dagster.definitions` reloads it). The home's dagster.yaml
+# (when it has none): warm run workers that are the run queue, no unused daemons (docs/deployment.md;
+# pipelines/bench/live.py's MAKE_DAGSTER_ARGS is this line).
 dagster: install
 	mkdir -p dagster-local/inbox dagster-local/home
 	test -f dagster-local/home/dagster.yaml || cp pipelines/dagster/dagster-dev.yaml dagster-local/home/dagster.yaml
 	DAGSTER_HOME=$(CURDIR)/dagster-local/home BORE_STORE=$(CURDIR)/dagster-local/store \
-	BORE_INBOX=$(CURDIR)/dagster-local/inbox $(BIN)/dagster dev -m pipelines.dagster.definitions -h 127.0.0.1 -p 3000
+	BORE_INBOX=$(CURDIR)/dagster-local/inbox $(BIN)/python -m pipelines.dagster.local -h 127.0.0.1 -p 3000
 
 # The compose deployment's secrets: .env (mode 0600, never overwritten) and deploy/secrets/ (the proxy's
 # htpasswd and TLS certificate). Needs only python3 and openssl: no install (docs/security.md).

@@ -1,7 +1,8 @@
 """`bore ingest` processes racing and dying (issue 11, item 5), in real subprocesses:
 
-- 6 pairs and 4 triples of concurrent ingests of the same new run: no "unexpected" error, every one
-  exits 0, one stored run, the catalog consistent (ingested, one attempt per process), nothing stale;
+- 3 pairs and 2 triples of concurrent ingests of the same new run (the soak: 6 and 4): no
+  "unexpected" error, every one exits 0, one stored run, the catalog consistent (ingested, one
+  attempt per process), nothing stale;
 - ``kill -9`` during ingests into a store with other runs: no stored data lost, no run left
   ``processing`` after the next command, no stale trends shown as current (the refresh state tells).
   ``make test`` kills one ingest in each phase, at the moment the store shows it has begun (processing,
@@ -80,13 +81,22 @@ def _stale_shown_as_current(store: Store, limits) -> list[str]:
 
 
 def test_concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile):
+    """3 pairs and 2 triples of `bore ingest` of the same new run at once (the soak: 6 and 4)."""
+    _concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile, [2] * 3 + [3] * 2)
+
+
+@pytest.mark.soak
+def test_ten_rounds_of_concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile):
+    _concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile, [2] * 6 + [3] * 4)
+
+
+def _concurrent_ingests_of_the_same_new_run(tmp_path, launcher, profile, rounds: list[int]):
     store_dir = tmp_path / "store"
     base = save_run(simulate_run(launcher, 300, np.random.default_rng(1), SMALL), tmp_path / "base")
     other = save_run(simulate_run(LauncherModel.build("L02", profile, seed=12, bore_length_mm=2000.0), 0,
                                   np.random.default_rng(2), SMALL), tmp_path / "other")
     store = Store(store_dir)
     assert service.ingest_runs([other], store, Catalog(store_root=store_dir)).exit_code == 0
-    rounds = [2] * 6 + [3] * 4
     unexpected, bad_exit = [], []
     for k, n in enumerate(rounds):
         run = _copy(base, tmp_path / "runs" / f"race-{k}", run_id=f"L01-race-{k:02d}", shot_count=300 + k)

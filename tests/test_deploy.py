@@ -242,19 +242,19 @@ def test_dagster_yaml_passes_dagsters_validation(tmp_path, monkeypatch):
         dagster_instance_config(str(tmp_path))
 
 
-def test_make_dagster_is_dagster_dev_as_the_live_bench_measures_it(tmp_path):
-    """``make dagster`` and ``bore bench live`` start the same ``dagster dev`` (``DAGSTER_DEV_ARGS``), and
-    its dagster.yaml is valid to Dagster: the warm run launcher, whose queue folder is the run queue,
+def test_make_dagster_is_what_the_live_bench_measures(tmp_path):
+    """``make dagster`` and ``bore bench live`` start the same command (``MAKE_DAGSTER_ARGS``), and its
+    dagster.yaml is valid to Dagster: the warm run launcher, whose queue folder is the run queue,
     behind Dagster's DefaultRunCoordinator (no dequeue poll)."""
     import shlex
 
     from dagster._core.instance.config import dagster_instance_config
 
-    from pipelines.bench.live import DAGSTER_DEV_ARGS
+    from pipelines.bench.live import MAKE_DAGSTER_ARGS
 
     recipe = re.search(r"^dagster:.*\n((?:\t.*\n)+)", (ROOT / "Makefile").read_text(), flags=re.M).group(1)
-    line = next(ln for ln in recipe.splitlines() if "$(BIN)/dagster dev" in ln)
-    assert tuple(shlex.split(line.split("$(BIN)/dagster", 1)[1])[:len(DAGSTER_DEV_ARGS)]) == DAGSTER_DEV_ARGS
+    line = next(ln for ln in recipe.splitlines() if "$(BIN)/python -m pipelines.dagster.local" in ln)
+    assert tuple(shlex.split(line.split("$(BIN)/python", 1)[1])[:len(MAKE_DAGSTER_ARGS)]) == MAKE_DAGSTER_ARGS
     shutil.copy(ROOT / "pipelines" / "dagster" / "dagster-dev.yaml", tmp_path / "dagster.yaml")
     config, _ = dagster_instance_config(str(tmp_path))
     assert config["run_coordinator"]["class"] == "DefaultRunCoordinator"
@@ -288,10 +288,13 @@ def test_two_launches_at_once_start_one_warm_worker(tmp_path, monkeypatch):
 
     from pipelines.dagster import warm
 
-    started = []
+    started, asked = [], []
     real_popen = subprocess.Popen
 
-    def slow_popen(cmd, **kw):  # a stand-in worker (its command line names the module, as _alive checks)
+    def slow_popen(cmd, *a, **kw):  # a stand-in worker (its command line names the module, as _alive checks)
+        if "pipelines.dagster.warm" not in cmd:  # another thread of this process (an earlier test's): its own
+            return real_popen(cmd, *a, **kw)
+        asked.append(cmd)
         time.sleep(0.3)  # the window in which a second launch, unlocked, would start another
         p = real_popen([sys.executable, "-c", "import time; time.sleep(30)", "pipelines.dagster.warm"],
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -314,7 +317,7 @@ def test_two_launches_at_once_start_one_warm_worker(tmp_path, monkeypatch):
             t.start()
         for t in threads:
             t.join(20)
-        assert len(started) == 1, f"{len(started)} workers started"
+        assert len(started) == 1, f"{len(started)} workers started: {asked}"
         assert got[0] == got[1] == (started[0].pid,)
     finally:
         for p in started:

@@ -24,8 +24,8 @@ pytestmark = pytest.mark.dagster
 
 
 def tick(bore, instance, cursor):
-    with dg.build_sensor_context(instance=instance, cursor=cursor, resources={"bore": bore}) as ctx:
-        return ds.inbox_sensor(ctx)
+    with dg.build_sensor_context(instance=instance, cursor=cursor) as ctx:
+        return ds.make_inbox_sensor(bore)(ctx)
 
 
 def requested(result):

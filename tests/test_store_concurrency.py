@@ -37,6 +37,16 @@ CONSISTENT = ("SELECT r.n_frames, (SELECT count(*) FROM poses p WHERE p.run_id =
 
 
 def test_a_reader_during_replace_writes_always_sees_one_whole_version(tmp_path):
+    """100 reads (25 of them snapshots) while one run is replaced again and again (the soak: 400)."""
+    _reader_during_replace_writes(tmp_path, reads=100)
+
+
+@pytest.mark.soak
+def test_four_hundred_reads_during_replace_writes(tmp_path):
+    _reader_during_replace_writes(tmp_path, reads=400)
+
+
+def _reader_during_replace_writes(tmp_path, reads: int):
     root = tmp_path / "s"
     writer = Store(root)
     _write(writer, 5)
@@ -53,7 +63,7 @@ def test_a_reader_during_replace_writes_always_sees_one_whole_version(tmp_path):
     reader = Store(root)  # another store object: its own cached connection
     seen, bad, versions = 0, [], set()
     try:
-        while seen < 200 or len(versions) < 5:
+        while seen < reads or len(versions) < 5:
             rows = reader.query(CONSISTENT, [RUN]).to_pylist()
             seen += 1
             if len(rows) != 1 or len({rows[0]["n_frames"], rows[0]["n_poses"], rows[0]["n_straightness"],
@@ -71,12 +81,12 @@ def test_a_reader_during_replace_writes_always_sees_one_whole_version(tmp_path):
                 b = reader.query("SELECT count(*) FROM poses WHERE run_id = ?", [RUN]).column(0).to_pylist()
                 if not (a == b == [poses]):
                     bad.append(("snapshot", a, b, poses))
-            assert seen < 5000, "the writer made no progress"
+            assert seen < 25 * reads, "the writer made no progress"
     finally:
         stop.set()
         t.join(60)
     assert bad == [], bad[:5]
-    assert seen >= 200 and len(versions) >= 5  # the reader did see the run change
+    assert seen >= reads and len(versions) >= 5  # the reader did see the run change
 
 
 def test_reader_does_not_wait_for_a_writer_holding_the_lock(tmp_path):

@@ -1,14 +1,17 @@
-"""The warm run launcher (pipelines/dagster/warm.py) under the real daemon, as ``make dagster`` runs
-it: ``dagster-daemon run -m pipelines.dagster.definitions`` over a Dagster home holding
+"""``make dagster`` (pipelines/dagster/local.py: the UI, the daemon and one code server) and the warm
+run launcher (pipelines/dagster/warm.py) under it, over a Dagster home holding
 ``pipelines/dagster/dagster-dev.yaml`` (SQLite instance, no run queue but the workers'), a folder store,
 SQLite catalog. Two runs dropped into the inbox must both be executed by the same long-lived warm
 worker process (one process, one load of the libraries and kernels, no per-run process), the fleet
-sensor's refresh too, and the store must equal a plain sequential ``bore ingest``."""
+sensor's refresh too, and the store must equal a plain sequential ``bore ingest``. Its processes
+go together: one of them dying stops the others (and the launcher says which), and a ``kill -9`` of
+the launcher leaves none behind."""
 from __future__ import annotations
 
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -16,8 +19,8 @@ from pathlib import Path
 import dagster as dg
 import pytest
 
-from pipelines.bench.live import deliver, wait_until
-from pipelines.dagster.celery_local import BIN, Process
+from pipelines.bench.live import _name, _tree, deliver, wait_until
+from pipelines.dagster.celery_local import Process, free_port
 from sensors.campaign import simulate_campaign
 from sensors.simulator import ScanConfig
 from storage.catalog import Catalog
@@ -48,6 +51,43 @@ def _pids(instance, run_id: str) -> set[int]:
             if (m := re.search(r"Started process for run \(pid: (\d+)\)", e.message or ""))}
 
 
+def _make_dagster(env: dict, root: Path) -> Process:
+    """``make dagster``'s command (``pipelines.bench.live.MAKE_DAGSTER_ARGS``), its UI on a free port,
+    once that answers."""
+    from pipelines.bench.live import start_dagster_dev
+
+    proc, _ = start_dagster_dev(env, root, free_port(), kind="local")
+    return proc
+
+
+def _living(pids: list[int]) -> list[int]:
+    """Those of ``pids`` still running (a zombie is not)."""
+    def running(p):
+        try:
+            return Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+    return [p for p in pids if running(p)]
+
+
+def test_a_kill_9_of_make_dagster_leaves_none_of_its_processes(tmp_path):
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "dagster.yaml").write_text((ROOT / "pipelines" / "dagster" / "dagster-dev.yaml").read_text())
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")}, "DAGSTER_HOME": str(home),
+           "BORE_STORE": str(tmp_path / "store"), "BORE_INBOX": str(tmp_path / "inbox"),
+           "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
+    proc = _make_dagster(env, tmp_path)
+    try:
+        tree = _tree(proc.popen.pid)
+        names = " | ".join(_name(p) for p in tree)
+        assert all(n in names for n in ("dagster api grpc", "dagster-webserver", "dagster-daemon")), names
+        os.kill(proc.popen.pid, signal.SIGKILL)  # the launcher alone, not its process group
+        wait_until("its children's exit", lambda: not _living(tree), 30)
+    finally:
+        proc.stop(grace_s=10)
+
+
 def test_runs_go_to_one_warm_worker(tmp_path):
     sim = tmp_path / "sim"
     runs = simulate_campaign(sim, "L01", shots=(0, 300), scan=SMALL, seed=31, bore_length_mm=2000.0)
@@ -58,9 +98,8 @@ def test_runs_go_to_one_warm_worker(tmp_path):
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")},
            "DAGSTER_HOME": str(home), "BORE_STORE": str(store), "BORE_INBOX": str(inbox),
            "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
-    daemon = Process("daemon", [str(BIN / "dagster-daemon"), "run", "-m", "pipelines.dagster.definitions"],
-                     env, tmp_path, tmp_path / "daemon.log")
-    alive = lambda: None if daemon.alive() else f"the daemon died: {daemon.tail()}"  # noqa: E731
+    daemon = _make_dagster(env, tmp_path)
+    alive = lambda: None if daemon.alive() else f"make dagster died: {daemon.tail()}"  # noqa: E731
     try:
         for p in runs:
             deliver(p, inbox)
@@ -88,6 +127,13 @@ def test_runs_go_to_one_warm_worker(tmp_path):
             statuses = {r.dagster_run.status for r in recs}
         worker_pid = int((home / "warm" / "w1.pid").read_text())
         worker_alive = Path(f"/proc/{worker_pid}").exists()
+        # one of the three dies: the launcher stops the others, says which, and exits non-zero
+        tree = _tree(daemon.popen.pid)
+        (dagster_daemon,) = [p for p in tree if "dagster-daemon" in _name(p)]
+        os.kill(dagster_daemon, signal.SIGKILL)
+        assert daemon.popen.wait(60) == 1
+        assert "the daemon exited with status -9; stopped the others" in daemon.tail()
+        wait_until("every process of make dagster gone", lambda: not _living(tree), 30)
     finally:
         daemon.stop(grace_s=20)
     assert statuses == {dg.DagsterRunStatus.SUCCESS}
@@ -95,7 +141,7 @@ def test_runs_go_to_one_warm_worker(tmp_path):
     # every run, the fleet job included, ran in the one warm worker: no process per run
     assert all(v == {worker_pid} for v in pids.values()), (pids, worker_pid)
     assert worker_alive
-    # the worker left with the daemon that started it
+    # the worker left with the daemon that started it (its parent)
     wait_until("the warm worker's exit", lambda: not Path(f"/proc/{worker_pid}").exists()
                or Path(f"/proc/{worker_pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z", 30)
     ref = tmp_path / "ref"

@@ -1,8 +1,10 @@
 """``bore bench live``: the deployment on loopback as the range runs it, driven only by its sensors.
 
-Per deployment and worker count: ``dev`` is ``dagster dev -m pipelines.dagster.definitions`` as
-``make dagster`` starts it (``pipelines/dagster/dagster-dev.yaml``: the warm run launcher with N
-workers; one warm-up run first, reported apart, since the workers start on the first launch);
+Per deployment and worker count: ``local`` is the single-host deployment as ``make dagster`` starts
+it (``python -m pipelines.dagster.local``: the UI, the daemon and one code server) over
+``pipelines/dagster/dagster-dev.yaml`` (the warm run launcher with N workers; one warm-up run
+first, reported apart, since the workers start on the first launch); ``dev`` is the same under
+``dagster dev -m pipelines.dagster.definitions`` (what ``make dagster`` ran until 2026-12-25);
 ``celery`` is ``pipelines.dagster.celery_local``'s redis-server and PostgreSQL on 127.0.0.1, N Celery
 workers (docker-compose.yml's worker command, one step at a time each) and ``dagster-daemon run -m
 pipelines.dagster.celery_definitions`` (the sensors, the run queue of ``max_concurrent_runs`` runs,
@@ -213,20 +215,36 @@ def _measure_campaign(sim: list[Path], inbox: Path, catalog, instance, gap_s: fl
 #: daemon and the webserver, without the proxy's one-second polls): the daemon then starts its code
 #: server afresh every 60 s (``RELOAD_WORKSPACE_INTERVAL``), a process's imports each minute, which
 #: cost more idle CPU than the polls save (docs/deployment.md#dagster-dev-warm-runs-and-idle-cost).
+#: ``make dagster``: the UI, the daemon and one code server without ``dagster dev``'s proxy
+#: (``pipelines/dagster/local.py``), run with the project's Python
+MAKE_DAGSTER_ARGS = ("-m", "pipelines.dagster.local")
+#: ``dagster dev`` as ``make dagster`` ran it until 2026-12-25 (``--deployment dev``: for comparison)
 DAGSTER_DEV_ARGS = ("dev", "-m", "pipelines.dagster.definitions")
+#: the single-host deployments this bench starts: name -> (label, command before ``-h HOST -p PORT``)
+SINGLE_HOST = {"local": ("make dagster", (sys.executable, *MAKE_DAGSTER_ARGS)),
+               "dev": ("dagster dev", None)}
 
 
-def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0):
-    """``dagster dev`` (:data:`DAGSTER_DEV_ARGS`) on 127.0.0.1:``port`` (log ``root/dev.log``),
-    returned once its UI answers: ``(process, alive)``, ``alive`` the check for ``wait_until``; the
-    caller stops the process (``process.stop``). It is stopped here when it never comes up."""
+def _single_host_command(kind: str) -> list[str]:
+    from pipelines.dagster.celery_local import BIN
+
+    if kind == "dev":
+        return [str(BIN / "dagster"), *DAGSTER_DEV_ARGS]
+    return list(SINGLE_HOST[kind][1])
+
+
+def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0, kind: str = "local"):
+    """The single-host deployment ``kind`` (:data:`SINGLE_HOST`: ``local``, what ``make dagster`` runs;
+    ``dev``, ``dagster dev``) on 127.0.0.1:``port`` (log ``root/dev.log``), returned once its UI
+    answers: ``(process, alive)``, ``alive`` the check for ``wait_until``; the caller stops the
+    process (``process.stop``: its process group). It is stopped here when it never comes up."""
     import urllib.request
 
-    from pipelines.dagster.celery_local import BIN, Process
+    from pipelines.dagster.celery_local import Process
 
-    dev = Process("dagster-dev", [str(BIN / "dagster"), *DAGSTER_DEV_ARGS, "-h", "127.0.0.1", "-p", str(port)],
-                  env, root, root / "dev.log")
-    alive = lambda: None if dev.alive() else f"dagster dev died: {dev.tail()}"  # noqa: E731
+    label = SINGLE_HOST[kind][0]
+    dev = Process(label, [*_single_host_command(kind), "-h", "127.0.0.1", "-p", str(port)], env, root, root / "dev.log")
+    alive = lambda: None if dev.alive() else f"{label} died: {dev.tail()}"  # noqa: E731
 
     def up():
         try:
@@ -236,7 +254,7 @@ def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0):
             return False
 
     try:
-        wait_until("dagster dev's UI", up, 300, poll_s=1.0, alive=alive)
+        wait_until(f"{label}'s UI", up, 300, poll_s=1.0, alive=alive)
     except BaseException:
         dev.stop(grace_s=grace_s)
         raise
@@ -244,9 +262,10 @@ def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0):
 
 
 def measure_dev(n_workers: int, sim: list[Path], warm_run: Path, root: Path, gap_s: float, idle_s: float,
-                echo: Callable[[str], None]) -> dict:
-    """``dagster dev`` as ``make dagster`` starts it (pipelines/dagster/dagster-dev.yaml, the warm run
-    launcher with ``n_workers`` workers; SQLite instance, folder store, SQLite catalog). One warm-up
+                echo: Callable[[str], None], kind: str = "local") -> dict:
+    """The single-host deployment ``kind`` (``local``: as ``make dagster`` starts it; ``dev``: ``dagster
+    dev``), over pipelines/dagster/dagster-dev.yaml (the warm run launcher with ``n_workers`` workers;
+    SQLite instance, folder store, SQLite catalog). One warm-up
     run first (the workers start and load on the first launch; its latency is reported apart), then
     the campaign; then its idle CPU."""
     import dagster as dg
@@ -265,14 +284,15 @@ def measure_dev(n_workers: int, sim: list[Path], warm_run: Path, root: Path, gap
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")}, "DAGSTER_HOME": str(home),
            "BORE_STORE": str(store), "BORE_INBOX": str(inbox),
            "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
-    dev, alive = start_dagster_dev(env, root, port)
+    dev, alive = start_dagster_dev(env, root, port, kind=kind)
+    label = SINGLE_HOST[kind][0]
     try:
         instance = dg.DagsterInstance.from_config(str(home))
         cat = Catalog(None, store_root=store)
         wait_until("the daemon's sensors", lambda: _sensor_ticked(instance, "inbox_sensor"), 300, alive=alive)
-        echo(f"  dagster dev, {n_workers} warm worker(s): one warm-up run, then {len(sim)} runs, one every {gap_s:g} s")
+        echo(f"  {label}, {n_workers} warm worker(s): one warm-up run, then {len(sim)} runs, one every {gap_s:g} s")
         warm = _measure_campaign([warm_run], inbox, cat, instance, 0.0, alive)
-        row = {"deployment": "dagster dev", "workers": n_workers, **_measure_campaign(sim, inbox, cat, instance, gap_s, alive),
+        row = {"deployment": label, "workers": n_workers, **_measure_campaign(sim, inbox, cat, instance, gap_s, alive),
                "first_run_after_start_s": warm["done_to_queryable_max_s"]}
         time.sleep(10.0)
         parts: dict = {}
@@ -294,7 +314,7 @@ def run_live_bench(deployments: list[str], workers: list[int], runs: int, frames
     if "celery" in deployments:
         why = unavailable()
         if why:
-            raise RuntimeError(f"cannot start a loopback Celery deployment: {why} (--deployment dev runs without)")
+            raise RuntimeError(f"cannot start a loopback Celery deployment: {why} (--deployment local runs without)")
     root = Path(tempfile.mkdtemp(prefix="bore-live-"))
     t_start = time.monotonic()
     try:
@@ -305,9 +325,10 @@ def run_live_bench(deployments: list[str], workers: list[int], runs: int, frames
         (warm_run,) = simulate_campaign(root / "warm", "W00", shots=(0,), scan=ScanConfig(n_frames=frames, points_per_frame=points),
                                         seed=99)
         rows = []
-        if "dev" in deployments:
-            for n in workers:
-                rows.append(measure_dev(n, sim, warm_run, root / f"dev-w{n}", gap_s, idle_s, echo))
+        for kind in SINGLE_HOST:
+            if kind in deployments:
+                for n in workers:
+                    rows.append(measure_dev(n, sim, warm_run, root / f"{kind}-w{n}", gap_s, idle_s, echo, kind))
         if "celery" in deployments:
             with local_postgres() as pg_url:
                 for n in workers:
@@ -326,7 +347,7 @@ def run_live_bench(deployments: list[str], workers: list[int], runs: int, frames
         echo(f"plain `bore ingest` per run: {', '.join(f'{s:.1f}' for s in plain)} s (median {cli:.1f} s, "
              f"{60.0 / cli:.2f} runs/min one after another). DONE-to-queryable includes the inbox sensor's "
              f"interval ({tick} s, so {tick / 2:g} s on average) and, with Celery, "
-             f"the run queue's dequeue interval (dagster dev has no run queue but its warm workers'). "
+             f"the run queue's dequeue interval (make dagster has no run queue but its warm workers'). "
              f"Target: <= 1.3x plain + the sensor interval (allowance_s), median and max; idle <= 5 % of a "
              f"core. The bench took {(time.monotonic() - t_start) / 60:.1f} min.")
         return rows
@@ -343,11 +364,12 @@ def _inbox_interval_s() -> int:
 
 
 def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 60.0, settle_s: float = 30.0,
-                     echo: Callable[[str], None] = lambda m: None) -> dict:
-    """``dagster dev -m pipelines.dagster.definitions`` as ``make dagster`` starts it (fresh home, store
-    and inbox; ``instance_yaml``: its dagster.yaml, None: Dagster's defaults), left alone: seconds to
-    the UI answering, then the CPU its process tree (webserver, daemon, code servers) uses over
-    ``idle_s`` s after ``settle_s`` s, as % of one core."""
+                     echo: Callable[[str], None] = lambda m: None, kind: str = "local") -> dict:
+    """The single-host deployment ``kind`` (``local``: as ``make dagster`` starts it; ``dev``: ``dagster
+    dev -m pipelines.dagster.definitions``) in a fresh home, store and inbox (``instance_yaml``: its
+    dagster.yaml, None: Dagster's defaults), left alone: seconds to the UI answering, then the CPU
+    its process tree (webserver, daemon, code servers) uses over ``idle_s`` s after ``settle_s`` s,
+    as % of one core."""
     from pipelines.dagster.celery_local import ROOT, free_port
 
     root = Path(tempfile.mkdtemp(prefix="bore-dev-idle-"))
@@ -362,10 +384,10 @@ def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 60.0, settle_s: 
                "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
         env.pop("BORE_CATALOG_URL", None)
         t0 = time.monotonic()
-        p, _ = start_dagster_dev(env, root, port, grace_s=15)
+        p, _ = start_dagster_dev(env, root, port, grace_s=15, kind=kind)
         try:
             start_s = time.monotonic() - t0
-            echo(f"  dagster dev up in {start_s:.1f} s; settling {settle_s:g} s, then {idle_s:g} s idle")
+            echo(f"  {SINGLE_HOST[kind][0]} up in {start_s:.1f} s; settling {settle_s:g} s, then {idle_s:g} s idle")
             time.sleep(settle_s)
             parts: dict = {}
             pct = idle_cpu_percent(p.popen.pid, idle_s, parts)

@@ -252,8 +252,9 @@ def campaign(
 
 @bench_app.command("live", cls=BoreCommand)
 def live(
-    deployment: str = typer.Option("dev,celery", help="Deployments, comma-separated: dev (dagster dev as make "
-                                   "dagster starts it, warm run workers) and celery (dagster-daemon + Celery workers, "
+    deployment: str = typer.Option("local,celery", help="Deployments, comma-separated: local (as make dagster "
+                                   "starts it: the UI, the daemon and one code server, warm run workers), dev (the same "
+                                   "under dagster dev, for comparison) and celery (dagster-daemon + Celery workers, "
                                    "redis-server and PostgreSQL on 127.0.0.1)."),
     workers: str = typer.Option("1,2", help="Worker counts, comma-separated (warm run workers, or Celery workers)."),
     runs: int = typer.Option(6, min=1, help="Runs of the campaign (launchers of 3 runs at 0, 300, 600 shots)."),
@@ -271,9 +272,9 @@ def live(
     from pipelines.bench.live import run_live_bench
 
     kinds = [k.strip() for k in deployment.split(",") if k.strip()]
-    bad = sorted(set(kinds) - {"dev", "celery"})
+    bad = sorted(set(kinds) - {"local", "dev", "celery"})
     if bad or not kinds:
-        typer.echo(f"bore bench live: --deployment takes dev and/or celery, got {deployment!r}", err=True)
+        typer.echo(f"bore bench live: --deployment takes local, dev and/or celery, got {deployment!r}", err=True)
         raise typer.Exit(2)
     try:
         run_live_bench(kinds, ints(workers, "--workers"), runs, frames, points, gap_s, concurrent_runs, idle_s,

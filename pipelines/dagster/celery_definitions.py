@@ -18,20 +18,21 @@ from .celery_jobs import celery_jobs, shared_io_manager
 from .fleet_assets import FLEET
 from .resources import BoreResource
 from .run_assets import PER_RUN
-from .sensors import after_campaign_sweep, config_change_sensor, fleet_sensor, inbox_sensor
+from .sensors import after_campaign_sweep, config_change_sensor, fleet_sensor, make_inbox_sensor
 
 
 def build_celery_definitions(bore: BoreResource | None = None, settings: Settings | None = None) -> dg.Definitions:
     s = settings or get_settings()
     jobs = celery_jobs(s)
     ingest, reprocess, fleet = jobs["ingest_run_job"], jobs["reprocess_launcher_job"], jobs["fleet_job"]
-    resources: dict = {"bore": bore or BoreResource.from_settings(s)}
+    bore = bore or BoreResource.from_settings(s)
+    resources: dict = {"bore": bore}
     io = shared_io_manager(s)
     if io is not None:
         resources["io_manager"] = io
     with warnings.catch_warnings():  # re-targeting copies the sensors: beta / supersession notes
         warnings.simplefilter("ignore")
-        sensors = [inbox_sensor.with_updated_job(ingest), fleet_sensor.with_updated_job(fleet),
+        sensors = [make_inbox_sensor(bore, job=ingest), fleet_sensor.with_updated_job(fleet),
                    config_change_sensor.with_updated_job(reprocess)]
     return dg.Definitions(assets=PER_RUN + FLEET, jobs=[ingest, reprocess, fleet], sensors=sensors,
                           schedules=[after_campaign_sweep.with_updated_job(ingest)], resources=resources)

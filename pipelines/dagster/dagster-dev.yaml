@@ -14,9 +14,11 @@ run_launcher:
 run_coordinator:
   module: dagster._core.run_coordinator
   class: DefaultRunCoordinator
-# nothing here is automated by Dagster's own conditions or freshness policies: their daemons only cost CPU
+# nothing here is automated by Dagster's own conditions or freshness policies: their daemons only cost
+# CPU (use_sensors false too: else the asset daemon still runs, looking every 5 s whether it is paused)
 auto_materialize:
   enabled: false
+  use_sensors: false
 freshness:
   enabled: false
 # the warm launcher reports no worker health; a dead worker's runs are failed by its replacement

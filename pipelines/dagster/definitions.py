@@ -12,12 +12,14 @@ from .io import run_memory_io_manager
 from .jobs import JOBS, parallel_ingest_job
 from .resources import BoreResource
 from .run_assets import PER_RUN
-from .sensors import SCHEDULES, SENSORS
+from .sensors import SCHEDULES, SENSORS, make_inbox_sensor
 
 
 def build_definitions(bore: BoreResource | None = None) -> dg.Definitions:
-    return dg.Definitions(assets=PER_RUN + FLEET, jobs=JOBS, sensors=SENSORS, schedules=SCHEDULES,
-                          resources={"bore": bore or BoreResource.from_settings(),
+    bore = bore or BoreResource.from_settings()
+    sensors = [make_inbox_sensor(bore) if s.name == "inbox_sensor" else s for s in SENSORS]
+    return dg.Definitions(assets=PER_RUN + FLEET, jobs=JOBS, sensors=sensors, schedules=SCHEDULES,
+                          resources={"bore": bore,
                                      # a run's in-process steps hand on their results in memory
                                      "io_manager": run_memory_io_manager})
 

@@ -14,7 +14,7 @@ import dagster as dg
 from .definitions import build_definitions
 from .resources import BoreResource
 from .run_assets import RUNS
-from .sensors import STORED_RUN, fleet_sensor, inbox_sensor
+from .sensors import STORED_RUN, fleet_sensor, inbox_tick
 
 QUIET = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
 
@@ -30,8 +30,8 @@ def run_inbox_in_process(inbox: Path, store_dir: Path, home: Path, catalog_url: 
                         catalog_url=catalog_url, config_path=s.config_path, limits_path=s.limits_path)
     defs = build_definitions(bore)
     with dg.DagsterInstance.from_config(str(home)) as instance:
-        with dg.build_sensor_context(instance=instance, resources={"bore": bore}) as ctx:
-            tick = inbox_sensor(ctx)
+        with dg.build_sensor_context(instance=instance) as ctx:
+            tick = inbox_tick(ctx, bore)
         requests = list(tick.run_requests or [])
         instance.add_dynamic_partitions(RUNS.name, [r.partition_key for r in requests])
         job = defs.resolve_job_def("ingest_run_job")

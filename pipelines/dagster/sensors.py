@@ -60,17 +60,36 @@ def _read_cursor(cursor: str | None) -> tuple[dict[str, float], set[str]]:
     return {k: float(v) for k, v in doc.get("done", {}).items()}, set(doc.get("seen", []))
 
 
-@dg.sensor(job=ingest_job, minimum_interval_seconds=_every(INBOX_TICK_S),
-           default_status=dg.DefaultSensorStatus.RUNNING)
-def inbox_sensor(context: dg.SensorEvaluationContext, bore: BoreResource):
-    """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
-    ingestion once per delivery. The cursor holds, per run id, the modification time of the DONE it
-    handled, so a run is requested once, one that lands while a tick runs is picked up by the next
-    tick (nothing is skipped by time), and a run **re-delivered** under the same run_id (the trolley
-    or an operator writes a newer DONE, e.g. after fixing a refused run) is requested again, with
-    run key ``ingest:<run_id>:<DONE mtime ns>`` (the first delivery's is ``ingest:<run_id>``). A
-    delivery the catalog shows finished (ingested or failed) after its DONE was written is not
-    requested (e.g. when the cursor starts empty over runs `bore ingest` or the demo took)."""
+def make_inbox_sensor(bore: BoreResource | None = None, job=ingest_job) -> dg.SensorDefinition:
+    """The inbox sensor over ``bore`` (None: the process settings' locations at each tick,
+    ``BoreResource.from_settings()``), requesting ``job``.
+
+    The resource is bound here, not asked of Dagster's resources: for a sensor that names a resource
+    Dagster builds the instance at every tick (``DagsterInstance.from_ref``: its SQLite storages, each
+    checking its schema's migrations), ~43 ms of CPU in the code server, six ticks a minute, for a
+    tick that only lists the inbox and looks runs up in the catalog. The fleet sensor needs the
+    instance (its materialisations) and the config-change sensor ticks every 5 min: they keep theirs."""
+
+    @dg.sensor(name="inbox_sensor", job=job, minimum_interval_seconds=_every(INBOX_TICK_S),
+               default_status=dg.DefaultSensorStatus.RUNNING, description=_INBOX_DOC)
+    def inbox_sensor(context: dg.SensorEvaluationContext):
+        return inbox_tick(context, bore if bore is not None else BoreResource.from_settings())
+
+    return inbox_sensor
+
+
+_INBOX_DOC = """Watches the inbox for complete runs (DONE present): adds their partitions and requests their
+ingestion once per delivery. The cursor holds, per run id, the modification time of the DONE it
+handled, so a run is requested once, one that lands while a tick runs is picked up by the next
+tick (nothing is skipped by time), and a run **re-delivered** under the same run_id (the trolley
+or an operator writes a newer DONE, e.g. after fixing a refused run) is requested again, with
+run key ``ingest:<run_id>:<DONE mtime ns>`` (the first delivery's is ``ingest:<run_id>``). A
+delivery the catalog shows finished (ingested or failed) after its DONE was written is not
+requested (e.g. when the cursor starts empty over runs `bore ingest` or the demo took)."""
+
+
+def inbox_tick(context: dg.SensorEvaluationContext, bore: BoreResource) -> dg.SensorResult:
+    """One tick of the inbox sensor (:data:`_INBOX_DOC`) over ``bore``'s inbox and catalog."""
     handled, legacy = _read_cursor(context.cursor)
     new, cat = [], None
     for rid, path, doc in complete_runs(Path(bore.inbox_dir)):
@@ -181,5 +200,6 @@ def after_campaign_sweep(context: dg.ScheduleEvaluationContext, bore: BoreResour
     return [dg.RunRequest(run_key=f"sweep:{day}:{rid}", partition_key=rid) for rid in pending]
 
 
+inbox_sensor = make_inbox_sensor()  # over the process settings' locations
 SENSORS = [inbox_sensor, fleet_sensor, config_change_sensor]
 SCHEDULES = [after_campaign_sweep]
