@@ -210,27 +210,25 @@ def _measure_campaign(sim: list[Path], inbox: Path, catalog, instance, gap_s: fl
             "stored_to_refreshed_s": round(min(r.end_time for r in fleet) - last_stored, 1)}
 
 
-#: ``dagster dev``'s arguments as ``make dagster`` gives them (the Makefile's ``dagster`` recipe; a test
-#: holds the two equal). Not ``--use-legacy-code-server-behavior`` (a code server of their own for the
-#: daemon and the webserver, without the proxy's one-second polls): the daemon then starts its code
-#: server afresh every 60 s (``RELOAD_WORKSPACE_INTERVAL``), a process's imports each minute, which
-#: cost more idle CPU than the polls save (docs/deployment.md#dagster-dev-warm-runs-and-idle-cost).
-#: ``make dagster``: the UI, the daemon and one code server without ``dagster dev``'s proxy
-#: (``pipelines/dagster/local.py``), run with the project's Python
+#: ``make dagster``'s arguments to the project's Python (the Makefile's ``dagster`` recipe; a test holds
+#: the two equal): the UI, the daemon and one code server, without ``dagster dev``'s proxy
+#: (``pipelines/dagster/local.py``, docs/deployment.md#make-dagster-warm-runs-and-idle-cost)
 MAKE_DAGSTER_ARGS = ("-m", "pipelines.dagster.local")
-#: ``dagster dev`` as ``make dagster`` ran it until 2026-12-25 (``--deployment dev``: for comparison)
+#: ``dagster dev`` as ``make dagster`` ran it until 2026-12-25 (``--deployment dev``, for comparison). Not
+#: ``--use-legacy-code-server-behavior`` (a code server each for the daemon and the webserver): the
+#: daemon then starts its code server afresh every 60 s (``RELOAD_WORKSPACE_INTERVAL``).
 DAGSTER_DEV_ARGS = ("dev", "-m", "pipelines.dagster.definitions")
-#: the single-host deployments this bench starts: name -> (label, command before ``-h HOST -p PORT``)
-SINGLE_HOST = {"local": ("make dagster", (sys.executable, *MAKE_DAGSTER_ARGS)),
-               "dev": ("dagster dev", None)}
+#: the single-host deployments this bench starts, by ``--deployment`` name: their label
+SINGLE_HOST = {"local": "make dagster", "dev": "dagster dev"}
 
 
 def _single_host_command(kind: str) -> list[str]:
+    """The command of ``kind`` (:data:`SINGLE_HOST`) before its ``-h HOST -p PORT``."""
     from pipelines.dagster.celery_local import BIN
 
     if kind == "dev":
         return [str(BIN / "dagster"), *DAGSTER_DEV_ARGS]
-    return list(SINGLE_HOST[kind][1])
+    return [sys.executable, *MAKE_DAGSTER_ARGS]
 
 
 def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0, kind: str = "local"):
@@ -242,7 +240,7 @@ def start_dagster_dev(env: dict, root: Path, port: int, grace_s: float = 20.0, k
 
     from pipelines.dagster.celery_local import Process
 
-    label = SINGLE_HOST[kind][0]
+    label = SINGLE_HOST[kind]
     dev = Process(label, [*_single_host_command(kind), "-h", "127.0.0.1", "-p", str(port)], env, root, root / "dev.log")
     alive = lambda: None if dev.alive() else f"{label} died: {dev.tail()}"  # noqa: E731
 
@@ -285,7 +283,7 @@ def measure_dev(n_workers: int, sim: list[Path], warm_run: Path, root: Path, gap
            "BORE_STORE": str(store), "BORE_INBOX": str(inbox),
            "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
     dev, alive = start_dagster_dev(env, root, port, kind=kind)
-    label = SINGLE_HOST[kind][0]
+    label = SINGLE_HOST[kind]
     try:
         instance = dg.DagsterInstance.from_config(str(home))
         cat = Catalog(None, store_root=store)
@@ -387,7 +385,7 @@ def dagster_dev_idle(instance_yaml: str | None, idle_s: float = 60.0, settle_s: 
         p, _ = start_dagster_dev(env, root, port, grace_s=15, kind=kind)
         try:
             start_s = time.monotonic() - t0
-            echo(f"  {SINGLE_HOST[kind][0]} up in {start_s:.1f} s; settling {settle_s:g} s, then {idle_s:g} s idle")
+            echo(f"  {SINGLE_HOST[kind]} up in {start_s:.1f} s; settling {settle_s:g} s, then {idle_s:g} s idle")
             time.sleep(settle_s)
             parts: dict = {}
             pct = idle_cpu_percent(p.popen.pid, idle_s, parts)

@@ -1,5 +1,5 @@
 # $DAGSTER_HOME/dagster.yaml of `make dagster` (`dagster dev -m pipelines.dagster.definitions`), copied
-# there when it has none. docs/deployment.md#dagster-dev-warm-runs-and-idle-cost says why each line is here.
+# there when it has none. docs/deployment.md#make-dagster-warm-runs-and-idle-cost says why each line is here.
 telemetry:
   enabled: false
 # runs go to long-lived warm processes (pipelines/dagster/warm.py), not one new process per run

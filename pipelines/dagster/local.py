@@ -14,7 +14,7 @@ This is what ``dagster dev`` runs, less its code-server **proxy**: ``dagster dev
 ``dagster code-server start`` process between the UI, the daemon and the code server, which
 heartbeats its server every second and answers the UI's and the daemon's one-second watches itself.
 Idle, that proxy was ~2.2 % of a core of ``dagster dev``'s 8.5 % (one sitting, 2026-12-25;
-docs/deployment.md#dagster-dev-warm-runs-and-idle-cost).
+docs/deployment.md#make-dagster-warm-runs-and-idle-cost).
 
 Its children die with it: each asks the kernel for SIGTERM when this process dies
 (``PR_SET_PDEATHSIG``), so a ``kill -9`` of this process leaves no code server behind; SIGINT (Ctrl-C)
