@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -78,13 +79,18 @@ def test_a_kill_9_of_make_dagster_leaves_none_of_its_processes(tmp_path):
            "BORE_STORE": str(tmp_path / "store"), "BORE_INBOX": str(tmp_path / "inbox"),
            "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
     proc = _make_dagster(env, tmp_path)
+    sock = tmp_path / "unknown" / "code.sock"
     try:
+        # the code server listens on a Unix socket in a folder only this user may enter, not on a port
+        sock = Path(re.search(r'socket: "(.*)"', (home / "local-workspace.yaml").read_text()).group(1))
+        assert sock.is_socket() and sock.parent.stat().st_mode & 0o077 == 0
         tree = _tree(proc.popen.pid)
         names = " | ".join(_name(p) for p in tree)
         assert all(n in names for n in ("dagster api grpc", "dagster-webserver", "dagster-daemon")), names
         os.kill(proc.popen.pid, signal.SIGKILL)  # the launcher alone, not its process group
         wait_until("its children's exit", lambda: not _living(tree), 30)
     finally:
+        shutil.rmtree(sock.parent, ignore_errors=True)  # a kill -9 leaves the launcher no time to remove it
         proc.stop(grace_s=10)
 
 

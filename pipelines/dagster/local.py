@@ -4,7 +4,9 @@
 
 It starts, in this order (:func:`commands`):
 
-1. one code server, ``dagster api grpc -m pipelines.dagster.definitions`` on a free loopback port;
+1. one code server, ``dagster api grpc -m pipelines.dagster.definitions`` on a Unix socket in a
+   folder of its own that only this user may enter (mode 0700, under the temporary folder): no
+   TCP port, so no other user of the host can ask it to launch a run;
 2. once it accepts connections, the UI, ``dagster-webserver -w WORKSPACE -h HOST -p PORT``, and the
    daemon, ``dagster-daemon run -w WORKSPACE``, where ``WORKSPACE`` is
    ``$DAGSTER_HOME/local-workspace.yaml`` (:func:`workspace_yaml`, written at each start: the code
@@ -27,11 +29,14 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -42,22 +47,15 @@ BIN = Path(sys.executable).parent
 _PR_SET_PDEATHSIG = 1
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def workspace_yaml(sock: Path) -> str:
+    """The workspace the UI and the daemon load: the code server on the Unix socket ``sock``."""
+    return ("load_from:\n  - grpc_server:\n      host: localhost\n"
+            f"      socket: {json.dumps(str(sock))}\n      location_name: {LOCATION}\n")
 
 
-def workspace_yaml(grpc_port: int) -> str:
-    """The workspace the UI and the daemon load: the code server on 127.0.0.1:``grpc_port``."""
-    return ("load_from:\n  - grpc_server:\n      host: 127.0.0.1\n"
-            f"      port: {grpc_port}\n      location_name: {LOCATION}\n")
-
-
-def commands(workspace: Path, grpc_port: int, host: str, port: int) -> dict[str, list[str]]:
+def commands(workspace: Path, sock: Path, host: str, port: int) -> dict[str, list[str]]:
     """The three processes, by name, in the order they start."""
-    return {"code server": [str(BIN / "dagster"), "api", "grpc", "-m", CODE_MODULE, "-h", "127.0.0.1",
-                            "-p", str(grpc_port)],
+    return {"code server": [str(BIN / "dagster"), "api", "grpc", "-m", CODE_MODULE, "--socket", str(sock)],
             "webserver": [str(BIN / "dagster-webserver"), "-w", str(workspace), "-h", host, "-p", str(port)],
             "daemon": [str(BIN / "dagster-daemon"), "run", "-w", str(workspace)]}
 
@@ -69,9 +67,11 @@ def _die_with_parent() -> None:  # in the child, between fork and exec
         pass
 
 
-def _accepts(port: int) -> bool:
+def _accepts(sock: Path) -> bool:
     try:
-        with socket.create_connection(("127.0.0.1", port), timeout=1):
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(1)
+            s.connect(str(sock))
             return True
     except OSError:
         return False
@@ -105,12 +105,13 @@ def _stop(procs: dict[str, subprocess.Popen], grace_s: float = 15.0) -> None:
 
 def serve(home: Path, host: str, port: int, ready_timeout_s: float = 300.0) -> int:
     """Start the three processes and wait; the exit status (0 when stopped by a signal)."""
-    grpc_port = free_port()
+    private = Path(tempfile.mkdtemp(prefix="bore-dagster-"))  # mode 0700; short, for a socket's path
+    sock = private / "code.sock"
     workspace = home / WORKSPACE
     tmp = workspace.with_suffix(".tmp")
-    tmp.write_text(workspace_yaml(grpc_port))
+    tmp.write_text(workspace_yaml(sock))
     tmp.replace(workspace)
-    cmds = commands(workspace, grpc_port, host, port)
+    cmds = commands(workspace, sock, host, port)
     procs: dict[str, subprocess.Popen] = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _stop_signal)
@@ -118,16 +119,16 @@ def serve(home: Path, host: str, port: int, ready_timeout_s: float = 300.0) -> i
         procs["code server"] = subprocess.Popen(cmds["code server"], stdin=subprocess.DEVNULL,
                                                 preexec_fn=_die_with_parent)
         deadline = time.monotonic() + ready_timeout_s
-        while not _accepts(grpc_port):
+        while not _accepts(sock):
             if procs["code server"].poll() is not None:
                 raise _Stop(f"the code server exited with status {procs['code server'].returncode} before "
                             "it was ready (its messages are above)")
             if time.monotonic() > deadline:
-                raise _Stop(f"the code server did not answer on 127.0.0.1:{grpc_port} within {ready_timeout_s:.0f} s")
+                raise _Stop(f"the code server did not answer on {sock} within {ready_timeout_s:.0f} s")
             time.sleep(0.2)
         for name in ("webserver", "daemon"):
             procs[name] = subprocess.Popen(cmds[name], stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
-        print(f"bore: Dagster UI on http://{host}:{port} (code server 127.0.0.1:{grpc_port}, daemon); "
+        print(f"bore: Dagster UI on http://{host}:{port} (code server on {sock}, daemon); "
               "Ctrl-C stops all three", flush=True)
         while True:
             pid, status = os.wait()  # blocks: no polling while idle
@@ -146,6 +147,7 @@ def serve(home: Path, host: str, port: int, ready_timeout_s: float = 300.0) -> i
         return 1
     finally:
         workspace.unlink(missing_ok=True)
+        shutil.rmtree(private, ignore_errors=True)
 
 
 def main(argv: list[str] | None = None) -> int:
