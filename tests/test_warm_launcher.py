@@ -20,7 +20,7 @@ from pathlib import Path
 import dagster as dg
 import pytest
 
-from pipelines.bench.live import _name, _tree, deliver, wait_until
+from pipelines.bench.live import MAKE_DAGSTER_ARGS, _name, _tree, deliver, wait_until
 from pipelines.dagster.celery_local import Process, free_port
 from sensors.campaign import simulate_campaign
 from sensors.simulator import ScanConfig
@@ -72,6 +72,10 @@ def _living(pids: list[int]) -> list[int]:
 
 
 def test_a_kill_9_of_make_dagster_leaves_none_of_its_processes(tmp_path):
+    """Its code server on a private socket; a second one over the same home refused; after a
+    ``kill -9`` of the launcher none of its processes runs on and the home's lock is free."""
+    import fcntl
+
     home = tmp_path / "home"
     home.mkdir()
     (home / "dagster.yaml").write_text((ROOT / "pipelines" / "dagster" / "dagster-dev.yaml").read_text())
@@ -84,11 +88,17 @@ def test_a_kill_9_of_make_dagster_leaves_none_of_its_processes(tmp_path):
         # the code server listens on a Unix socket in a folder only this user may enter, not on a port
         sock = Path(re.search(r'socket: "(.*)"', (home / "local-workspace.yaml").read_text()).group(1))
         assert sock.is_socket() and sock.parent.stat().st_mode & 0o077 == 0
+        # a second one over the same home is refused, and says why
+        second = subprocess.run([sys.executable, *MAKE_DAGSTER_ARGS, "-p", str(free_port())], env=env,
+                                capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2 and "another `make dagster`" in second.stderr, second.stderr
         tree = _tree(proc.popen.pid)
         names = " | ".join(_name(p) for p in tree)
         assert all(n in names for n in ("dagster api grpc", "dagster-webserver", "dagster-daemon")), names
         os.kill(proc.popen.pid, signal.SIGKILL)  # the launcher alone, not its process group
         wait_until("its children's exit", lambda: not _living(tree), 30)
+        with open(home / "local.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if anything still held it
     finally:
         shutil.rmtree(sock.parent, ignore_errors=True)  # a kill -9 leaves the launcher no time to remove it
         proc.stop(grace_s=10)

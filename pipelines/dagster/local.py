@@ -21,7 +21,8 @@ docs/deployment.md#make-dagster-warm-runs-and-idle-cost).
 Its children die with it: each asks the kernel for SIGTERM when this process dies
 (``PR_SET_PDEATHSIG``), so a ``kill -9`` of this process leaves no code server behind; SIGINT (Ctrl-C)
 and SIGTERM stop all three, the code server last. When one of them exits by itself, the others are
-stopped and this process exits non-zero, naming it. After changing the project's code, restart it
+stopped and this process exits non-zero, naming it. A second one over the same DAGSTER_HOME is
+refused (a lock, ``$DAGSTER_HOME/local.lock``). After changing the project's code, restart it
 (the UI's "Reload" asks the same code server again); for that edit loop ``dagster dev -m
 pipelines.dagster.definitions`` works as before.
 """
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import fcntl
 import json
 import os
 import shutil
@@ -41,8 +43,11 @@ import time
 from pathlib import Path
 
 CODE_MODULE = "pipelines.dagster.definitions"
-LOCATION = "bore"
+#: the code location's name: ``dagster dev -m`` names it after the module, so a home that ``dagster dev``
+#: used keeps its sensors' cursors and its runs' location
+LOCATION = CODE_MODULE
 WORKSPACE = "local-workspace.yaml"
+LOCK = "local.lock"
 BIN = Path(sys.executable).parent
 _PR_SET_PDEATHSIG = 1
 
@@ -162,7 +167,15 @@ def main(argv: list[str] | None = None) -> int:
     if not home or not Path(home).is_dir():
         print(f"bore: DAGSTER_HOME must name an existing folder (got {home!r})", file=sys.stderr)
         return 2
-    return serve(Path(home).absolute(), args.host, args.port)
+    home_dir = Path(home).absolute()
+    with open(home_dir / LOCK, "a") as lock:  # one deployment per home: the workspace file is its own
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"bore: another `make dagster` (python -m pipelines.dagster.local) runs over {home_dir}; "
+                  "stop it first, or give this one another DAGSTER_HOME", file=sys.stderr)
+            return 2
+        return serve(home_dir, args.host, args.port)
 
 
 if __name__ == "__main__":
