@@ -1,4 +1,4 @@
-# $DAGSTER_HOME/dagster.yaml of `make dagster` (`dagster dev -m pipelines.dagster.definitions`), copied
+# $DAGSTER_HOME/dagster.yaml of `make dagster` (`python -m pipelines.dagster.local`), copied
 # there when it has none. docs/deployment.md#make-dagster-warm-runs-and-idle-cost says why each line is here.
 telemetry:
   enabled: false
