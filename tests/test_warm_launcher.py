@@ -52,6 +52,18 @@ def _pids(instance, run_id: str) -> set[int]:
             if (m := re.search(r"Started process for run \(pid: (\d+)\)", e.message or ""))}
 
 
+def _home(tmp_path: Path) -> tuple[Path, dict]:
+    """A Dagster home holding pipelines/dagster/dagster-dev.yaml, and the environment of a deployment
+    over it (store and inbox under ``tmp_path``)."""
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "dagster.yaml").write_text((ROOT / "pipelines" / "dagster" / "dagster-dev.yaml").read_text())
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")}, "DAGSTER_HOME": str(home),
+           "BORE_STORE": str(tmp_path / "store"), "BORE_INBOX": str(tmp_path / "inbox"),
+           "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
+    return home, env
+
+
 def _make_dagster(env: dict, root: Path) -> Process:
     """``make dagster``'s command (``pipelines.bench.live.MAKE_DAGSTER_ARGS``), its UI on a free port,
     once that answers."""
@@ -76,12 +88,7 @@ def test_a_kill_9_of_make_dagster_leaves_none_of_its_processes(tmp_path):
     ``kill -9`` of the launcher none of its processes runs on and the home's lock is free."""
     import fcntl
 
-    home = tmp_path / "home"
-    home.mkdir()
-    (home / "dagster.yaml").write_text((ROOT / "pipelines" / "dagster" / "dagster-dev.yaml").read_text())
-    env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")}, "DAGSTER_HOME": str(home),
-           "BORE_STORE": str(tmp_path / "store"), "BORE_INBOX": str(tmp_path / "inbox"),
-           "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
+    home, env = _home(tmp_path)
     proc = _make_dagster(env, tmp_path)
     sock = tmp_path / "unknown" / "code.sock"
     try:
@@ -107,15 +114,11 @@ def test_a_kill_9_of_make_dagster_leaves_none_of_its_processes(tmp_path):
 def test_runs_go_to_one_warm_worker(tmp_path):
     sim = tmp_path / "sim"
     runs = simulate_campaign(sim, "L01", shots=(0, 300), scan=SMALL, seed=31, bore_length_mm=2000.0)
-    home, inbox, store = tmp_path / "home", tmp_path / "inbox", tmp_path / "store"
-    home.mkdir()
+    home, env = _home(tmp_path)
+    inbox, store = tmp_path / "inbox", tmp_path / "store"
     inbox.mkdir()
-    (home / "dagster.yaml").write_text((ROOT / "pipelines" / "dagster" / "dagster-dev.yaml").read_text())
-    env = {**{k: v for k, v in os.environ.items() if not k.startswith("BORE_")},
-           "DAGSTER_HOME": str(home), "BORE_STORE": str(store), "BORE_INBOX": str(inbox),
-           "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
-    daemon = _make_dagster(env, tmp_path)
-    alive = lambda: None if daemon.alive() else f"make dagster died: {daemon.tail()}"  # noqa: E731
+    deployment = _make_dagster(env, tmp_path)
+    alive = lambda: None if deployment.alive() else f"make dagster died: {deployment.tail()}"  # noqa: E731
     try:
         for p in runs:
             deliver(p, inbox)
@@ -144,22 +147,21 @@ def test_runs_go_to_one_warm_worker(tmp_path):
         worker_pid = int((home / "warm" / "w1.pid").read_text())
         worker_alive = Path(f"/proc/{worker_pid}").exists()
         # one of the three dies: the launcher stops the others, says which, and exits non-zero
-        tree = _tree(daemon.popen.pid)
+        tree = _tree(deployment.popen.pid)
         (dagster_daemon,) = [p for p in tree if "dagster-daemon" in _name(p)]
         os.kill(dagster_daemon, signal.SIGKILL)
-        assert daemon.popen.wait(60) == 1
-        assert "the daemon exited with status -9; stopped the others" in daemon.tail()
+        assert deployment.popen.wait(60) == 1
+        assert "the daemon exited with status -9; stopped the others" in deployment.tail()
         wait_until("every process of make dagster gone", lambda: not _living(tree), 30)
     finally:
-        daemon.stop(grace_s=20)
+        deployment.stop(grace_s=20)
     assert statuses == {dg.DagsterRunStatus.SUCCESS}
     assert {p.name for p in runs} == {k.split(":", 1)[1] for k in pids if k.startswith("ingest_run_job:")}
     # every run, the fleet job included, ran in the one warm worker: no process per run
     assert all(v == {worker_pid} for v in pids.values()), (pids, worker_pid)
     assert worker_alive
     # the worker left with the daemon that started it (its parent)
-    wait_until("the warm worker's exit", lambda: not Path(f"/proc/{worker_pid}").exists()
-               or Path(f"/proc/{worker_pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z", 30)
+    wait_until("the warm worker's exit", lambda: not _living([worker_pid]), 30)
     ref = tmp_path / "ref"
     r = subprocess.run([sys.executable, "-m", "pipelines.cli", "ingest", *map(str, runs), "--store", str(ref)],
                        env={k: v for k, v in env.items() if not k.startswith("BORE_") and k != "DAGSTER_HOME"},

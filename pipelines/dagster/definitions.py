@@ -12,13 +12,12 @@ from .io import run_memory_io_manager
 from .jobs import JOBS, parallel_ingest_job
 from .resources import BoreResource
 from .run_assets import PER_RUN
-from .sensors import SCHEDULES, SENSORS, make_inbox_sensor
+from .sensors import SCHEDULES, all_sensors
 
 
 def build_definitions(bore: BoreResource | None = None) -> dg.Definitions:
     bore = bore or BoreResource.from_settings()
-    sensors = [make_inbox_sensor(bore) if s.name == "inbox_sensor" else s for s in SENSORS]
-    return dg.Definitions(assets=PER_RUN + FLEET, jobs=JOBS, sensors=sensors, schedules=SCHEDULES,
+    return dg.Definitions(assets=PER_RUN + FLEET, jobs=JOBS, sensors=all_sensors(bore), schedules=SCHEDULES,
                           resources={"bore": bore,
                                      # a run's in-process steps hand on their results in memory
                                      "io_manager": run_memory_io_manager})

@@ -200,6 +200,10 @@ def after_campaign_sweep(context: dg.ScheduleEvaluationContext, bore: BoreResour
     return [dg.RunRequest(run_key=f"sweep:{day}:{rid}", partition_key=rid) for rid in pending]
 
 
-inbox_sensor = make_inbox_sensor()  # over the process settings' locations
-SENSORS = [inbox_sensor, fleet_sensor, config_change_sensor]
+def all_sensors(bore: BoreResource | None = None) -> list[dg.SensorDefinition]:
+    """The code location's sensors, the inbox's over ``bore`` (:func:`make_inbox_sensor`)."""
+    return [make_inbox_sensor(bore), fleet_sensor, config_change_sensor]
+
+
+SENSORS = all_sensors()  # the inbox's over the process settings' locations
 SCHEDULES = [after_campaign_sweep]
