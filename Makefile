@@ -19,9 +19,9 @@ XDIST = $(call xdist,$(TEST_WORKERS))
 FAST_WORKERS ?= 2
 XDIST_FAST = $(call xdist,$(FAST_WORKERS))
 
-.PHONY: demo test test-fast test-soak warm-kernels install system-deps clean dagster deploy-init
+.PHONY: demo test test-fast test-soak warm-kernels bytecode install system-deps clean dagster deploy-init
 
-demo: install
+demo: install bytecode
 	$(BIN)/bore demo --out $(DEMO_DIR)
 
 # everything but the long soaks (`make test-soak`; .ci/run runs both)
@@ -42,15 +42,22 @@ test-soak: install warm-kernels
 
 # compile the numba kernels into their cache beside the sources once, before the workers start (with
 # a warm cache: a few seconds), instead of in every worker
-warm-kernels: install
+warm-kernels: install bytecode
 	$(BIN)/python -m tests.warm_kernels
+
+# the project's own modules byte-compiled beside their sources (pip compiles the installed packages,
+# not an editable project's). Where PYTHONDONTWRITEBYTECODE is set, as in many containers and CI
+# images, Python otherwise compiles the ~25,000 lines again in every process: 0.11 s of each `bore`
+# command's start-up (0.43 -> 0.32 s to import the core), and the suite starts hundreds. Up to date: 0.2 s.
+bytecode: install
+	$(BIN)/python -m compileall -q -j 0 analytics sensors storage pipelines tests >/dev/null
 
 # The Dagster UI, daemon and code server over ./dagster-local/{inbox,store,home}: drop runs into the
 # inbox. Three processes without `dagster dev`'s code-server proxy (pipelines/dagster/local.py; for
 # editing the code, `dagster dev -m pipelines.dagster.definitions` reloads it). The home's dagster.yaml
 # (when it has none): warm run workers that are the run queue, no unused daemons (docs/deployment.md;
 # pipelines/bench/live.py's MAKE_DAGSTER_ARGS is this line).
-dagster: install
+dagster: install bytecode
 	mkdir -p dagster-local/inbox dagster-local/home
 	test -f dagster-local/home/dagster.yaml || cp pipelines/dagster/dagster-dev.yaml dagster-local/home/dagster.yaml
 	DAGSTER_HOME=$(CURDIR)/dagster-local/home BORE_STORE=$(CURDIR)/dagster-local/store \

@@ -6,9 +6,9 @@
   the other refused, its objects gone; two fleet writes computed from one version: one conflicts;
 - the refresh lease: a second refresh of a launcher waits for the first, a lease left by a dead
   holder expires, and one held longer than a caller waits is a one-line refusal;
-- (slow) 10 rounds of 2-3 concurrent ``bore ingest`` processes, of one launcher and of several, with
-  a reader process querying every fleet view in a loop: no failure anywhere, and every fleet view
-  equal to a sequential ingest of the same runs into a folder store.
+- (slow) 4 rounds (the soak: 10) of 2-3 concurrent ``bore ingest`` processes, of one launcher and of
+  several, with a reader process querying every fleet view in a loop: no failure anywhere, and every
+  fleet view equal to a sequential ingest of the same runs into a folder store (in the test's process).
 """
 from __future__ import annotations
 
@@ -30,11 +30,12 @@ from pipelines import freshness
 from pipelines.bench.fleet_synth import FleetSpec, _bins, synth_run
 from pipelines.fleet import compute_launcher, load_limits
 from storage import open_store
+from storage.catalog import Catalog
 from storage.fleet import FLEET_SCHEMAS
 from storage.lease import LeaseTimeout
 from storage.manifest import FleetConflict
 from storage.store import Store
-from tests.helpers import moto_server
+from tests.helpers import ingest, moto_server
 from tests.test_incremental_refresh import bit_equal
 
 pytestmark = pytest.mark.s3
@@ -289,14 +290,17 @@ def _concurrent_ingests_on_s3(s3_env, tmp_path, profile, n_rounds: int):
     print(f"\nreader: {read['queries']} queries, {len(read['failed'])} failed; ingests: {sum(map(len, rounds))}")
     assert bad_exit == [] and unexpected == []
     assert read["failed"] == [] and read["queries"] > 0 and "unexpected" not in err
-    # the same runs, one `bore ingest` after another, into a folder store
+    # the same runs, one ingest after another, into a folder store: in this process, as `bore ingest`
+    # does it (tests/test_front_ends.py: the CLI and the service store the same), with the same limits
     folder = tmp_path / "sequential"
-    seq_env = {**env, "BORE_CATALOG_URL": f"sqlite:///{tmp_path / 'seq-catalog.sqlite'}"}
+    local, seq_cat = Store(folder), Catalog(f"sqlite:///{tmp_path / 'seq-catalog.sqlite'}")
+    seq_limits = load_limits(folder, limits)
     for runs in rounds:
         for run in runs:
-            p = _bore("ingest", run, "--store", folder, env=seq_env)
-            assert p.wait(900) == 0, p.stderr.read()
-    s3, local = open_store(url, s3_endpoint=s3_env), Store(folder)
+            rep = ingest(run, local, catalog=seq_cat, limits=seq_limits)
+            assert rep.ok, (run.name, rep.reason)
+    seq_cat.close()
+    s3 = open_store(url, s3_endpoint=s3_env)
     assert not any(s["stale"] for s in freshness.fleet_status(s3))
     assert s3.query("SELECT count(*) FROM runs").column(0)[0].as_py() == sum(map(len, rounds))
     for name in list(FLEET_SCHEMAS) + ["fleet_status"]:

@@ -1,9 +1,11 @@
 """The per-run assets, on the dynamic partition ``bore_runs`` keyed by ``run_id``::
 
-    validated_run -> registered_poses -> deviation_grid -> straightness -> region_summary -> stored_run
+    validated_run -> registered_poses -> deviation_grid, straightness -> region_summary -> stored_run
 
-(``region_summary`` also computes the bore's size, which needs the points, the poses and the grid:
-``stored_run`` only writes, in the pool that serialises the store's writers.)
+(``region_summary`` also computes the bore's size, which needs the points, the poses and the grid,
+and collects the run's results for the store: ``stored_run`` only writes, in the pool that
+serialises the store's writers, and has two inputs, so that Dagster's own work in that step, the
+inputs loaded and their data versions asked of the instance, stays small.)
 
 Each loads its inputs, calls ONE stage function of the service (``service.begin`` + ``validate``,
 ``processing.register_run`` / ``grid_run`` / ``straightness_run`` / ``summarise_run`` + ``timed_size_run``,
@@ -15,6 +17,7 @@ and travel with its output (``ValidatedRun``). Intermediate results go through D
 filesystem IO manager; only ``stored_run`` writes to the store (pool ``bore_store``).
 """
 # no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -154,49 +157,55 @@ def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validate
 
 
 class Summaries(NamedTuple):
-    """``region_summary``'s output: the region summary and the bore's size (with its seconds)."""
+    """``region_summary``'s output: the run's results as the store takes them
+    (``processing.finish_results``: the region summary, the bore's size, the registration's quality,
+    every stage's output) without the run itself, which is ``validated_run``'s (its points: ~40 MB for
+    833 frames x 2,000 points, which a shared IO manager would otherwise pickle a second time)."""
 
-    summary: object  # analytics.deviation.RegionSummary
-    size: tuple  # (analytics.boresize.BoreSize, size_s)
+    results: object  # pipelines.processing.RunResults, with run=None
+    size_s: float
 
 
 @_asset()
 def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, validated_run: ValidatedRun,
-                   registered_poses, deviation_grid):
-    """Per contour region: mean, 1st/99th percentile, min and max deviation (um); and the bore's height
-    and width per frame (``processing.timed_size_run``)."""
+                   registered_poses, deviation_grid, straightness):
+    """Per contour region: mean, 1st/99th percentile, min and max deviation (um); the bore's height
+    and width per frame (``processing.timed_size_run``); and the run's results collected for the store
+    (``processing.finish_results``), the run's own work, done here and not in ``stored_run``."""
     def work() -> Summaries:
-        return Summaries(processing.summarise_run(deviation_grid), processing.timed_size_run(
-            validated_run.run, registered_poses, deviation_grid, validated_run.config))
+        run, config = validated_run.run, validated_run.config
+        summary = processing.summarise_run(deviation_grid)
+        size = processing.timed_size_run(run, registered_poses, deviation_grid, config)
+        st, st_warnings = straightness
+        results = processing.finish_results(run, config, registered_poses, deviation_grid, st, st_warnings,
+                                            summary, {}, size=size)
+        return Summaries(dataclasses.replace(results, run=None), float(size[1]))
 
     out = _guard(context, bore.catalog(), context.partition_key, work)
-    s = out.summary
+    s = out.results.summary
     table = "\n".join(["| region | mean_um | p99_um | min_um |", "|---|---|---|---|"] +
                       [f"| {r} | {m:.1f} | {p:.1f} | {lo:.1f} |"
                        for r, m, p, lo in zip(s.region, s.mean_um, s.p99_um, s.min_um)])
     return dg.Output(out, metadata={"regions": len(s.region), "summary": dg.MetadataValue.md(table),
-                                    "size_s": float(out.size[1])})
+                                    "size_s": out.size_s})
 
 
 @_asset(pool="bore_store")
 def stored_run(context: dg.AssetExecutionContext, bore: BoreResource, validated_run: ValidatedRun,
-               registered_poses, deviation_grid, straightness, region_summary) -> dg.MaterializeResult:
+               region_summary) -> dg.MaterializeResult:
     """The run written to the store (atomic; replaces any earlier version) and marked ingested.
     Its metadata names the launcher, which the fleet sensor refreshes."""
     t0 = time.perf_counter()
     run_id, store = context.partition_key, bore.store()
     cat = bore.catalog(store)
-    run, config = validated_run.run, validated_run.config
-    st, st_warnings = straightness
-    results = processing.finish_results(run, config, registered_poses, deviation_grid, st, st_warnings,
-                                        region_summary.summary, {}, size=region_summary.size)
+    run, results = validated_run.run, dataclasses.replace(region_summary.results, run=validated_run.run)
     # the verdicts are in the catalog already (service.apply_checks, stage by stage)
     rep = _guard(context, cat, run_id, lambda: service.store_run(store, cat, results, validated_run.source, t0))
     return dg.MaterializeResult(metadata=metadata({
         "launcher_id": rep.launcher_id, "shot_count": rep.shot_count, "store_path": str(rep.store_path),
         "frames": rep.n_frames, "frames_skipped": rep.n_skipped, "points": run.n_points_total,
-        "rms_median_um": _f(rep.rms_median_um), "worst_deviation_um": _worst(deviation_grid.deviation_um),
-        "config_hash": config.hash(), "warnings": "; ".join(rep.warnings)}))
+        "rms_median_um": _f(rep.rms_median_um), "worst_deviation_um": _worst(results.grid.deviation_um),
+        "config_hash": results.config.hash(), "warnings": "; ".join(rep.warnings)}))
 
 
 PER_RUN = [validated_run, registered_poses, deviation_grid, straightness, region_summary, stored_run]
