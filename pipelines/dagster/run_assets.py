@@ -4,7 +4,7 @@
 
 (``region_summary`` also computes the bore's size, which needs the points, the poses and the grid,
 and collects the run's results for the store: ``stored_run`` only writes, in the pool that
-serialises the store's writers, and has two inputs, so that Dagster's own work in that step, the
+serialises the store's writers, and reads one input, so that Dagster's own work in that step, the
 inputs loaded and their data versions asked of the instance, stays small.)
 
 Each loads its inputs, calls ONE stage function of the service (``service.begin`` + ``validate``,
@@ -156,13 +156,22 @@ def straightness(context: dg.AssetExecutionContext, bore: BoreResource, validate
     yield from _checked(bore, cat, run_id, "straightness", run=validated_run.run)
 
 
+@dataclass(frozen=True)
+class PointCounts:
+    """A run's points per frame without the points: all that the store write reads of them
+    (``counts`` (F,) int, as ``PaddedFrames.counts`` / ``RaggedFrames.counts``)."""
+
+    counts: np.ndarray
+
+
 class Summaries(NamedTuple):
     """``region_summary``'s output: the run's results as the store takes them
     (``processing.finish_results``: the region summary, the bore's size, the registration's quality,
-    every stage's output) without the run itself, which is ``validated_run``'s (its points: ~40 MB for
-    833 frames x 2,000 points, which a shared IO manager would otherwise pickle a second time)."""
+    every stage's output), with the run's points replaced by their counts per frame (the points,
+    ~40 MB for 833 frames x 2,000, stay ``validated_run``'s), the run's folder, and the size's seconds."""
 
-    results: object  # pipelines.processing.RunResults, with run=None
+    results: object  # pipelines.processing.RunResults; results.run.points is a PointCounts
+    source: Path
     size_s: float
 
 
@@ -171,7 +180,8 @@ def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, valida
                    registered_poses, deviation_grid, straightness):
     """Per contour region: mean, 1st/99th percentile, min and max deviation (um); the bore's height
     and width per frame (``processing.timed_size_run``); and the run's results collected for the store
-    (``processing.finish_results``), the run's own work, done here and not in ``stored_run``."""
+    (``processing.finish_results``): the run's own work, done here so that ``stored_run``, which holds
+    the store's writer pool, reads one input and writes."""
     def work() -> Summaries:
         run, config = validated_run.run, validated_run.config
         summary = processing.summarise_run(deviation_grid)
@@ -179,7 +189,8 @@ def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, valida
         st, st_warnings = straightness
         results = processing.finish_results(run, config, registered_poses, deviation_grid, st, st_warnings,
                                             summary, {}, size=size)
-        return Summaries(dataclasses.replace(results, run=None), float(size[1]))
+        light = dataclasses.replace(run, points=PointCounts(run.points.counts))
+        return Summaries(dataclasses.replace(results, run=light), validated_run.source, float(size[1]))
 
     out = _guard(context, bore.catalog(), context.partition_key, work)
     s = out.results.summary
@@ -191,19 +202,20 @@ def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, valida
 
 
 @_asset(pool="bore_store")
-def stored_run(context: dg.AssetExecutionContext, bore: BoreResource, validated_run: ValidatedRun,
-               region_summary) -> dg.MaterializeResult:
+def stored_run(context: dg.AssetExecutionContext, bore: BoreResource, region_summary) -> dg.MaterializeResult:
     """The run written to the store (atomic; replaces any earlier version) and marked ingested.
-    Its metadata names the launcher, which the fleet sensor refreshes."""
+    Its metadata names the launcher, which the fleet sensor refreshes. One input, ``region_summary``
+    (the run's results, collected there): Dagster's own work in this step (the inputs loaded, their
+    data versions asked of the instance, their events) grows with the number of inputs."""
     t0 = time.perf_counter()
     run_id, store = context.partition_key, bore.store()
     cat = bore.catalog(store)
-    run, results = validated_run.run, dataclasses.replace(region_summary.results, run=validated_run.run)
+    results = region_summary.results
     # the verdicts are in the catalog already (service.apply_checks, stage by stage)
-    rep = _guard(context, cat, run_id, lambda: service.store_run(store, cat, results, validated_run.source, t0))
+    rep = _guard(context, cat, run_id, lambda: service.store_run(store, cat, results, region_summary.source, t0))
     return dg.MaterializeResult(metadata=metadata({
         "launcher_id": rep.launcher_id, "shot_count": rep.shot_count, "store_path": str(rep.store_path),
-        "frames": rep.n_frames, "frames_skipped": rep.n_skipped, "points": run.n_points_total,
+        "frames": rep.n_frames, "frames_skipped": rep.n_skipped, "points": results.run.n_points_total,
         "rms_median_um": _f(rep.rms_median_um), "worst_deviation_um": _worst(results.grid.deviation_um),
         "config_hash": results.config.hash(), "warnings": "; ".join(rep.warnings)}))
 
