@@ -17,9 +17,8 @@ and travel with its output (``ValidatedRun``). Intermediate results go through D
 filesystem IO manager; only ``stored_run`` writes to the store (pool ``bore_store``).
 """
 # no `from __future__ import annotations`: Dagster reads the context/config/resource annotations
-import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -167,12 +166,12 @@ class PointCounts:
 class Summaries(NamedTuple):
     """``region_summary``'s output: the run's results as the store takes them
     (``processing.finish_results``: the region summary, the bore's size, the registration's quality,
-    every stage's output), with the run's points replaced by their counts per frame (the points,
-    ~40 MB for 833 frames x 2,000, stay ``validated_run``'s), the run's folder, and the size's seconds."""
+    every stage's output; the bore size's seconds in ``results.timings_s``), with the run's points
+    replaced by their counts per frame (the points, ~40 MB for 833 frames x 2,000, stay
+    ``validated_run``'s), and the run's folder as delivered."""
 
     results: object  # pipelines.processing.RunResults; results.run.points is a PointCounts
     source: Path
-    size_s: float
 
 
 @_asset()
@@ -189,8 +188,8 @@ def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, valida
         st, st_warnings = straightness
         results = processing.finish_results(run, config, registered_poses, deviation_grid, st, st_warnings,
                                             summary, {}, size=size)
-        light = dataclasses.replace(run, points=PointCounts(run.points.counts))
-        return Summaries(dataclasses.replace(results, run=light), validated_run.source, float(size[1]))
+        return Summaries(replace(results, run=replace(run, points=PointCounts(run.points.counts))),
+                         validated_run.source)
 
     out = _guard(context, bore.catalog(), context.partition_key, work)
     s = out.results.summary
@@ -198,7 +197,7 @@ def region_summary(context: dg.AssetExecutionContext, bore: BoreResource, valida
                       [f"| {r} | {m:.1f} | {p:.1f} | {lo:.1f} |"
                        for r, m, p, lo in zip(s.region, s.mean_um, s.p99_um, s.min_um)])
     return dg.Output(out, metadata={"regions": len(s.region), "summary": dg.MetadataValue.md(table),
-                                    "size_s": out.size_s})
+                                    "size_s": float(out.results.timings_s["size_s"])})
 
 
 @_asset(pool="bore_store")
