@@ -1,8 +1,8 @@
 # The bore service: PostgreSQL (Dagster's instance storage + the run catalog), MinIO (the store's
-# Parquet files and Dagster's intermediate results), Redis (the Celery broker and result backend), the
-# project's code location (gRPC; the distributed one: every step a Celery task), the Dagster webserver
-# and daemon (runs launched in the code container orchestrate; steps go to the workers), the Celery
-# workers, as many as wanted, and nginx in front of the UI: the one port published.
+# Parquet files), Redis (the Celery broker and result backend), the project's code location (gRPC),
+# the Dagster webserver and daemon (the daemon's run launcher sends every run to the workers as one
+# Celery task), the Celery workers, as many as wanted, each executing whole runs, and nginx in front
+# of the UI: the one port published.
 #
 #   make deploy-init        (or: bore deploy init) writes .env and deploy/secrets/, once
 #   mkdir -p inbox && docker compose up -d --build --scale worker=4
@@ -29,7 +29,13 @@ x-dagster-env: &dagster-env
   DAGSTER_PG_PORT: "5432"
   DAGSTER_PG_DB: dagster
 
-# the writers (code location, workers): the store, the catalog, the broker and Dagster's bucket
+# the daemon's run launcher: sends runs to the workers (the broker's password; no store or catalog key)
+x-launcher-env: &launcher-env
+  <<: *dagster-env
+  BORE_CELERY_BROKER: "redis://:${BORE_REDIS_PASSWORD:?run make deploy-init (or bore deploy init) to write .env}@redis:6379/0"
+  BORE_CELERY_BACKEND: "redis://:${BORE_REDIS_PASSWORD:?run make deploy-init (or bore deploy init) to write .env}@redis:6379/1"
+
+# the writers (code location, workers): the store, the catalog and the broker
 x-bore-env: &bore-env
   <<: *dagster-env
   BORE_STORE: s3://bore-store/fleet
@@ -38,7 +44,6 @@ x-bore-env: &bore-env
   BORE_CATALOG_URL: "postgresql+psycopg://bore:${BORE_PG_PASSWORD:?run make deploy-init (or bore deploy init) to write .env}@postgres:5432/bore_catalog"
   BORE_CELERY_BROKER: "redis://:${BORE_REDIS_PASSWORD:?run make deploy-init (or bore deploy init) to write .env}@redis:6379/0"
   BORE_CELERY_BACKEND: "redis://:${BORE_REDIS_PASSWORD:?run make deploy-init (or bore deploy init) to write .env}@redis:6379/1"
-  BORE_DAGSTER_IO: s3://bore-dagster/io
   AWS_ACCESS_KEY_ID: "${BORE_S3_WRITER_KEY_ID:?run make deploy-init (or bore deploy init) to write .env}"
   AWS_SECRET_ACCESS_KEY: "${BORE_S3_WRITER_SECRET:?run make deploy-init (or bore deploy init) to write .env}"
   AWS_REGION: us-east-1
@@ -185,14 +190,15 @@ services:
   daemon:
     image: bore-health:0.1.0
     command: ["dagster-daemon", "run", "-w", "/opt/dagster/app/workspace.yaml"]
-    environment: *dagster-env
+    environment: *launcher-env
     networks: [backend]
     depends_on:
       postgres: {condition: service_healthy}
+      redis: {condition: service_healthy}
       code: {condition: service_started}
 
-  # the steps of every run: `docker compose up --scale worker=N`; no container_name and no published
-  # ports, so any number of them can run; each takes as many steps at once as it has cores
+  # the runs: `docker compose up --scale worker=N`; no container_name and no published ports, so any
+  # number of them can run; each executes as many whole runs at once as it has cores
   worker:
     image: bore-health:0.1.0
     command: ["dagster-celery", "worker", "start", "-A", "pipelines.dagster.celery_app", "-l", "WARNING"]
@@ -200,7 +206,7 @@ services:
     volumes:
       - ./inbox:/inbox
     networks: [backend]
-    stop_grace_period: 2m   # a warm shutdown lets the running steps finish
+    stop_grace_period: 2m   # a warm shutdown lets the running runs finish
     depends_on:
       postgres: {condition: service_healthy}
       minio: {condition: service_healthy}

@@ -1,7 +1,8 @@
 # Dagster instance of the compose deployment ($DAGSTER_HOME/dagster.yaml in the image).
-# Runs, events and schedules in PostgreSQL; runs queue in the daemon and are launched in the code
-# location's container; a failed run is retried (whole run, from failure); the store writer pool
-# (`stored_run` asset, pool "bore_store") takes one step at a time.
+# Runs, events and schedules in PostgreSQL; runs queue in the daemon, whose run launcher sends each to
+# the Celery workers as one task (pipelines/dagster/celery_runs.py: broker and backend from
+# BORE_CELERY_BROKER / BORE_CELERY_BACKEND); a failed run is retried (whole run, all its steps); the
+# store writer pool (`stored_run` asset, pool "bore_store") takes one step at a time.
 storage:
   postgres:
     postgres_db:
@@ -21,8 +22,8 @@ run_coordinator:
     dequeue_interval_seconds: 2   # Dagster's default, 5 s, is added to every run's latency
 
 run_launcher:
-  module: dagster.core.launcher
-  class: DefaultRunLauncher
+  module: pipelines.dagster.celery_runs
+  class: CeleryRunLauncher
 
 run_retries:
   enabled: true

@@ -20,11 +20,8 @@ variable                                default                          what it
 ``BORE_CELERY_BROKER``                  ``redis://localhost:6379/0``     the Celery broker (``.[distributed]``,
                                                                          ``pipelines.dagster.celery_jobs``)
 ``BORE_CELERY_BACKEND``                 ``redis://localhost:6379/1``     the Celery result backend
-``BORE_CELERY_VISIBILITY_TIMEOUT_S``    900                              a step whose worker died is redelivered this long
-                                                                         after it was taken (must exceed the longest step)
-``BORE_DAGSTER_IO``                     ``$DAGSTER_HOME/storage``        Dagster's intermediate results (the celery code
-                                                                         location): a folder every worker reaches, or
-                                                                         ``s3://bucket/prefix``
+``BORE_CELERY_VISIBILITY_TIMEOUT_S``    900                              a run whose worker died is redelivered this long
+                                                                         after it was taken (must exceed the longest run)
 ``BORE_TEST_PG_URL``                    a throw-away server              PostgreSQL for the tests (``tests/pg.py``)
 ``AWS_REGION``                          ``us-east-1``                    the S3 region (also ``AWS_DEFAULT_REGION``); the
                                                                          credentials pyarrow reads itself (``AWS_*``)
@@ -54,7 +51,7 @@ VARIABLES = {
     "BORE_DEBUG": "debug", "BORE_TEST_PG_URL": "test_pg_url", "BORE_READ_ONLY": "read_only",
     "BORE_CATALOG_READER_PASSWORD": "catalog_reader_password",
     "BORE_CELERY_BROKER": "celery_broker", "BORE_CELERY_BACKEND": "celery_backend",
-    "BORE_CELERY_VISIBILITY_TIMEOUT_S": "celery_visibility_timeout_s", "BORE_DAGSTER_IO": "dagster_io",
+    "BORE_CELERY_VISIBILITY_TIMEOUT_S": "celery_visibility_timeout_s",
     "AWS_DEFAULT_REGION": "s3_region", "AWS_REGION": "s3_region",   # the later one wins
 }
 _FALSE = {"", "0", "false", "no", "off"}
@@ -90,7 +87,6 @@ class Settings:
     celery_broker: str = "redis://localhost:6379/0"
     celery_backend: str = "redis://localhost:6379/1"
     celery_visibility_timeout_s: float = 900.0
-    dagster_io: str | None = None
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None) -> "Settings":

@@ -1,7 +1,10 @@
-"""The distributed executor's configuration, without a broker: the executor and the workers' app take
-the same broker, backend and delivery settings from pipelines.settings, the jobs keep their names,
-and the intermediate results go where the setting says (a folder, or S3 on a loopback moto server)."""
+"""The Celery deployment's configuration, without a broker: the run launcher and the workers' app take
+the same broker, backend and delivery settings from pipelines.settings; the code location's jobs keep
+their names and run their steps in one process; the worker's run task drops a canceled run, ignores
+an ended one and frees the store-writer slot of a run whose worker died."""
 from __future__ import annotations
+
+import time
 
 import pytest
 
@@ -11,7 +14,6 @@ import dagster as dg  # noqa: E402
 
 from pipelines.dagster import celery_jobs  # noqa: E402
 from pipelines.settings import Settings  # noqa: E402
-from tests.helpers import moto_server  # noqa: E402
 
 pytestmark = pytest.mark.dagster
 
@@ -19,43 +21,60 @@ S = Settings(celery_broker="redis://broker-host:6379/0", celery_backend="redis:/
              celery_visibility_timeout_s=42.0)
 
 
-def test_executor_config_comes_from_the_settings_and_validates():
-    cfg = celery_jobs.executor_config(S)
-    assert set(cfg) == {"broker", "backend", "include", "config_source"}
-    assert (cfg["broker"], cfg["backend"]) == (S.celery_broker, S.celery_backend)
-    src = cfg["config_source"]
+def test_app_config_comes_from_the_settings():
+    args = celery_jobs.app_args(S)
+    assert set(args) == {"broker", "backend", "include", "config_source"}
+    assert (args["broker"], args["backend"]) == (S.celery_broker, S.celery_backend)
+    src = args["config_source"]
     assert src["task_acks_late"] and src["task_reject_on_worker_lost"] and src["worker_prefetch_multiplier"] == 1
     assert src["broker_transport_options"]["visibility_timeout"] == 42.0
-    # dagster_celery's own validation of the executor config accepts it
-    from dagster._config import validate_config
-    from dagster_celery import celery_executor
-
-    assert validate_config(celery_executor.config_schema.config_type, cfg).success
-    assert not validate_config(celery_executor.config_schema.config_type, {**cfg, "brokr": "x"}).success
+    assert celery_jobs.app_args(S, broker="redis://other:1/0")["broker"] == "redis://other:1/0"
 
 
-@pytest.mark.filterwarnings("ignore:Task name 'execute_plan' is already registered")
-def test_the_workers_app_and_the_executor_agree(monkeypatch):
-    """The worker module builds its app from the same settings (here through the environment)."""
-    import importlib
-
+def _env(monkeypatch):
     monkeypatch.setenv("BORE_CELERY_BROKER", S.celery_broker)
     monkeypatch.setenv("BORE_CELERY_BACKEND", S.celery_backend)
     monkeypatch.setenv("BORE_CELERY_VISIBILITY_TIMEOUT_S", "42")
+
+
+@pytest.mark.filterwarnings("ignore:Task name '(execute|resume)_job' is already registered")
+def test_the_workers_app_and_the_launcher_agree(monkeypatch):
+    """The worker module and the run launcher build their apps from the same settings (here through
+    the environment); the launcher's config in dagster.yaml may name another broker."""
+    import importlib
+
+    from dagster._config import validate_config
+    from dagster_celery.config import TASK_EXECUTE_JOB_NAME, TASK_RESUME_JOB_NAME
+
+    from pipelines.dagster.celery_runs import CeleryRunLauncher
+
+    _env(monkeypatch)
     from pipelines.dagster import celery_app
 
     app = importlib.reload(celery_app).app
-    assert app.conf.broker_url == S.celery_broker and app.conf.result_backend == S.celery_backend
-    assert app.conf.task_acks_late is True and app.conf.task_reject_on_worker_lost is True
-    assert app.conf.broker_transport_options["visibility_timeout"] == 42.0
-    assert "execute_plan" in app.tasks  # the task the executor submits (dagster_celery.tasks)
-    # ours, which keeps one instance per worker process (pipelines/dagster/celery_app.py), not upstream's
-    assert app.tasks["execute_plan"].run.__module__ == "pipelines.dagster.celery_app"
+    launcher = CeleryRunLauncher()
+    for conf in (app.conf, launcher.celery.conf):
+        assert conf.broker_url == S.celery_broker and conf.result_backend == S.celery_backend
+        assert conf.task_acks_late is True and conf.task_reject_on_worker_lost is True
+        assert conf.broker_transport_options["visibility_timeout"] == 42.0
+    # the tasks dagster_celery's launcher sends, ours (one instance per process, resume, cancel)
+    for name in (TASK_EXECUTE_JOB_NAME, TASK_RESUME_JOB_NAME):
+        assert app.tasks[name].run.__module__ == "pipelines.dagster.celery_app"
+    other = CeleryRunLauncher(broker="redis://elsewhere:6379/0")
+    assert other.celery.conf.broker_url == "redis://elsewhere:6379/0"
+    schema = CeleryRunLauncher.config_type()
+    from dagster._config import process_config
+    from dagster._config.field_utils import convert_potential_field
+
+    field = convert_potential_field(schema)
+    assert validate_config(field.config_type, {"broker": "redis://x:1/0"}).success
+    assert not validate_config(field.config_type, {"brokr": "x"}).success
+    assert process_config(field.config_type, {}).value == {"broker": None, "backend": None}
 
 
 def test_a_worker_process_builds_one_instance_per_ref_with_pooled_connections(tmp_path, monkeypatch):
-    """Steps of a worker reuse the instance of their ref, pooled once (the upstream task built one per
-    step, each PostgreSQL query on a new connection); another ref gets its own."""
+    """Runs of a worker reuse the instance of their ref, pooled once (the upstream task built one per
+    run, each PostgreSQL query on a new connection); another ref gets its own."""
     from pipelines.dagster import celery_app
 
     pooled = []
@@ -78,76 +97,96 @@ def test_a_worker_process_builds_one_instance_per_ref_with_pooled_connections(tm
             inst.dispose()
 
 
-def test_the_orchestrator_looks_for_step_results_ten_times_a_second():
-    """dagster_celery's execution loop sleeps its module's TICK_SECONDS between looks (1 s of its own);
-    importing the code location's jobs sets it to RESULT_POLL_S. A dagster_celery without that
-    constant, or whose loop no longer sleeps on it, fails here rather than as slower runs."""
-    import inspect
+def test_jobs_keep_their_names_and_run_their_steps_in_one_process():
+    from pipelines.dagster.celery_definitions import defs
+    from pipelines.dagster.io import IN_PROCESS
+    from pipelines.dagster.run_assets import stored_run
 
-    from dagster_celery import core_execution_loop
-
-    assert celery_jobs.RESULT_POLL_S == 0.1
-    assert core_execution_loop.TICK_SECONDS == celery_jobs.RESULT_POLL_S
-    assert "time.sleep(TICK_SECONDS)" in inspect.getsource(core_execution_loop.core_celery_execution_loop)
-
-
-def test_jobs_keep_their_names_and_run_on_celery():
-    from pipelines.dagster.celery_definitions import build_celery_definitions
-
-    defs = build_celery_definitions(settings=S)
     for name in ("ingest_run_job", "reprocess_launcher_job", "fleet_job"):
-        assert defs.resolve_job_def(name).executor_def.name == celery_jobs.EXECUTOR_NAME
+        job = defs.resolve_job_def(name)
+        assert job.executor_def.name == IN_PROCESS
+        assert job.tags.get("dagster/retry_strategy") == "ALL_STEPS"  # a retry cannot start mid-run
     targets = {s.name: s.job_name for s in defs.sensors}
     assert targets == {"inbox_sensor": "ingest_run_job", "fleet_sensor": "fleet_job",
                        "config_change_sensor": "reprocess_launcher_job"}
-    from pipelines.dagster.run_assets import stored_run
-
     assert stored_run.op.pool == "bore_store"  # the store writer's pool, limited to 1 by the instance
 
 
-def test_intermediate_results_location(tmp_path):
-    assert celery_jobs.shared_io_manager(Settings()) is None  # Dagster's default: the instance's folder
-    fs = celery_jobs.shared_io_manager(Settings(dagster_io=str(tmp_path)))
-    assert isinstance(fs, dg.FilesystemIOManager) and fs.base_dir == str(tmp_path)
-    s3 = celery_jobs.shared_io_manager(Settings(dagster_io="s3://b/io", s3_endpoint="http://minio:9000"))
-    assert isinstance(s3, celery_jobs.ObjectPickleIOManager) and s3.s3_endpoint == "http://minio:9000"
+@dg.op
+def _noop():
+    return 1
+
+
+@dg.job
+def _tiny():
+    _noop()
+
+
+class _Task:
+    """What the worker's task reads of Celery's ``self``."""
+
+    class request:  # noqa: N801
+        hostname, id = "w9@host", "task-1"
 
 
 @pytest.fixture()
-def s3(monkeypatch):
-    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "bore-test")
-    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "bore-test-secret")
-    with moto_server() as url:
-        yield url
+def instance(tmp_path):
+    with dg.instance_for_test(temp_dir=str(tmp_path)) as inst:
+        yield inst
 
 
-@pytest.mark.s3
-def test_pickles_go_through_s3(s3):
-    import numpy as np
+def _packed(instance, run):
+    from dagster._grpc.types import ExecuteRunArgs
+    from dagster._serdes import pack_value
 
-    from storage.objectstore import s3_filesystem
-
-    parts = dg.StaticPartitionsDefinition(["L01-000300-a", "odd/id %"])
-
-    @dg.asset(partitions_def=parts)
-    def upstream(context) -> dict:
-        return {"key": context.partition_key, "values": np.arange(5.0)}
-
-    @dg.asset(partitions_def=parts)
-    def downstream(upstream: dict) -> float:
-        return float(upstream["values"].sum())
-
-    io = celery_jobs.ObjectPickleIOManager(location="s3://bore-io/dagster", s3_endpoint=s3)
-    for key in parts.get_partition_keys():
-        res = dg.materialize([upstream, downstream], partition_key=key, resources={"io_manager": io})
-        assert res.success and res.output_for_node("downstream") == 10.0
-    fs = s3_filesystem(s3)
-    keys = sorted(i.path for i in fs.get_file_info(dg_selector("bore-io/dagster")) if i.is_file)
-    assert keys == ["bore-io/dagster/downstream/L01-000300-a.pickle", "bore-io/dagster/downstream/odd%2Fid%20%25.pickle",
-                    "bore-io/dagster/upstream/L01-000300-a.pickle", "bore-io/dagster/upstream/odd%2Fid%20%25.pickle"]
+    origin = dg.reconstructable(_tiny).get_python_origin()
+    return pack_value(ExecuteRunArgs(job_origin=origin, run_id=run.run_id, instance_ref=instance.get_ref()))
 
 
-def dg_selector(base: str):  # a recursive listing of a prefix
-    import pyarrow.fs as pafs
+def test_a_run_canceled_in_the_queue_is_dropped_and_an_ended_one_ignored(instance, monkeypatch):
+    from pipelines.dagster import celery_app
+    from pipelines.dagster.celery_runs import CeleryRunLauncher
 
-    return pafs.FileSelector(base, recursive=True)
+    monkeypatch.setattr(celery_app, "_instances", {})
+    run = instance.create_run_for_job(_tiny, status=dg.DagsterRunStatus.STARTING)
+    launcher = CeleryRunLauncher()
+    launcher.register_instance(instance)
+    assert launcher.terminate(run.run_id)  # no broker needed: the run is marked CANCELING
+    assert instance.get_run_by_id(run.run_id).status == dg.DagsterRunStatus.CANCELING
+    assert celery_app.execute_run(_Task, _packed(instance, run)) == 0
+    assert instance.get_run_by_id(run.run_id).status == dg.DagsterRunStatus.CANCELED
+    assert not launcher.terminate(run.run_id)  # ended: nothing to terminate
+    n_events = len(instance.all_logs(run.run_id))
+    assert celery_app.execute_run(_Task, _packed(instance, run)) == 0  # a late redelivery: nothing run
+    logs = instance.all_logs(run.run_id)
+    assert len(logs) == n_events + 1 and "nothing to do" in logs[-1].message
+    for inst in celery_app._instances.values():
+        inst.dispose()
+
+
+def test_a_dead_worker_s_store_slot_is_freed_and_a_live_one_s_kept(instance):
+    from pipelines.dagster.celery_app import HEARTBEAT_TTL_S, beat, free_dead_holders
+
+    storage = instance.event_log_storage
+    if not storage.supports_global_concurrency_limits:
+        pytest.skip("this instance's storage has no pools")
+    storage.set_concurrency_slots("bore_store", 4)
+    now = time.time()
+    beats = {"dead": now - HEARTBEAT_TTL_S - 1, "alive": now - 1, "silent": None}
+    runs = {}
+    for name, t in beats.items():
+        runs[name] = instance.create_run_for_job(_tiny, status=dg.DagsterRunStatus.STARTED)
+        if t is not None:
+            beat(instance, runs[name].run_id, t)
+    runs["ended"] = instance.create_run_for_job(_tiny, status=dg.DagsterRunStatus.SUCCESS)
+    beat(instance, runs["ended"].run_id, now)
+    runs["me"] = instance.create_run_for_job(_tiny, status=dg.DagsterRunStatus.STARTED)
+    beat(instance, runs["me"].run_id, now - 3600)
+    for name in ("dead", "alive", "silent", "ended"):
+        assert storage.claim_concurrency_slot("bore_store", runs[name].run_id, "stored_run").is_claimed
+    holders = lambda: {s.run_id for s in storage.get_concurrency_info("bore_store").claimed_slots}  # noqa: E731
+    freed = free_dead_holders(instance, runs["me"].run_id, now)
+    assert sorted(freed) == sorted([(runs["dead"].run_id, "stored_run"), (runs["ended"].run_id, "stored_run")])
+    assert holders() == {runs["alive"].run_id, runs["silent"].run_id}
+    assert any("No heartbeat from its Celery worker" in (e.message or "") for e in instance.all_logs(runs["dead"].run_id))
+    assert free_dead_holders(instance, runs["me"].run_id, now) == []  # nothing more to free

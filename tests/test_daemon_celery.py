@@ -1,16 +1,15 @@
 """The daemon drives the workers, end to end, on loopback (issue 22 item 3).
 
 ``dagster-daemon run -m pipelines.dagster.celery_definitions`` (sensors, the run queue, the default
-run launcher) over a Dagster instance on PostgreSQL, one Celery worker started with
+the Celery run launcher) over a Dagster instance on PostgreSQL, one Celery worker started with
 docker-compose.yml's worker command, redis-server as broker and result backend, the run catalog on
 PostgreSQL. Nothing is launched by the test: it drops three small runs of two launchers into the
 inbox as the trolley does (files first, ``DONE`` last) and waits. Asserted: the inbox sensor
-requested every run once and the queue launched each as an ``ingest_run_job`` whose steps ran as
-Celery tasks on the worker; the fleet sensor then requested a ``fleet_job`` (its steps Celery
-tasks too) after the last run was stored; the store, dataset by dataset, and the catalog equal a
-plain sequential ``bore ingest`` of the same runs. Twice: the store in a folder (the steps'
-intermediate results in a shared folder), and the store and the intermediate results on S3 (the
-loopback moto server of the S3 tests)."""
+requested every run once and the queue launched each as an ``ingest_run_job``, one Celery task
+executed whole by the worker (every step in the worker's process); the fleet sensor then requested
+a ``fleet_job`` (a Celery task too) after the last run was stored; the store, dataset by dataset,
+and the catalog equal a plain sequential ``bore ingest`` of the same runs. Twice: the store in a
+folder, and the store on S3 (the loopback moto server of the S3 tests)."""
 from __future__ import annotations
 
 import math
@@ -71,11 +70,25 @@ def _catalog(url: str) -> dict:
     return {"runs": runs, "alerts": alerts}
 
 
-def _celery_steps(instance, run_id: str) -> list[str]:
-    """The steps of a run that were handed to a Celery worker (dagster-celery's engine event)."""
-    return [e.dagster_event.step_key for e in instance.all_logs(run_id)
-            if e.dagster_event is not None and e.dagster_event.event_type_value == "ENGINE_EVENT"
-            and "in celery worker" in (e.message or "")]
+def _celery_runs(instance, run_id: str) -> dict:
+    """Who executed a run: the worker's engine events (one per delivery) and its steps' processes."""
+    tasks, pids = [], set()
+    for e in instance.all_logs(run_id):
+        ev = e.dagster_event
+        if ev is None:
+            continue
+        if ev.event_type_value == "ENGINE_EVENT" and "in celery worker" in (e.message or ""):
+            pid = ev.engine_event_data.metadata["pid"]
+            tasks.append(getattr(pid, "value", pid))
+        elif ev.event_type_value == "STEP_START":
+            pids.add((ev.step_key, ev.pid))
+    return {"tasks": tasks, "steps": sorted(pids)}
+
+
+def _in_one_worker(celery: dict, steps: set) -> bool:
+    """One Celery task executed the run, every step of it in that worker process."""
+    return (len(celery["tasks"]) == 1 and {s for s, _ in celery["steps"]} == steps
+            and {p for _, p in celery["steps"]} == set(celery["tasks"]))
 
 
 @pytest.fixture(scope="module")
@@ -147,25 +160,26 @@ def _drive(root: Path, runs: list[Path], pg_url: str, store: str, extra_env: dic
         for rec in instance.get_run_records():
             run = rec.dagster_run
             out["records"].append({"job": run.job_name, "status": run.status, "tags": dict(run.tags),
-                                   "start": rec.start_time, "celery": _celery_steps(instance, run.run_id)})
+                                   "start": rec.start_time, "celery": _celery_runs(instance, run.run_id)})
         out["last_stored"] = last
         instance.dispose()
         out["tables"] = _tables(open_store(store, s3_endpoint=extra_env.get("BORE_S3_ENDPOINT")))
         out["daemon_pgid"] = daemon.pgid
+        out["pickles"] = [str(p) for p in (cl.home / "storage").glob("**/validated_run*")]
     return out
 
 
 def _check(got: dict, runs: list[Path], reference: dict) -> None:
     ingest = [r for r in got["records"] if r["job"] == "ingest_run_job"]
-    # the inbox sensor requested every run once; the queue launched them; each step a Celery task
+    # the inbox sensor requested every run once; the queue launched them; each run one Celery task
     assert sorted(r["tags"].get("dagster/partition") for r in ingest) == sorted(p.name for p in runs)
     assert all(r["tags"].get("dagster/sensor_name") == "inbox_sensor" for r in ingest), [r["tags"] for r in ingest]
     assert all(r["status"] == dg.DagsterRunStatus.SUCCESS for r in ingest)
-    assert all(sorted(r["celery"]) == sorted(STEPS) for r in ingest), [r["celery"] for r in ingest]
+    assert all(_in_one_worker(r["celery"], STEPS) for r in ingest), [r["celery"] for r in ingest]
     # the fleet sensor refreshed after the last store write, on a worker
     fleet = [r for r in got["records"] if r["job"] == "fleet_job"]
     assert fleet and all(r["tags"].get("dagster/sensor_name") == "fleet_sensor" for r in fleet)
-    assert all(r["status"] == dg.DagsterRunStatus.SUCCESS and set(r["celery"]) == FLEET_STEPS for r in fleet)
+    assert all(r["status"] == dg.DagsterRunStatus.SUCCESS and _in_one_worker(r["celery"], FLEET_STEPS) for r in fleet)
     assert {j for r in got["records"] for j in [r["job"]]} == {"ingest_run_job", "fleet_job"}
     # the store equals a plain sequential `bore ingest`, dataset by dataset
     assert got["tables"]["runs"][1] and got["tables"]["deviation"][1]
@@ -176,6 +190,7 @@ def _check(got: dict, runs: list[Path], reference: dict) -> None:
         diff = [(a, b) for a, b in zip(rows, ref_rows) if a != b]
         assert not diff, (view, sorted({c for a, b in diff for c, x, y in zip(cols, a, b) if x != y}), diff[:1])
     assert got["catalog"] == reference["catalog"]
+    assert not got["pickles"]  # the steps handed their results on in memory, not through files
 
 
 def test_the_daemon_ingests_the_inbox_through_celery(pg_server, runs, reference, tmp_path):
@@ -204,16 +219,11 @@ def test_the_daemon_ingests_the_inbox_through_celery_onto_s3(pg_server, runs, re
 
     with moto_server() as url:
         env = {"BORE_S3_ENDPOINT": url, "AWS_ACCESS_KEY_ID": "bore-test", "AWS_SECRET_ACCESS_KEY": "bore-test-secret",
-               "AWS_REGION": "us-east-1", "BORE_DAGSTER_IO": "s3://bore-daemon-io/dagster"}
+               "AWS_REGION": "us-east-1"}
         old = {k: os.environ.get(k) for k in env}
         os.environ.update({k: v for k, v in env.items() if k.startswith("AWS_")})  # the test's own S3 reads
         try:
             got = _drive(tmp_path, runs, pg_server, "s3://bore-daemon/fleet", env)
-            from storage.objectstore import s3_filesystem
-            import pyarrow.fs as pafs
-
-            io = [i.path for i in s3_filesystem(url).get_file_info(pafs.FileSelector("bore-daemon-io/dagster",
-                                                                                     recursive=True)) if i.is_file]
         finally:
             for k, v in old.items():
                 if v is None:
@@ -221,4 +231,3 @@ def test_the_daemon_ingests_the_inbox_through_celery_onto_s3(pg_server, runs, re
                 else:
                     os.environ[k] = v
     _check(got, runs, reference)
-    assert any("/validated_run/" in k for k in io), io[:5]  # the steps' results went through the bucket

@@ -96,7 +96,8 @@ def test_compose_file_follows_the_compose_specification(tmp_path):
 
 def test_workers_scale_and_share_the_broker_and_storage():
     """`docker compose up --scale worker=N`: no fixed name or host port; every service of the image
-    reaches the same broker and the same intermediate-results bucket."""
+    reaches the same broker; the daemon's run launcher holds the broker's password and nothing else of
+    theirs."""
     from pipelines.dagster.celery_local import WORKER_COMMAND
 
     worker = SERVICES["worker"]
@@ -111,10 +112,17 @@ def test_workers_scale_and_share_the_broker_and_storage():
             assert u.scheme == "redis" and u.hostname == "redis" and u.port in redis_port, (name, var)
             # the broker's password: the one redis requires
             assert u.password == env_of("redis")["REDIS_PASSWORD"] == ENV["BORE_REDIS_PASSWORD"]
-        assert env["BORE_DAGSTER_IO"].startswith("s3://") and env["BORE_STORE"].startswith("s3://")
+        assert env["BORE_STORE"].startswith("s3://")
     assert env_of("worker") == env_of("code")  # workers rebuild the same definitions as the code location
-    for name in set(BORE_SERVICES) - set(WRITERS):  # the others hold no broker, store or writer key
-        assert not {"BORE_CELERY_BROKER", "BORE_CELERY_BACKEND", "BORE_DAGSTER_IO"} & set(env_of(name)), name
+    # the daemon sends the runs to the workers (deploy/dagster.yaml: CeleryRunLauncher): the same broker
+    daemon = env_of("daemon")
+    assert {v: daemon[v] for v in ("BORE_CELERY_BROKER", "BORE_CELERY_BACKEND")} == \
+        {v: env_of("worker")[v] for v in ("BORE_CELERY_BROKER", "BORE_CELERY_BACKEND")}
+    assert not {k for k in daemon if k.startswith("BORE_")} - {"BORE_CELERY_BROKER", "BORE_CELERY_BACKEND"}
+    assert "redis" in SERVICES["daemon"]["depends_on"]
+    for name in set(BORE_SERVICES) - set(WRITERS) - {"daemon"}:  # the others hold no broker, store or writer key
+        assert not {"BORE_CELERY_BROKER", "BORE_CELERY_BACKEND"} & set(env_of(name)), name
+    for name in set(BORE_SERVICES) - set(WRITERS):
         assert ENV["BORE_S3_WRITER_SECRET"] not in str(env_of(name)), name
     assert "redis" in worker["depends_on"] and "redis" in SERVICES["code"]["depends_on"]
     # the store writer's pool is set once, before the code location and the workers start

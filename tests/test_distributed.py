@@ -1,15 +1,19 @@
-"""End to end on loopback: the distributed code location (``pipelines.dagster.celery_definitions``),
-every step a Celery task, on two workers started with docker-compose.yml's worker command, Debian's
-redis-server as broker and result backend, a Dagster instance and the run catalog on PostgreSQL, the
-steps' intermediate results in a shared folder (``BORE_DAGSTER_IO``), all on 127.0.0.1.
+"""End to end on loopback: the Celery deployment (``pipelines.dagster.celery_definitions``, every
+run one Celery task, ``pipelines.dagster.celery_runs.CeleryRunLauncher``), on two workers started
+with docker-compose.yml's worker command, Debian's redis-server as broker and result backend, a
+Dagster instance and the run catalog on PostgreSQL, all on 127.0.0.1.
 
-The scenario (once, module fixture): three runs of two launchers ingested at once (three Dagster runs
-in their own processes, as a run launcher starts them), the fleet job, then launcher L01 re-processed
-while the test holds the store's writer lock, so that the worker taking a ``stored_run`` step blocks
-inside it; that worker is killed (``kill -9`` of its process group) and the step must be redelivered
-to the other worker (acks_late + the broker's visibility timeout) and the run stored exactly once.
-Then the store and the catalog must equal a plain sequential ``bore ingest`` of the same runs (and
-the same re-ingest of L01)."""
+The scenario (once, module fixture): three runs of two launchers launched at once through the
+instance (as the daemon's run queue does), the fleet job, then launcher L01's two runs re-processed
+while the test holds the store's writer lock, so that the worker whose run reaches ``stored_run``
+blocks inside it, holding the pool ``bore_store``'s one slot, while the other worker's run waits for
+that slot. That first worker is killed (``kill -9`` of its process group). Its run's message must
+be redelivered (acks_late + the broker's visibility timeout); the other worker's run must not wait
+for ever for the dead worker's slot (its heartbeat stops: the slot is freed); the killed run must be
+resumed on the other worker and stored exactly once. Then the store and the catalog must equal a
+plain sequential ``bore ingest`` of the same runs (and the same re-ingest of L01). Last, a run the
+surviving worker is executing is terminated (the UI's terminate, through the launcher): it must end
+CANCELED within seconds, and the worker must execute the next run."""
 from __future__ import annotations
 
 import fcntl
@@ -43,7 +47,7 @@ STEPS = [a.key.to_user_string() for a in PER_RUN]
 
 
 def _events(instance, run_id: str) -> list[dict]:
-    """Step starts and successes and the Celery worker each step task ran on, in order."""
+    """Step starts and successes, and the Celery worker that took the run (each delivery), in order."""
     out = []
     for e in instance.all_logs(run_id):
         ev = e.dagster_event
@@ -53,9 +57,12 @@ def _events(instance, run_id: str) -> list[dict]:
         if kind in ("STEP_START", "STEP_SUCCESS", "STEP_FAILURE"):
             out.append({"kind": kind, "step": ev.step_key, "pid": ev.pid, "t": e.timestamp})
         elif kind == "ENGINE_EVENT" and "in celery worker" in (e.message or ""):
-            worker = ev.engine_event_data.metadata["Celery worker"]
-            out.append({"kind": "TASK", "step": ev.step_key, "worker": getattr(worker, "value", worker),
-                        "t": e.timestamp})
+            meta = ev.engine_event_data.metadata
+            value = lambda k: getattr(meta[k], "value", meta[k])  # noqa: E731
+            out.append({"kind": "TASK", "step": None, "worker": value("Celery worker"), "pid": value("pid"),
+                        "resumed": value("resumed"), "t": e.timestamp})
+        elif kind == "ENGINE_EVENT" and "No heartbeat from its Celery worker" in (e.message or ""):
+            out.append({"kind": "FREED", "step": None, "t": e.timestamp})
     return out
 
 
@@ -99,20 +106,19 @@ def scenario(tmp_path_factory):
             # 1. three runs at once, then the fleet refresh
             cl.wait([cl.launch("ingest_run_job", rid) for rid in ids])
             cl.wait([cl.launch("fleet_job", run_config=fleet_run_config([]))])
-            # 2. L01 re-processed; its first store write blocks on the lock we hold, its worker dies
+            # 2. L01 re-processed; the first store write blocks on the lock we hold, its worker dies
             with open(store_dir / ".lock", "a") as lock:
                 fcntl.flock(lock, fcntl.LOCK_EX)
                 procs = [cl.launch("reprocess_launcher_job", rid, tags={"bore/launcher": "L01"}) for rid in out["l01"]]
                 victim, deadline = None, time.monotonic() + 180
                 while victim is None:
-                    assert time.monotonic() < deadline, "no stored_run step reached a worker"
-                    assert all(p.popen.poll() is None for p in procs), [p.tail() for p in procs]
-                    for rec in instance.get_run_records(dg.RunsFilter(job_name="reprocess_launcher_job")):
-                        tasks = [e for e in _events(instance, rec.dagster_run.run_id)
-                                 if e["kind"] == "TASK" and e["step"] == "stored_run"]
-                        if tasks:
-                            victim = tasks[0]["worker"].split("@")[0]
-                            out["killed_run"] = rec.dagster_run.run_id
+                    assert time.monotonic() < deadline, "no stored_run step started"
+                    assert not any(cl.finished(r) for r in procs), "a re-processing run ended with the store locked"
+                    for rid in procs:
+                        ev = _events(instance, rid)
+                        if any(e["kind"] == "STEP_START" and e["step"] == "stored_run" for e in ev):
+                            victim = [e for e in ev if e["kind"] == "TASK"][-1]["worker"].split("@")[0]
+                            out["killed_run"] = rid
                             break
                     time.sleep(0.2)
                 pgid = cl.workers[victim].pgid
@@ -133,9 +139,9 @@ def scenario(tmp_path_factory):
                     "partition": rec.dagster_run.tags.get("dagster/partition"), "start": rec.start_time,
                     "end": rec.end_time, "events": _events(instance, rec.dagster_run.run_id)}
             instance.dispose()
-            out["home"], out["io"] = cl.home, Path(cl.env["BORE_DAGSTER_IO"])
+            out["home"] = cl.home
             out["catalog_url"] = cl.env["BORE_CATALOG_URL"]
-            out["pgids"] = [p.pgid for p in cl.runs + list(cl.workers.values())]
+            out["pgids"] = [p.pgid for p in cl.workers.values()]
             out["worker_cmd"] = celery_local.WORKER_COMMAND
             store = Store(store_dir)
             out["tables"] = _tables(store)
@@ -145,6 +151,27 @@ def scenario(tmp_path_factory):
             cat = Catalog(out["catalog_url"])
             out["catalog"] = _catalog_rows(cat, store_dir)
             cat.close()
+            # 3. a terminate (the UI's) of a run the surviving worker is executing; the worker lives on
+            (big,) = simulate_campaign(inbox, "L03", shots=(0,), scan=ScanConfig(n_frames=3000, points_per_frame=600),
+                                       seed=13, bore_length_mm=6000.0)
+            launcher = cl.instance()
+            launcher.add_dynamic_partitions(RUNS.name, [big.name])
+            rid = cl.launch("ingest_run_job", big.name)
+            deadline = time.monotonic() + 60
+            while launcher.get_run_by_id(rid).status != dg.DagsterRunStatus.STARTED:
+                assert time.monotonic() < deadline and not cl.finished(rid), "the run to terminate never started"
+                time.sleep(0.05)
+            t_term = time.monotonic()
+            out["terminate_accepted"] = launcher.run_launcher.terminate(rid)
+            while not cl.finished(rid):
+                assert time.monotonic() < t_term + 60, "the terminated run did not end"
+                time.sleep(0.05)
+            run = launcher.get_run_by_id(rid)
+            out["terminated"] = {"status": run.status.value, "s": time.monotonic() - t_term,
+                                 "messages": [e.message or "" for e in launcher.all_logs(rid)]}
+            cl.wait([cl.launch("fleet_job", run_config=fleet_run_config(["L01"]))])  # the worker still serves
+            out["after_terminate_ok"] = True
+            launcher.dispose()
         out["elapsed_s"] = time.monotonic() - t_start
     # the reference: a plain sequential `bore ingest` of the same runs, then L01 again
     ref = root / "reference"
@@ -201,56 +228,72 @@ def _rows(table) -> list[tuple]:
     return [tuple(nan(v) for v in r.values()) for r in table.to_pylist()]
 
 
-def test_every_run_succeeded_and_steps_ran_on_both_workers(scenario):
+def test_every_run_succeeded_each_in_one_worker_process_and_both_workers_took_runs(scenario):
     recs = scenario["records"]
     assert len(recs) == 3 + 1 + 2 + 1, {r["job"] for r in recs.values()}
     assert all(r["status"] == "SUCCESS" for r in recs.values()), {k: r["status"] for k, r in recs.items()}
     ingest = [r for r in recs.values() if r["job"] == "ingest_run_job"]
-    workers = {e["worker"] for r in ingest for e in r["events"] if e["kind"] == "TASK"}
-    assert workers == set(scenario["hostnames"].values()), workers
-    tasks = [e for r in ingest for e in r["events"] if e["kind"] == "TASK"]
-    assert len(tasks) == 3 * len(STEPS)
-    # the fleet assets ran as Celery tasks too
+    tasks = [[e for e in r["events"] if e["kind"] == "TASK"] for r in ingest]
+    assert [len(t) for t in tasks] == [1, 1, 1]  # one Celery task per run
+    assert {t[0]["worker"] for t in tasks} == set(scenario["hostnames"].values())
+    for r, (task,) in zip(ingest, tasks):  # every step of a run in the process that took it
+        steps = [e for e in r["events"] if e["kind"] == "STEP_START"]
+        assert sorted(e["step"] for e in steps) == sorted(STEPS)
+        assert {e["pid"] for e in steps} == {task["pid"]}
+    # the fleet runs went to a worker too, their steps in its process
     fleet = [r for r in recs.values() if r["job"] == "fleet_job"]
-    assert all({e["step"] for e in r["events"] if e["kind"] == "TASK"} == {"wear_trends", "maintenance_alerts", "inspections"}
-               for r in fleet)
+    for r in fleet:
+        (task,) = [e for e in r["events"] if e["kind"] == "TASK"]
+        steps = [e for e in r["events"] if e["kind"] == "STEP_START"]
+        assert {e["step"] for e in steps} == {"wear_trends", "maintenance_alerts", "inspections"}
+        assert {e["pid"] for e in steps} == {task["pid"]}
 
 
-def test_the_three_ingests_overlapped_in_time(scenario):
-    ingest = [r for r in scenario["records"].values() if r["job"] == "ingest_run_job"]
+def test_two_ingests_ran_at_once_one_per_worker(scenario):
+    ingest = sorted((r["start"], r["end"]) for r in scenario["records"].values() if r["job"] == "ingest_run_job")
     assert len(ingest) == 3
-    assert max(r["start"] for r in ingest) < min(r["end"] for r in ingest)
+    at_once = max(sum(1 for a, b in ingest if a <= t < b) for t, _ in ingest)
+    assert at_once == 2  # two workers of one process each: two runs at a time, never three
 
 
-def test_a_killed_worker_s_step_is_redelivered_and_the_run_stored_once(scenario):
+def test_a_killed_worker_s_run_is_resumed_elsewhere_and_stored_once(scenario):
     rec = scenario["records"][scenario["killed_run"]]
     victim, hosts = scenario["victim"], scenario["hostnames"]
     other = hosts["w2" if victim == "w1" else "w1"]
-    stored = [e for e in rec["events"] if e["step"] == "stored_run"]
-    tasks = [e for e in stored if e["kind"] == "TASK"]
-    assert [t["worker"] for t in tasks] == [hosts[victim], other], tasks
+    tasks = [e for e in rec["events"] if e["kind"] == "TASK"]
+    assert [(t["worker"], t["resumed"]) for t in tasks] == [(hosts[victim], False), (other, True)], tasks
     assert tasks[1]["t"] > scenario["kill_t"]  # redelivered after the kill, not before
-    assert [e["kind"] for e in stored if e["kind"] != "TASK"] == ["STEP_START", "STEP_START", "STEP_SUCCESS"]
-    # every other step of every run ran once
+    # resumed from the start (the dead worker's results in memory went with it): every step started
+    # twice, stored_run succeeded once (the kill came inside it), the others twice
+    for step in STEPS:
+        kinds = [e["kind"] for e in rec["events"] if e["step"] == step]
+        assert kinds.count("STEP_START") == 2, (step, kinds)
+        assert kinds.count("STEP_SUCCESS") == (1 if step == "stored_run" else 2), (step, kinds)
+    # the other re-processing run waited for the store-writer slot the dead worker held: it was freed
+    freed = [e for e in rec["events"] if e["kind"] == "FREED"]
+    assert len(freed) == 1 and scenario["kill_t"] < freed[0]["t"] < tasks[1]["t"], freed
+    # every step of every other run ran once
     for rid, r in scenario["records"].items():
-        for step in {e["step"] for e in r["events"]}:
-            succ = [e for e in r["events"] if e["step"] == step and e["kind"] == "STEP_SUCCESS"]
-            assert len(succ) == 1, (r["job"], step, succ)
-            starts = [e for e in r["events"] if e["step"] == step and e["kind"] == "STEP_START"]
-            assert len(starts) == (2 if (rid, step) == (scenario["killed_run"], "stored_run") else 1)
+        if rid == scenario["killed_run"]:
+            continue
+        for step in {e["step"] for e in r["events"] if e["step"]}:
+            kinds = [e["kind"] for e in r["events"] if e["step"] == step]
+            assert kinds.count("STEP_START") == kinds.count("STEP_SUCCESS") == 1, (r["job"], step, kinds)
     # one folder per run, nothing half-written left
     assert len(scenario["folders"]) == 3 and not scenario["leftovers"], scenario["folders"]
 
 
 def test_store_writes_never_overlapped_across_runs(scenario):
-    """The pool bore_store (limit 1): one stored_run step at a time across the orchestrators."""
+    """The pool bore_store (limit 1): one stored_run step at a time across the workers. The killed
+    worker's attempt ends at the kill; the run waiting for its slot went in only after it."""
     spans = []
-    for _, r in scenario["records"].items():
+    for rid, r in scenario["records"].items():
         ev = [e for e in r["events"] if e["step"] == "stored_run" and e["kind"] in ("STEP_START", "STEP_SUCCESS")]
-        if ev:
-            spans.append((min(e["t"] for e in ev), max(e["t"] for e in ev)))
+        for a, b in zip(ev, ev[1:] + [None]):
+            if a["kind"] == "STEP_START":
+                spans.append((a["t"], b["t"] if b is not None and b["kind"] == "STEP_SUCCESS" else scenario["kill_t"]))
     spans.sort()
-    assert len(spans) == 5
+    assert len(spans) == 6  # 3 ingests, 2 re-processings, the killed one's first attempt
     assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:])), spans
 
 
@@ -265,23 +308,32 @@ def test_store_and_catalog_equal_a_plain_sequential_ingest(scenario):
         assert not diff, (view, diff[:2])
     cat, ref_cat = scenario["catalog"], scenario["ref_catalog"]
     assert set(cat["runs"]) == set(ref_cat["runs"])
+    # the killed run's resumption began it again: one attempt more than the plain ingest counts
+    killed = scenario["records"][scenario["killed_run"]]["partition"]
+    assert cat["runs"][killed]["attempts"] == ref_cat["runs"][killed]["attempts"] + 1 == 3
     diff = {(rid, k): (v, ref_cat["runs"][rid][k]) for rid, row in cat["runs"].items() for k, v in row.items()
-            if v != ref_cat["runs"][rid][k]}
+            if v != ref_cat["runs"][rid][k] and (rid, k) != (killed, "attempts")}
     assert not diff, diff
     assert cat["alerts"] == ref_cat["alerts"]
     assert {r["status"] for r in cat["runs"].values()} == {"ingested"}
-    assert [cat["runs"][r]["attempts"] for r in scenario["l01"]] == [2, 2]
+    assert sorted(cat["runs"][r]["attempts"] for r in scenario["l01"]) == [2, 3]
 
 
-def test_intermediate_results_went_to_the_shared_folder_and_nothing_survived(scenario):
-    io, home = scenario["io"], scenario["home"]
-    for step in STEPS[:-1]:  # stored_run returns no value
-        assert list((io / step).iterdir()), step
-    assert not list((home / "storage").glob("**/validated_run*"))  # not Dagster's per-instance default
+def test_nothing_was_pickled_between_steps_and_nothing_survived(scenario):
+    assert not list((scenario["home"] / "storage").glob("**/validated_run*"))  # the steps' results stayed in memory
     for pgid in scenario["pgids"]:
         with pytest.raises(ProcessLookupError):
             os.killpg(pgid, 0)
     assert scenario["elapsed_s"] < 300
+
+
+def test_a_terminated_run_is_stopped_by_its_worker_which_lives_on(scenario):
+    t = scenario["terminated"]
+    assert scenario["terminate_accepted"] and t["status"] == "CANCELED", t
+    assert any("killed the process executing it" in m for m in t["messages"]), t["messages"][-4:]
+    assert not any("RUN_SUCCESS" in m or "Finished execution of run" in m for m in t["messages"])
+    assert t["s"] < 10  # the worker reads its run's status every second
+    assert scenario["after_terminate_ok"]
 
 
 def test_the_workers_run_the_compose_worker_command(scenario):

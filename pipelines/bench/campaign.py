@@ -1,17 +1,19 @@
-"""``bore bench campaign --workers 1,2``: a campaign ingested through the distributed executor.
+"""``bore bench campaign --workers 1,2``: a campaign ingested by the Celery deployment.
 
 For each worker count: a loopback Celery deployment (``pipelines.dagster.celery_local``: Debian's
 redis-server and PostgreSQL on 127.0.0.1, workers started with docker-compose.yml's worker command,
-one step at a time each), a fresh store, catalog and Dagster instance; the campaign's runs all arrive
-at once (their ``DONE`` written at t0) and are started as Dagster runs of ``ingest_run_job`` of the
-distributed code location, at most ``concurrent_runs`` at a time (as the deployment's queued run
-coordinator, ``max_concurrent_runs: 4``); then one ``fleet_job``. Measured:
+one run at a time each), a fresh store, catalog and Dagster instance; the campaign's runs all arrive
+at once (their ``DONE`` written at t0) and are launched as Dagster runs of ``ingest_run_job``
+through the instance (its Celery run launcher sends each to the workers as one task), at most
+``concurrent_runs`` at a time (as the deployment's queued run coordinator,
+``max_concurrent_runs: 4``); then one ``fleet_job``. Measured:
 
 - runs per minute: runs / (the last run queryable - t0);
 - DONE to queryable per run: the catalog's ``finished_at`` (written after the store write, when the
   run is in the views) minus the ``DONE`` file's time, median and max;
-- per-run costs from Dagster's event log: worker seconds (the steps' STEP_START to STEP_SUCCESS,
-  summed) and the store write (``stored_run``, serialised by the pool ``bore_store``).
+- per-run costs from Dagster's event log: worker seconds (the run in the worker, RUN_START to
+  RUN_SUCCESS: every step and Dagster's work between them) and the store write (``stored_run``,
+  STEP_START to STEP_SUCCESS, serialised by the pool ``bore_store``).
 
 The inbox sensor's tick is not included: runs are launched directly, as the run queue would.
 :func:`projection` turns the per-run costs into a fleet's figures on paper.
@@ -81,7 +83,7 @@ def measure(n_workers: int, sim: list[Path], root: Path, pg_url: str, concurrent
             os.utime(p / "DONE", (t0, t0))
         pending, active = list(paths), []
         while pending or active:
-            done = [a for a in active if a.popen.poll() is not None]
+            done = [a for a in active if cl.finished(a)]
             cl.wait(done)
             active = [a for a in active if a not in done]
             while pending and len(active) < concurrent_runs:
@@ -93,8 +95,8 @@ def measure(n_workers: int, sim: list[Path], root: Path, pg_url: str, concurrent
         cat = Catalog(cl.env["BORE_CATALOG_URL"])
         rows = {r["run_id"]: r for r in cat.runs()}
         cat.close()
-        spans = [_step_spans(instance, r.dagster_run.run_id)
-                 for r in instance.get_run_records() if r.dagster_run.job_name == "ingest_run_job"]
+        recs = [r for r in instance.get_run_records() if r.dagster_run.job_name == "ingest_run_job"]
+        spans = [_step_spans(instance, r.dagster_run.run_id) for r in recs]
         instance.dispose()
     bad = [rid for rid, r in rows.items() if r["status"] != "ingested"]
     if bad or len(rows) != len(paths):
@@ -104,7 +106,7 @@ def measure(n_workers: int, sim: list[Path], root: Path, pg_url: str, concurrent
     return {"workers": n_workers, "runs": len(paths), "wall_s": round(wall, 1),
             "runs_per_min": round(len(paths) / wall * 60, 2),
             "done_to_queryable_median_s": round(statistics.median(lag), 1), "done_to_queryable_max_s": round(wall, 1),
-            "worker_s_per_run": round(statistics.median(sum(s.values()) for s in spans), 2),
+            "worker_s_per_run": round(statistics.median(r.end_time - r.start_time for r in recs), 2),
             "store_write_s_per_run": round(statistics.median(s.get("stored_run", 0.0) for s in spans), 2),
             "fleet_job_s": round(fleet_s, 1)}
 

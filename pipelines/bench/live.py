@@ -6,10 +6,9 @@ it (``python -m pipelines.dagster.local``: the UI, the daemon and one code serve
 first, reported apart, since the workers start on the first launch); ``dev`` is the same under
 ``dagster dev -m pipelines.dagster.definitions`` (what ``make dagster`` ran until 2026-12-25);
 ``celery`` is ``pipelines.dagster.celery_local``'s redis-server and PostgreSQL on 127.0.0.1, N Celery
-workers (docker-compose.yml's worker command, one step at a time each) and ``dagster-daemon run -m
+workers (docker-compose.yml's worker command, one run at a time each) and ``dagster-daemon run -m
 pipelines.dagster.celery_definitions`` (the sensors, the run queue of ``max_concurrent_runs`` runs,
-the default run launcher: one ``dagster api execute_run`` process per run, the orchestrator of its
-Celery steps). A campaign is then dropped into the inbox as the trolley delivers it (every file
+the Celery run launcher: every run one task, executed whole by a worker). A campaign is then dropped into the inbox as the trolley delivers it (every file
 first, ``DONE`` last), one run every ``--gap-s`` seconds, and nothing else is done: the inbox sensor
 requests the runs, the run queue launches them, the fleet sensor refreshes the launchers once the
 burst is stored. Measured per run: DONE (the file's mtime) to queryable (the catalog's

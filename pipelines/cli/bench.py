@@ -225,7 +225,7 @@ def fleet(
 
 @bench_app.command("campaign", cls=BoreCommand)
 def campaign(
-    workers: str = typer.Option("1,2", help="Worker counts to measure, comma-separated (one step at a time each)."),
+    workers: str = typer.Option("1,2", help="Worker counts to measure, comma-separated (one run at a time each)."),
     runs: int = typer.Option(6, min=1, help="Runs of the campaign (launchers of 3 runs at 0, 300, 600 shots)."),
     frames: int = typer.Option(833, min=10, help="Frames per run."),
     points: int = typer.Option(2000, min=100, help="Points per frame."),
@@ -233,7 +233,7 @@ def campaign(
     machines: str = typer.Option("1,2,4,8,16", help="Machine counts of the projection, comma-separated."),
     cores: int = typer.Option(2, min=1, help="Worker processes per machine in the projection."),
 ):
-    """A campaign ingested through the distributed executor (pip install '.[distributed]'; Debian's
+    """A campaign ingested by the Celery deployment, one task per run (pip install '.[distributed]'; Debian's
     redis-server and postgresql started on 127.0.0.1): for each worker count, runs per minute, DONE
     to queryable seconds per run, the per-run costs and the speed-up; then, on paper, a fleet of 50
     launchers x 25 inspections on N machines projected from the measured per-run costs."""

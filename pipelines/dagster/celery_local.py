@@ -1,11 +1,13 @@
-"""A Celery deployment on loopback, for the end-to-end test and ``bore bench campaign``: Debian's
+"""A Celery deployment on loopback, for the end-to-end tests and ``bore bench campaign``: Debian's
 ``redis-server`` (the broker and the result backend) and PostgreSQL (Dagster's instance and the run
 catalog) started on 127.0.0.1 on free ports in a temporary folder, Celery workers started with the
-command docker-compose.yml's ``worker`` service runs (:data:`WORKER_COMMAND`), and Dagster runs
-started as a run launcher starts them (``dagster job execute``, one process per run, each the
-orchestrator of its steps). Every process is the leader of its own process group (``setsid``), so
-:meth:`Cluster.kill_worker` takes a worker's pool processes with it and nothing outlives the
-``with`` block."""
+command docker-compose.yml's ``worker`` service runs (:data:`WORKER_COMMAND`), and a Dagster instance
+whose run launcher sends every run to them as one Celery task
+(``pipelines.dagster.celery_runs.CeleryRunLauncher``, as deploy/dagster.yaml). Runs are launched
+through that instance (:meth:`Cluster.launch`, as the daemon's run queue does) or by the daemon
+itself (:meth:`Cluster.start_daemon`). Every process is the leader of its own process group
+(``setsid``), so :meth:`Cluster.kill_worker` takes a worker's pool processes with it and nothing
+outlives the ``with`` block."""
 from __future__ import annotations
 
 import glob
@@ -208,15 +210,18 @@ def create_database(server_url: str, name: str) -> str:
     return make_url(server_url).set(database=name).render_as_string(hide_password=False)
 
 
-def instance_yaml(dagster_pg_url: str, max_concurrent_runs: Optional[int] = None) -> str:
-    """The Dagster instance of the cluster: PostgreSQL storage, pool ``bore_store`` limited to one step;
-    with ``max_concurrent_runs``, the run queue of deploy/dagster.yaml (``QueuedRunCoordinator``, that
-    many runs at once, looked at every 2 s), which the daemon drains."""
+def instance_yaml(dagster_pg_url: str, broker: str, max_concurrent_runs: Optional[int] = None) -> str:
+    """The Dagster instance of the cluster: PostgreSQL storage, the Celery run launcher on ``broker``
+    (``/0`` the broker, ``/1`` the result backend), pool ``bore_store`` limited to one step; with
+    ``max_concurrent_runs``, the run queue of deploy/dagster.yaml (``QueuedRunCoordinator``, that many
+    runs at once, looked at every 2 s), which the daemon drains."""
     queue = ("" if max_concurrent_runs is None else
              "run_coordinator:\n  module: dagster._core.run_coordinator\n  class: QueuedRunCoordinator\n"
              "  config:\n    dequeue_interval_seconds: 2\n")
     runs = "" if max_concurrent_runs is None else f"  runs:\n    max_concurrent_runs: {int(max_concurrent_runs)}\n"
-    return (f"storage:\n  postgres:\n    postgres_url: {dagster_pg_url}\n"
+    launcher = ("run_launcher:\n  module: pipelines.dagster.celery_runs\n  class: CeleryRunLauncher\n"
+                f"  config:\n    broker: {broker}/0\n    backend: {broker}/1\n")
+    return (f"storage:\n  postgres:\n    postgres_url: {dagster_pg_url}\n" + launcher +
             "concurrency:\n  pools:\n    default_limit: 1\n" + runs + queue +
             "run_monitoring:\n  enabled: false\ntelemetry:\n  enabled: false\n")
 
@@ -242,6 +247,8 @@ class Cluster:
     workers: dict = field(default_factory=dict)
     runs: list = field(default_factory=list)
     daemon: Optional[Process] = None
+    _instance: object = None
+    _jobs: dict = field(default_factory=dict)
 
     @property
     def home(self) -> Path:
@@ -279,8 +286,7 @@ class Cluster:
     def start_daemon(self, module: str = CODE_MODULE) -> Process:
         """``dagster-daemon run -m module`` (docker-compose.yml's ``daemon``, with the code location
         loaded by the daemon itself): the sensors, the schedule and the run queue, whose runs the
-        default run launcher starts, each in its own process (``dagster api execute_run``), as the
-        ``code`` container does."""
+        instance's run launcher sends to the workers."""
         self.daemon = p = Process("daemon", [str(BIN / "dagster-daemon"), "run", "-m", module], self.env, self.root,
                                   self.root / "daemon.log")
         return p
@@ -292,29 +298,44 @@ class Cluster:
         w.popen.wait(timeout=30)
 
     def launch(self, job: str, partition: Optional[str] = None, run_config: Optional[dict] = None,
-               tags: Optional[dict] = None) -> Process:
-        """One Dagster run of ``job`` in its own process (what DefaultRunLauncher does)."""
-        n = len(self.runs)
-        cmd = [str(BIN / "dagster"), "job", "execute", "-m", CODE_MODULE, "-j", job,
-               "--tags", json.dumps({**({"dagster/partition": partition} if partition else {}), **(tags or {})})]
-        if run_config:
-            cfg = self.root / f"run-{n}.json"
-            cfg.write_text(json.dumps(run_config))
-            cmd += ["-c", str(cfg)]
-        p = Process(f"run-{n}", cmd, self.env, self.root, self.root / f"run-{n}.log")
-        self.runs.append(p)
-        return p
+               tags: Optional[dict] = None) -> str:
+        """One Dagster run of ``job`` created in this process and launched through the instance (its
+        run launcher sends it to the workers, as the daemon's run queue does); its run id."""
+        from dagster._core.definitions.reconstruct import ReconstructableRepository
 
-    def wait(self, procs: list[Process], timeout_s: float = 600.0) -> None:
-        """Until the runs ended; RuntimeError with the log of any that failed."""
+        if self._instance is None:
+            self._instance = self.instance()
+        if job not in self._jobs:
+            recon = ReconstructableRepository.for_module(CODE_MODULE, "defs", working_directory=str(ROOT))
+            recon_job = recon.get_reconstructable_job(job)
+            self._jobs[job] = (recon_job.get_definition(), recon_job.get_python_origin())
+        job_def, origin = self._jobs[job]
+        run = self._instance.create_run_for_job(
+            job_def=job_def, run_config=run_config or {}, job_code_origin=origin,
+            tags={**({"dagster/partition": partition} if partition else {}), **(tags or {})})
+        self._instance.launch_run(run.run_id, workspace=None)
+        self.runs.append(run.run_id)
+        return run.run_id
+
+    def finished(self, run_id: str) -> bool:
+        return self._instance.get_run_by_id(run_id).is_finished
+
+    def wait(self, run_ids: list[str], timeout_s: float = 600.0) -> None:
+        """Until the runs ended; RuntimeError with the errors of any that did not succeed."""
+        import dagster as dg
+
         deadline = time.monotonic() + timeout_s
-        for p in procs:
-            try:
-                code = p.popen.wait(timeout=max(1.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                raise RuntimeError(f"{p.name} did not finish in {timeout_s:.0f} s: {p.tail()}") from None
-            if code:
-                raise RuntimeError(f"{p.name} failed (exit {code}): {p.tail()}")
+        for rid in run_ids:
+            while not self.finished(rid):
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"run {rid} did not finish in {timeout_s:.0f} s: "
+                                       + " | ".join(w.tail(1500) for w in self.workers.values()))
+                time.sleep(0.1)
+            run = self._instance.get_run_by_id(rid)
+            if run.status != dg.DagsterRunStatus.SUCCESS:
+                errors = [e.message for e in self._instance.all_logs(rid)
+                          if e.dagster_event is not None and e.dagster_event.is_failure]
+                raise RuntimeError(f"run {rid} ({run.job_name}) ended {run.status.value}: {errors[-3:]}")
 
     def instance(self):
         import dagster as dg
@@ -340,21 +361,22 @@ def local_cluster(root: Path, *, store: str, inbox: str, pg_server_url: Optional
         dagster_url = create_database(pg_server_url, f"dagster_{tag}").replace("+psycopg", "+psycopg2")
         home = root / "dagster_home"
         home.mkdir(exist_ok=True)
-        (home / "dagster.yaml").write_text(instance_yaml(dagster_url, max_concurrent_runs))
-        (root / "io").mkdir(exist_ok=True)
+        (home / "dagster.yaml").write_text(instance_yaml(dagster_url, broker, max_concurrent_runs))
         env = {**os.environ,
                "PATH": os.pathsep.join([str(BIN), os.environ.get("PATH", "")]),
                "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
                "DAGSTER_HOME": str(home), "BORE_STORE": store, "BORE_INBOX": inbox, "BORE_CATALOG_URL": catalog_url,
                "BORE_CELERY_BROKER": f"{broker}/0", "BORE_CELERY_BACKEND": f"{broker}/1",
-               "BORE_CELERY_VISIBILITY_TIMEOUT_S": str(visibility_timeout_s), "BORE_DAGSTER_IO": str(root / "io"),
+               "BORE_CELERY_VISIBILITY_TIMEOUT_S": str(visibility_timeout_s),
                **(extra_env or {})}
         cluster = Cluster(root=root, env=env, broker=broker)
         set_store_pool_limit(cluster)
         try:
             yield cluster
         finally:
-            procs = cluster.runs + list(cluster.workers.values()) + ([cluster.daemon] if cluster.daemon else [])
+            if cluster._instance is not None:
+                cluster._instance.dispose()
+            procs = list(cluster.workers.values()) + ([cluster.daemon] if cluster.daemon else [])
             for p in procs:
                 p.kill(signal.SIGKILL)
             for p in procs:

@@ -10,8 +10,9 @@ builds the IO manager for each run, so they go with the run. A job whose executo
 (``ingest_run_multiprocess_job``) gets Dagster's pickles under ``$DAGSTER_HOME/storage`` as before.
 
 A re-execution of a run from a failed step (the UI's "re-execute from failure") finds no earlier
-output in memory: it says so; re-execute the whole run (every step is idempotent). The distributed
-code location keeps its shared IO manager (``BORE_DAGSTER_IO``): its steps run on other machines.
+output in memory: it says so; re-execute the whole run (every step is idempotent; the jobs' automatic
+retries do, ``jobs.WHOLE_RUN_RETRY``). The Celery deployment is the same: a worker executes a whole
+run in its process (``pipelines.dagster.celery_jobs``).
 """
 # no `from __future__ import annotations`: Dagster reads the resource annotations
 import threading
