@@ -190,3 +190,22 @@ def test_a_dead_worker_s_store_slot_is_freed_and_a_live_one_s_kept(instance):
     assert holders() == {runs["alive"].run_id, runs["silent"].run_id}
     assert any("No heartbeat from its Celery worker" in (e.message or "") for e in instance.all_logs(runs["dead"].run_id))
     assert free_dead_holders(instance, runs["me"].run_id, now) == []  # nothing more to free
+
+
+def test_a_launch_through_an_unreachable_broker_fails_naming_the_setting(instance):
+    """A daemon whose broker is wrong (or down) fails the launch with an error naming the setting and
+    hiding the password, rather than kombu's bare connection error."""
+    from dagster._core.errors import DagsterLaunchFailedError
+    from dagster._core.launcher import LaunchRunContext
+
+    from pipelines.dagster.celery_local import free_port
+    from pipelines.dagster.celery_runs import CeleryRunLauncher
+
+    port = free_port()  # nothing listens there
+    launcher = CeleryRunLauncher(broker=f"redis://:s3cret@127.0.0.1:{port}/0",
+                                 backend=f"redis://:s3cret@127.0.0.1:{port}/1")
+    launcher.register_instance(instance)
+    run = instance.create_run_for_job(_tiny, job_code_origin=dg.reconstructable(_tiny).get_python_origin())
+    with pytest.raises(DagsterLaunchFailedError, match="BORE_CELERY_BROKER") as err:
+        launcher.launch_run(LaunchRunContext(dagster_run=run, workspace=None))
+    assert "s3cret" not in str(err.value) and f"127.0.0.1:{port}" in str(err.value)

@@ -11,7 +11,6 @@ outlives the ``with`` block."""
 from __future__ import annotations
 
 import glob
-import json
 import os
 import shutil
 import signal
@@ -303,22 +302,26 @@ class Cluster:
         run launcher sends it to the workers, as the daemon's run queue does); its run id."""
         from dagster._core.definitions.reconstruct import ReconstructableRepository
 
-        if self._instance is None:
-            self._instance = self.instance()
         if job not in self._jobs:
             recon = ReconstructableRepository.for_module(CODE_MODULE, "defs", working_directory=str(ROOT))
             recon_job = recon.get_reconstructable_job(job)
             self._jobs[job] = (recon_job.get_definition(), recon_job.get_python_origin())
         job_def, origin = self._jobs[job]
-        run = self._instance.create_run_for_job(
+        run = self._launcher().create_run_for_job(
             job_def=job_def, run_config=run_config or {}, job_code_origin=origin,
             tags={**({"dagster/partition": partition} if partition else {}), **(tags or {})})
         self._instance.launch_run(run.run_id, workspace=None)
         self.runs.append(run.run_id)
         return run.run_id
 
+    def _launcher(self):
+        """This process's instance of the cluster (its run launcher sends the runs), opened once."""
+        if self._instance is None:
+            self._instance = self.instance()
+        return self._instance
+
     def finished(self, run_id: str) -> bool:
-        return self._instance.get_run_by_id(run_id).is_finished
+        return self._launcher().get_run_by_id(run_id).is_finished
 
     def wait(self, run_ids: list[str], timeout_s: float = 600.0) -> None:
         """Until the runs ended; RuntimeError with the errors of any that did not succeed."""

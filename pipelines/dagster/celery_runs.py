@@ -15,6 +15,10 @@ queue, the task's id in the run's tag ``dagster-celery/task_id``), with two chan
   workers' app does (``celery_jobs.app_args``), unless the config names them;
 - **the task is sent by name** (``execute_job``, ``resume_job``): upstream registers a new task
   object on its app at every launch (a ``DuplicateTaskNameWarning`` from the second run on);
+- **nothing is kept in the result backend** (``ignore_result``): nothing reads a run's task result
+  (a run's outcome is in Dagster's event log), and a launch does not subscribe to the backend for
+  it, so a launcher whose broker is unreachable fails at once (in ~1 s, where the backend's
+  reconnection took 19 s), with an error naming the setting;
 - **terminating a run needs no broker**: the run is marked CANCELING in the instance, and the
   worker running it, which reads its run's status every second (``celery_app``), marks it
   CANCELED and kills its own pool process (Celery starts another); a run still in the queue is
@@ -30,6 +34,7 @@ from typing import Any, Mapping, Optional
 
 from dagster import Field, Noneable, StringSource
 from dagster import _check as check
+from dagster._core.errors import DagsterLaunchFailedError
 from dagster._core.launcher import LaunchRunContext, ResumeRunContext
 from dagster._grpc.types import ExecuteRunArgs, ResumeRunArgs
 from dagster._serdes import ConfigurableClassData, pack_value
@@ -67,8 +72,16 @@ class CeleryRunLauncher(_UpstreamLauncher):
         args = args_type(job_origin=check.not_none(run.job_code_origin), run_id=run.run_id,
                          instance_ref=self._instance.get_ref(), set_exit_code_on_failure=True)
         signature = self.celery.signature(task_name, kwargs={"execute_job_args_packed": pack_value(args)},
-                                          immutable=True)
-        self._launch_celery_task_run(run=run, task_signature=signature, routing_key=task_name)
+                                          immutable=True, options={"ignore_result": True})
+        try:
+            self._launch_celery_task_run(run=run, task_signature=signature, routing_key=task_name)
+        except Exception as exc:  # noqa: BLE001  (kombu's connection errors have no common base)
+            from kombu.utils.url import maybe_sanitize_url
+
+            raise DagsterLaunchFailedError(
+                f"run {run.run_id} could not be sent to the Celery workers through the broker "
+                f"{maybe_sanitize_url(self.broker)} (BORE_CELERY_BROKER, or the launcher's broker: in "
+                f"dagster.yaml): {type(exc).__name__}: {exc}") from exc
 
     def launch_run(self, context: LaunchRunContext) -> None:
         self._send(context, ExecuteRunArgs, TASK_EXECUTE_JOB_NAME)
