@@ -177,11 +177,11 @@ def execute_run(task, packed: str, resume: bool = False) -> int:
         watcher.join()
 
 
-@app.task(bind=True, name=TASK_EXECUTE_JOB_NAME, track_started=True)
+@app.task(bind=True, name=TASK_EXECUTE_JOB_NAME)
 def execute_job(self, execute_job_args_packed) -> int:
     return execute_run(self, execute_job_args_packed)
 
 
-@app.task(bind=True, name=TASK_RESUME_JOB_NAME, track_started=True)
+@app.task(bind=True, name=TASK_RESUME_JOB_NAME)
 def resume_job(self, execute_job_args_packed=None, resume_job_args_packed=None) -> int:
     return execute_run(self, execute_job_args_packed or resume_job_args_packed, resume=True)

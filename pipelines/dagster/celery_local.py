@@ -244,7 +244,6 @@ class Cluster:
     env: dict
     broker: str
     workers: dict = field(default_factory=dict)
-    runs: list = field(default_factory=list)
     daemon: Optional[Process] = None
     _instance: object = None
     _jobs: dict = field(default_factory=dict)
@@ -311,7 +310,6 @@ class Cluster:
             job_def=job_def, run_config=run_config or {}, job_code_origin=origin,
             tags={**({"dagster/partition": partition} if partition else {}), **(tags or {})})
         self._instance.launch_run(run.run_id, workspace=None)
-        self.runs.append(run.run_id)
         return run.run_id
 
     def _launcher(self):

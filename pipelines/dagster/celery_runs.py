@@ -51,7 +51,6 @@ class CeleryRunLauncher(_UpstreamLauncher):
 
     def __init__(self, inst_data: Optional[ConfigurableClassData] = None, broker: Optional[str] = None,
                  backend: Optional[str] = None):
-        self._bore_config = {"broker": broker, "backend": backend}
         args = app_args(get_settings(), broker=broker, backend=backend)
         super().__init__(default_queue=QUEUE, broker=args["broker"], backend=args["backend"],
                          include=args["include"], config_source=args["config_source"], inst_data=inst_data)
@@ -88,6 +87,11 @@ class CeleryRunLauncher(_UpstreamLauncher):
 
     def resume_run(self, context: ResumeRunContext) -> None:
         self._send(context, ResumeRunArgs, TASK_RESUME_JOB_NAME)
+
+    @property
+    def supports_check_run_worker_health(self) -> bool:
+        # upstream reads the task's state in the result backend, where nothing is kept (ignore_result)
+        return False
 
     def terminate(self, run_id: str) -> bool:
         run = self._instance.get_run_by_id(run_id)
